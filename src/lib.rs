@@ -1,0 +1,25 @@
+//! owas: open-world action segmentation (EPGCN) for robots.
+//!
+//! A skeleton + object graph stream goes in; per-frame action labels, novelty scores and
+//! stable pseudo-class ids for novel actions come out. The ROS 2 node, the offline replay and
+//! the trainer all drive the same [`stream`] and [`model`] code.
+
+pub mod bag;
+pub mod cli;
+pub mod bench;
+pub mod checkpoint;
+pub mod config;
+pub mod data;
+pub mod error;
+pub mod layout;
+pub mod loss;
+pub mod metrics;
+pub mod model;
+pub mod msg;
+pub mod openworld;
+pub mod ros;
+pub mod stream;
+pub mod train;
+
+pub use error::{Error, Result};
+pub use layout::Layout;

@@ -1,0 +1,1 @@
+//! EPGCN and PGCN.
