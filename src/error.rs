@@ -21,6 +21,8 @@ pub enum Error {
     Input(String),
     #[error("{0}")]
     Other(String),
+    #[error("bad dataset file {path}: {reason}")]
+    Dataset { path: PathBuf, reason: String },
 }
 
 /// Result with the library's [`Error`].
