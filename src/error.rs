@@ -23,6 +23,12 @@ pub enum Error {
     Other(String),
     #[error("bad dataset file {path}: {reason}")]
     Dataset { path: PathBuf, reason: String },
+    #[error("CDR error: {0}")]
+    Cdr(String),
+    #[error("bag {path}: {what}")]
+    Bag { path: PathBuf, what: String },
+    #[error("bag {path} is damaged at byte offset {offset} ({record}): {reason}")]
+    BagDamaged { path: PathBuf, offset: u64, record: String, reason: String },
 }
 
 /// Result with the library's [`Error`].
