@@ -1,1 +1,690 @@
-//! metrics
+//! Evaluation metrics of the paper's protocol (EPGCN-SPEC §6): ACC_close, ACC_open,
+//! segmental F1@{10, 25, 50} and edit score (MS-TCN), AUROC, ACC_OOD (oracle and end-to-end),
+//! and the h-score.
+//!
+//! Conventions, chosen to match `shared/reference/metrics.py` with its default options:
+//! * every metric except the h-score is a percentage;
+//! * frames whose ground truth is [`IGNORE`] (−1, unlabelled or padding) are dropped from both
+//!   sequences before any metric;
+//! * segments follow MS-TCN's `eval.py`, including its quirk that the last segment ends at
+//!   `len − 1` instead of `len` ([`SegmentOptions::mstcn_quirk`], on by default), with no
+//!   background class skipped by default ([`SegmentOptions::bg_class`] empty);
+//! * F1 sums TP/FP/FN over all sequences before computing F1; the edit score is averaged over
+//!   sequences.
+//!
+//! [`evaluate`] is the entry point of the replay and `owas eval`: it takes per-sequence,
+//! per-frame [`FrameRecord`]s and the [`ClassSets`], and returns a serialisable [`Report`].
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::layout::Layout;
+use crate::openworld::{hungarian_accuracy, kmeans};
+
+/// Ground-truth label of frames that no metric sees.
+pub const IGNORE: i64 = -1;
+/// Open-set label of every frame that is (or is predicted) novel.
+pub const UNKNOWN: i64 = -2;
+/// IoU thresholds of the F1@k scores.
+pub const F1_OVERLAPS: [f64; 3] = [0.10, 0.25, 0.50];
+
+/// How label sequences are cut into segments.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SegmentOptions {
+    /// Labels whose segments are skipped (MS-TCN's `bg_class`); empty by default.
+    pub bg_class: Vec<i64>,
+    /// End the last segment at `len − 1` as MS-TCN's code does (default `true`).
+    pub mstcn_quirk: bool,
+}
+
+impl Default for SegmentOptions {
+    fn default() -> Self {
+        SegmentOptions {
+            bg_class: Vec::new(),
+            mstcn_quirk: true,
+        }
+    }
+}
+
+/// A maximal run of one label, `[start, end)` (but see [`SegmentOptions::mstcn_quirk`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Segment {
+    /// The run's label.
+    pub label: i64,
+    /// First frame.
+    pub start: usize,
+    /// One past the last frame (the last segment: `len − 1` under the MS-TCN quirk).
+    pub end: usize,
+}
+
+fn strip(pred: &[i64], gt: &[i64]) -> (Vec<i64>, Vec<i64>) {
+    pred.iter()
+        .zip(gt)
+        .filter(|(_, &g)| g != IGNORE)
+        .map(|(&p, &g)| (p, g))
+        .unzip()
+}
+
+fn check_pairs<P: AsRef<[i64]>, G: AsRef<[i64]>>(preds: &[P], gts: &[G]) -> Result<()> {
+    if preds.len() != gts.len() {
+        return Err(Error::Input(format!(
+            "{} predicted sequences for {} ground-truth sequences",
+            preds.len(),
+            gts.len()
+        )));
+    }
+    for (i, (p, g)) in preds.iter().zip(gts).enumerate() {
+        if p.as_ref().len() != g.as_ref().len() {
+            return Err(Error::Input(format!(
+                "sequence {i}: {} predictions for {} ground-truth frames",
+                p.as_ref().len(),
+                g.as_ref().len()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Percentage of valid frames (truth ≠ −1) predicted right, over all sequences.
+pub fn frame_accuracy<P: AsRef<[i64]>, G: AsRef<[i64]>>(preds: &[P], gts: &[G]) -> Result<f64> {
+    check_pairs(preds, gts)?;
+    let (mut right, mut total) = (0usize, 0usize);
+    for (p, g) in preds.iter().zip(gts) {
+        let (p, g) = strip(p.as_ref(), g.as_ref());
+        right += p.iter().zip(&g).filter(|(a, b)| a == b).count();
+        total += g.len();
+    }
+    Ok(100.0 * right as f64 / total.max(1) as f64)
+}
+
+/// Segments of a label sequence, as MS-TCN's `get_labels_start_end_time`.
+pub fn segments(labels: &[i64], opts: &SegmentOptions) -> Vec<Segment> {
+    let bg = |l: i64| opts.bg_class.contains(&l);
+    let mut out = Vec::new();
+    let Some(&first) = labels.first() else {
+        return out;
+    };
+    let mut last = first;
+    let mut start = 0usize;
+    for (i, &lab) in labels.iter().enumerate() {
+        if lab != last {
+            if !bg(last) {
+                out.push(Segment {
+                    label: last,
+                    start,
+                    end: i,
+                });
+            }
+            last = lab;
+            start = i;
+        }
+    }
+    if !bg(last) {
+        let end = if opts.mstcn_quirk {
+            labels.len() - 1
+        } else {
+            labels.len()
+        };
+        out.push(Segment {
+            label: last,
+            start,
+            end,
+        });
+    }
+    out
+}
+
+/// True positives, false positives and false negatives of one sequence at IoU threshold
+/// `overlap` (MS-TCN's `f_score`).
+///
+/// Each predicted segment is compared with its best-IoU ground-truth segment (IoU counts only
+/// for equal labels, first maximum wins); it is a TP if that IoU reaches `overlap` and the
+/// segment is not yet hit. The IoU of two zero-length segments at the same frame (possible only
+/// under the MS-TCN quirk) is NaN, which, as with numpy's `argmax`, wins the search and then
+/// fails the test: an FP.
+pub fn f_score_counts(
+    pred: &[i64],
+    gt: &[i64],
+    overlap: f64,
+    opts: &SegmentOptions,
+) -> (usize, usize, usize) {
+    let ps = segments(pred, opts);
+    let ys = segments(gt, opts);
+    let mut hits = vec![false; ys.len()];
+    let (mut tp, mut fp) = (0usize, 0usize);
+    for p in &ps {
+        if ys.is_empty() {
+            fp += 1;
+            continue;
+        }
+        let mut best_j = 0usize;
+        let mut best = f64::NEG_INFINITY;
+        for (j, y) in ys.iter().enumerate() {
+            let inter = p.end.min(y.end) as f64 - p.start.max(y.start) as f64;
+            let union = p.end.max(y.end) as f64 - p.start.min(y.start) as f64;
+            let same = if p.label == y.label { 1.0 } else { 0.0 };
+            let iou = (inter / union) * same;
+            if iou.is_nan() {
+                best_j = j;
+                best = f64::NAN;
+                break;
+            }
+            if iou > best {
+                best = iou;
+                best_j = j;
+            }
+        }
+        if best >= overlap && !hits[best_j] {
+            tp += 1;
+            hits[best_j] = true;
+        } else {
+            fp += 1;
+        }
+    }
+    let fn_ = hits.iter().filter(|h| !**h).count();
+    (tp, fp, fn_)
+}
+
+/// Segmental F1 (percent) for each IoU threshold, TP/FP/FN summed over all sequences first.
+pub fn f1_at_k<P: AsRef<[i64]>, G: AsRef<[i64]>>(
+    preds: &[P],
+    gts: &[G],
+    overlaps: &[f64],
+    opts: &SegmentOptions,
+) -> Result<Vec<f64>> {
+    check_pairs(preds, gts)?;
+    let stripped: Vec<(Vec<i64>, Vec<i64>)> = preds
+        .iter()
+        .zip(gts)
+        .map(|(p, g)| strip(p.as_ref(), g.as_ref()))
+        .collect();
+    Ok(overlaps
+        .iter()
+        .map(|&k| {
+            let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
+            for (p, g) in &stripped {
+                let (a, b, c) = f_score_counts(p, g, k, opts);
+                tp += a;
+                fp += b;
+                fn_ += c;
+            }
+            let prec = if tp + fp > 0 {
+                tp as f64 / (tp + fp) as f64
+            } else {
+                0.0
+            };
+            let rec = if tp + fn_ > 0 {
+                tp as f64 / (tp + fn_) as f64
+            } else {
+                0.0
+            };
+            if prec + rec > 0.0 {
+                100.0 * 2.0 * prec * rec / (prec + rec)
+            } else {
+                0.0
+            }
+        })
+        .collect())
+}
+
+/// Levenshtein distance between two label sequences (unit costs).
+pub fn levenshtein(a: &[i64], b: &[i64]) -> usize {
+    // Two rows of the dynamic programme suffice.
+    let mut prev: Vec<usize> = (0..=b.len()).collect();
+    let mut cur = vec![0usize; b.len() + 1];
+    for (i, x) in a.iter().enumerate() {
+        cur[0] = i + 1;
+        for (j, y) in b.iter().enumerate() {
+            let cost = usize::from(x != y);
+            cur[j + 1] = (prev[j + 1] + 1).min(cur[j] + 1).min(prev[j] + cost);
+        }
+        std::mem::swap(&mut prev, &mut cur);
+    }
+    prev[b.len()]
+}
+
+/// Segmental edit score (percent), `(1 − Levenshtein / max(#segments)) · 100`, averaged over
+/// sequences; a pair of sequences without segments scores 100.
+pub fn edit_score<P: AsRef<[i64]>, G: AsRef<[i64]>>(
+    preds: &[P],
+    gts: &[G],
+    opts: &SegmentOptions,
+) -> Result<f64> {
+    check_pairs(preds, gts)?;
+    if preds.is_empty() {
+        return Ok(0.0);
+    }
+    let mut sum = 0.0;
+    for (p, g) in preds.iter().zip(gts) {
+        let (p, g) = strip(p.as_ref(), g.as_ref());
+        let pl: Vec<i64> = segments(&p, opts).iter().map(|s| s.label).collect();
+        let gl: Vec<i64> = segments(&g, opts).iter().map(|s| s.label).collect();
+        let l = pl.len().max(gl.len());
+        sum += if l == 0 {
+            100.0
+        } else {
+            100.0 * (1.0 - levenshtein(&pl, &gl) as f64 / l as f64)
+        };
+    }
+    Ok(sum / preds.len() as f64)
+}
+
+/// AUROC (percent) of detecting the positive frames (`is_positive`) by `score` (higher = more
+/// positive), ties counted one half, which is exactly the trapezoid area of scikit-learn's
+/// `roc_auc_score`. Errors when a class is missing or a score is NaN.
+pub fn auroc(is_positive: &[bool], score: &[f32]) -> Result<f64> {
+    if is_positive.len() != score.len() {
+        return Err(Error::Input(format!(
+            "{} labels for {} scores",
+            is_positive.len(),
+            score.len()
+        )));
+    }
+    if score.iter().any(|s| s.is_nan()) {
+        return Err(Error::Input("NaN score in AUROC input".into()));
+    }
+    let pos = is_positive.iter().filter(|p| **p).count();
+    let neg = is_positive.len() - pos;
+    if pos == 0 || neg == 0 {
+        return Err(Error::Input(format!(
+            "AUROC needs positive and negative frames ({pos} positive, {neg} negative)"
+        )));
+    }
+    // Mann–Whitney U from mid-ranks: sum of the positives' ranks minus its minimum.
+    let mut idx: Vec<usize> = (0..score.len()).collect();
+    idx.sort_by(|&a, &b| score[a].total_cmp(&score[b]));
+    let mut rank_sum_pos = 0f64;
+    let mut i = 0;
+    while i < idx.len() {
+        let mut j = i;
+        while j + 1 < idx.len() && score[idx[j + 1]] == score[idx[i]] {
+            j += 1;
+        }
+        let mid_rank = (i + j) as f64 / 2.0 + 1.0;
+        rank_sum_pos += mid_rank * idx[i..=j].iter().filter(|&&k| is_positive[k]).count() as f64;
+        i = j + 1;
+    }
+    let u = rank_sum_pos - (pos as f64) * (pos as f64 + 1.0) / 2.0;
+    Ok(100.0 * u / (pos as f64 * neg as f64))
+}
+
+/// Harmonic mean `2 / (1/a + 1/b)` (same units in and out); 0 when either is not positive.
+pub fn h_score(auroc: f64, acc_ood: f64) -> f64 {
+    if auroc <= 0.0 || acc_ood <= 0.0 {
+        return 0.0;
+    }
+    2.0 / (1.0 / auroc + 1.0 / acc_ood)
+}
+
+/// Clusters `[n, dim]` features with K-means into `k` clusters and returns the Hungarian
+/// accuracy (percent) against `truth`, with the cluster → truth mapping.
+pub fn kmeans_accuracy(
+    features: &[f32],
+    dim: usize,
+    truth: &[usize],
+    k: usize,
+    seed: u64,
+    n_init: usize,
+) -> Result<(f64, Vec<(usize, usize)>)> {
+    let km = kmeans(features, dim, k, seed, n_init)?;
+    if km.labels.len() != truth.len() {
+        return Err(Error::Input(format!(
+            "{} feature vectors for {} truth labels",
+            km.labels.len(),
+            truth.len()
+        )));
+    }
+    let (acc, map) = hungarian_accuracy(&km.labels, truth);
+    Ok((100.0 * acc, map))
+}
+
+// ---------------------------------------------------------------------------------------------
+// The paper's protocol
+
+/// What the model and the detector said about one frame, with its ground truth.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FrameRecord {
+    /// Ground truth as a layout class id; −1 = unlabelled (ignored by every metric).
+    pub truth: i64,
+    /// Closed-set prediction: the model's class index (0..C_known − 1, see [`ClassSets::known`]).
+    pub pred: usize,
+    /// Novelty score, higher = more novel.
+    pub novelty: f32,
+    /// Whether the detector flagged the frame novel.
+    pub novel: bool,
+    /// The frame's feature vector (`feat` of the model); may be empty when ACC_OOD is not wanted.
+    #[serde(default)]
+    pub feat: Vec<f32>,
+    /// Pseudo-class the online clusterer gave a flagged frame (0..M), if any.
+    #[serde(default)]
+    pub pseudo: Option<usize>,
+}
+
+/// The records of one test sequence, in frame order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SequenceRecords {
+    /// Sequence (take) name, for the report.
+    pub name: String,
+    /// One record per frame.
+    pub frames: Vec<FrameRecord>,
+}
+
+/// Which layout classes the model knows and which are novel.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClassSets {
+    /// Known layout class ids in model order: model class `i` is layout class `known[i]`.
+    pub known: Vec<usize>,
+    /// Novel layout class ids.
+    pub novel: Vec<usize>,
+}
+
+impl ClassSets {
+    /// The layout's default split into known and novel classes.
+    pub fn from_layout(layout: &Layout) -> Self {
+        ClassSets {
+            known: layout.known_classes(),
+            novel: layout.novel_classes.clone(),
+        }
+    }
+
+    fn is_novel(&self, truth: i64) -> bool {
+        truth >= 0 && self.novel.contains(&(truth as usize))
+    }
+}
+
+/// Knobs of [`evaluate`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EvalConfig {
+    /// Number of K-means clusters; `None` = the number of novel classes present in the truth
+    /// (the reference's default, equal to the paper's M when every novel class occurs).
+    pub m: Option<usize>,
+    /// K-means seed.
+    pub seed: u64,
+    /// K-means restarts.
+    pub n_init: usize,
+    /// Segmentation options of F1 and edit.
+    pub segments: SegmentOptions,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            m: None,
+            seed: 0,
+            n_init: 10,
+            segments: SegmentOptions::default(),
+        }
+    }
+}
+
+/// Every metric of the protocol; percentages, `None` where a metric is undefined on the input
+/// (e.g. AUROC without novel frames).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Sequences evaluated.
+    pub sequences: usize,
+    /// Labelled frames (truth ≠ −1).
+    pub frames: usize,
+    /// Labelled frames of a known class.
+    pub known_frames: usize,
+    /// Labelled frames of a novel class.
+    pub novel_frames: usize,
+    /// Labelled frames whose truth is in neither class set (counted in ACC_open as wrong unless
+    /// predicted exactly, never in ACC_close or the OOD metrics).
+    pub other_frames: usize,
+    /// Labelled frames the detector flagged novel.
+    pub flagged_frames: usize,
+    /// Closed-set accuracy: frames of known classes, arg-max over the known classes.
+    pub acc_close: Option<f64>,
+    /// Open-set accuracy: novel truth and novel flags both read as "unknown".
+    pub acc_open: Option<f64>,
+    /// Segmental F1@10 on open-set labels.
+    pub f1_10: f64,
+    /// Segmental F1@25 on open-set labels.
+    pub f1_25: f64,
+    /// Segmental F1@50 on open-set labels.
+    pub f1_50: f64,
+    /// Segmental edit score on open-set labels.
+    pub edit: f64,
+    /// Known frames kept known by the detector (percent).
+    pub id_recall: Option<f64>,
+    /// Novel frames flagged by the detector (percent).
+    pub novel_recall: Option<f64>,
+    /// AUROC of novel-vs-known by the novelty score.
+    pub auroc: Option<f64>,
+    /// Number of clusters used for ACC_OOD.
+    pub clusters: usize,
+    /// Oracle ACC_OOD: K-means on the frames whose truth is novel.
+    pub acc_ood: Option<f64>,
+    /// Oracle cluster → novel layout class mapping.
+    pub acc_ood_mapping: Vec<(usize, usize)>,
+    /// End-to-end ACC_OOD: K-means on the flagged frames; missed novel frames are errors.
+    pub acc_ood_e2e: Option<f64>,
+    /// ACC_OOD of the online pseudo-classes (records' `pseudo`) of flagged novel frames; missed
+    /// novel frames are errors.
+    pub acc_ood_online: Option<f64>,
+    /// h-score of AUROC and oracle ACC_OOD (the paper's).
+    pub h_score: Option<f64>,
+    /// h-score of AUROC and end-to-end ACC_OOD.
+    pub h_score_e2e: Option<f64>,
+}
+
+/// Header matching [`Report::table_row`] (the paper's Table I columns).
+pub const TABLE_HEADER: &str =
+    "ACC_close | ACC_open | F1@10 | F1@25 | F1@50 | AUROC | ACC_OOD | h_score";
+
+impl Report {
+    /// The paper's Table I row, two decimals, `-` for undefined values.
+    pub fn table_row(&self) -> String {
+        let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
+        [
+            f(self.acc_close),
+            f(self.acc_open),
+            f(Some(self.f1_10)),
+            f(Some(self.f1_25)),
+            f(Some(self.f1_50)),
+            f(self.auroc),
+            f(self.acc_ood),
+            f(self.h_score),
+        ]
+        .join(" | ")
+    }
+}
+
+/// Features of the selected frames as one `[n, dim]` block; `None` if any lacks a feature.
+fn gather_features<'a>(
+    frames: impl Iterator<Item = &'a FrameRecord>,
+) -> Result<Option<(Vec<f32>, usize)>> {
+    let mut data = Vec::new();
+    let mut dim = None;
+    for f in frames {
+        if f.feat.is_empty() {
+            return Ok(None);
+        }
+        match dim {
+            None => dim = Some(f.feat.len()),
+            Some(d) if d != f.feat.len() => {
+                return Err(Error::Input(format!(
+                    "feature vectors of {d} and {} values in one evaluation",
+                    f.feat.len()
+                )))
+            }
+            _ => {}
+        }
+        data.extend_from_slice(&f.feat);
+    }
+    Ok(dim.map(|d| (data, d)))
+}
+
+/// Runs the paper's evaluation protocol over per-frame records (EPGCN-SPEC §6).
+///
+/// * ACC_close over labelled frames of known classes (`known[pred] == truth`);
+/// * ACC_open, F1@k and edit on open-set labels: truth = the layout id, or [`UNKNOWN`] for novel
+///   classes; prediction = `known[pred]`, or [`UNKNOWN`] when flagged novel;
+/// * AUROC: novel-class frames positive, novelty score, over known and novel frames;
+/// * ACC_OOD (oracle): K-means with `m` clusters on the features of the novel-class frames,
+///   Hungarian accuracy against their classes;
+/// * ACC_OOD (end-to-end): K-means on the features of every flagged frame; the Hungarian mapping
+///   and the hits are counted on the flagged novel-class frames, the denominator is all
+///   novel-class frames (missed ones are errors; flagged known frames only disturb the clusters);
+/// * ACC_OOD (online): as end-to-end, with the records' pseudo-classes as clusters;
+/// * h-scores from AUROC and the two ACC_OOD values.
+///
+/// The OOD metrics are `None` when features are missing or there are no novel frames.
+pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig) -> Result<Report> {
+    let known_of = |pred: usize| -> Result<i64> {
+        classes.known.get(pred).map(|&c| c as i64).ok_or_else(|| {
+            Error::Input(format!(
+                "closed-set prediction {pred} but only {} known classes",
+                classes.known.len()
+            ))
+        })
+    };
+    let labelled = || {
+        seqs.iter()
+            .flat_map(|s| s.frames.iter())
+            .filter(|f| f.truth != IGNORE)
+    };
+
+    // Open-set label sequences (all frames; `strip` drops the unlabelled ones).
+    let mut open_truth = Vec::with_capacity(seqs.len());
+    let mut open_pred = Vec::with_capacity(seqs.len());
+    for s in seqs {
+        let mut t = Vec::with_capacity(s.frames.len());
+        let mut p = Vec::with_capacity(s.frames.len());
+        for f in &s.frames {
+            t.push(if classes.is_novel(f.truth) {
+                UNKNOWN
+            } else {
+                f.truth
+            });
+            p.push(if f.novel { UNKNOWN } else { known_of(f.pred)? });
+        }
+        open_truth.push(t);
+        open_pred.push(p);
+    }
+
+    let (mut frames, mut known_frames, mut novel_frames, mut flagged) = (0, 0, 0, 0);
+    let (mut close_right, mut id_kept, mut novel_flagged) = (0usize, 0usize, 0usize);
+    for f in labelled() {
+        frames += 1;
+        flagged += usize::from(f.novel);
+        if classes.is_novel(f.truth) {
+            novel_frames += 1;
+            novel_flagged += usize::from(f.novel);
+        } else if f.truth >= 0 && classes.known.contains(&(f.truth as usize)) {
+            known_frames += 1;
+            close_right += usize::from(known_of(f.pred)? == f.truth);
+            id_kept += usize::from(!f.novel);
+        }
+    }
+    let pct = |a: usize, b: usize| (b > 0).then(|| 100.0 * a as f64 / b as f64);
+
+    let acc_open = (frames > 0)
+        .then(|| frame_accuracy(&open_pred, &open_truth))
+        .transpose()?;
+    let f1 = f1_at_k(&open_pred, &open_truth, &F1_OVERLAPS, &cfg.segments)?;
+    let edit = edit_score(&open_pred, &open_truth, &cfg.segments)?;
+
+    // AUROC over known and novel frames only (frames of classes outside both sets are neither).
+    let (is_novel, scores): (Vec<bool>, Vec<f32>) = labelled()
+        .filter(|f| f.truth >= 0)
+        .filter(|f| classes.is_novel(f.truth) || classes.known.contains(&(f.truth as usize)))
+        .map(|f| (classes.is_novel(f.truth), f.novelty))
+        .unzip();
+    let auroc_v = if known_frames > 0 && novel_frames > 0 {
+        Some(auroc(&is_novel, &scores)?)
+    } else {
+        None
+    };
+
+    let novel_truth: Vec<usize> = labelled()
+        .filter(|f| classes.is_novel(f.truth))
+        .map(|f| f.truth as usize)
+        .collect();
+    let mut present = novel_truth.clone();
+    present.sort_unstable();
+    present.dedup();
+    let m = cfg.m.unwrap_or(present.len()).max(1);
+
+    let mut acc_ood = None;
+    let mut acc_ood_mapping = Vec::new();
+    if novel_frames >= m {
+        if let Some((data, dim)) =
+            gather_features(labelled().filter(|f| classes.is_novel(f.truth)))?
+        {
+            let (a, map) = kmeans_accuracy(&data, dim, &novel_truth, m, cfg.seed, cfg.n_init)?;
+            acc_ood = Some(a);
+            acc_ood_mapping = map;
+        }
+    } else if novel_frames > 0 {
+        tracing::warn!(
+            novel_frames,
+            m,
+            "fewer novel frames than clusters: no ACC_OOD"
+        );
+    }
+
+    // End-to-end: cluster every flagged frame, score the flagged novel ones.
+    let mut acc_ood_e2e = None;
+    if novel_frames > 0 {
+        let flagged_frames: Vec<&FrameRecord> = labelled().filter(|f| f.novel).collect();
+        if let Some((data, dim)) = gather_features(flagged_frames.iter().copied())? {
+            let hits = if flagged_frames.is_empty() {
+                0.0
+            } else {
+                let k = m.min(flagged_frames.len());
+                let km = kmeans(&data, dim, k, cfg.seed, cfg.n_init)?;
+                let (cl, tr): (Vec<usize>, Vec<usize>) = flagged_frames
+                    .iter()
+                    .zip(&km.labels)
+                    .filter(|(f, _)| classes.is_novel(f.truth))
+                    .map(|(f, &c)| (c, f.truth as usize))
+                    .unzip();
+                hungarian_accuracy(&cl, &tr).0 * cl.len() as f64
+            };
+            acc_ood_e2e = Some(100.0 * hits / novel_frames as f64);
+        } else if flagged_frames.is_empty() {
+            acc_ood_e2e = Some(0.0);
+        }
+    }
+
+    // Online pseudo-classes: only when every flagged frame carries one.
+    let mut acc_ood_online = None;
+    if novel_frames > 0 && labelled().filter(|f| f.novel).all(|f| f.pseudo.is_some()) {
+        let (cl, tr): (Vec<usize>, Vec<usize>) = labelled()
+            .filter(|f| f.novel && classes.is_novel(f.truth))
+            .filter_map(|f| f.pseudo.map(|p| (p, f.truth as usize)))
+            .unzip();
+        let hits = hungarian_accuracy(&cl, &tr).0 * cl.len() as f64;
+        acc_ood_online = Some(100.0 * hits / novel_frames as f64);
+    }
+
+    let h = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| h_score(a, b));
+    Ok(Report {
+        sequences: seqs.len(),
+        frames,
+        known_frames,
+        novel_frames,
+        other_frames: frames - known_frames - novel_frames,
+        flagged_frames: flagged,
+        acc_close: pct(close_right, known_frames),
+        acc_open,
+        f1_10: f1[0],
+        f1_25: f1[1],
+        f1_50: f1[2],
+        edit,
+        id_recall: pct(id_kept, known_frames),
+        novel_recall: pct(novel_flagged, novel_frames),
+        auroc: auroc_v,
+        clusters: m,
+        acc_ood,
+        acc_ood_mapping,
+        acc_ood_e2e,
+        acc_ood_online,
+        h_score: h(auroc_v, acc_ood),
+        h_score_e2e: h(auroc_v, acc_ood_e2e),
+    })
+}

@@ -435,9 +435,12 @@ pub struct ClusterConfig {
     pub m: usize,
     /// Seed of every random choice (k-means++ seeding, reservoir replacement).
     pub seed: u64,
-    /// Features kept for re-fitting (a reservoir sample over the whole stream); memory is
-    /// `memory × dim` floats whatever the stream's length.
+    /// Features kept for re-fitting as a uniform reservoir sample over the whole stream.
     pub memory: usize,
+    /// Features kept for re-fitting from the most recent ones (a ring), so that a class that
+    /// appears late in a long stream is represented. Memory is `(memory + recent) × dim` floats
+    /// whatever the stream's length.
+    pub recent: usize,
     /// Features seen before the first fit; until then every frame gets pseudo-class 0.
     pub warmup: usize,
     /// Re-fit the centroids on the reservoir after this many assignments.
@@ -454,7 +457,8 @@ impl Default for ClusterConfig {
         ClusterConfig {
             m: 3,
             seed: 0,
-            memory: 1024,
+            memory: 768,
+            recent: 256,
             warmup: 32,
             refit_every: 256,
             n_init: 3,
@@ -477,10 +481,11 @@ impl Default for ClusterConfig {
 ///    first fit only the provisional centroid exists; the new centroid nearest to it becomes id 0.
 /// 3. **Online step.** Between fits a feature goes to its nearest centroid, which moves towards
 ///    it by `1 / min(count, max_weight)`.
-/// 4. **Memory.** A reservoir sample (Vitter's algorithm R) of at most `memory` features is kept
-///    for the fits; re-fits happen every `refit_every` assignments.
+/// 4. **Memory.** A reservoir sample (Vitter's algorithm R) of at most `memory` features and a
+///    ring of the last `recent` features are kept for the fits; re-fits happen every
+///    `refit_every` assignments.
 ///
-/// A novel class that appears late gets a centroid at the next re-fit (the reservoir then holds
+/// A novel class that appears late gets a centroid at the next re-fit (the ring then holds
 /// its frames), taking over the id whose old centroid lies closest.
 #[derive(Clone, Debug)]
 pub struct StreamingClusterer {
@@ -490,6 +495,9 @@ pub struct StreamingClusterer {
     centroids: Vec<f32>,
     counts: Vec<usize>,
     reservoir: Vec<f32>,
+    /// Ring of the last `recent` features, `ring_next` is the slot written next.
+    ring: Vec<f32>,
+    ring_next: usize,
     seen: u64,
     since_fit: usize,
     fitted: bool,
@@ -512,6 +520,8 @@ impl StreamingClusterer {
             centroids: Vec::new(),
             counts: Vec::new(),
             reservoir: Vec::with_capacity(cfg.memory * dim.max(1)),
+            ring: Vec::with_capacity(cfg.recent * dim.max(1)),
+            ring_next: 0,
             seen: 0,
             since_fit: 0,
             fitted: false,
@@ -528,6 +538,11 @@ impl StreamingClusterer {
     /// Features assigned so far.
     pub fn seen(&self) -> u64 {
         self.seen
+    }
+
+    /// Features held for re-fits (at most `memory + recent`).
+    pub fn buffered(&self) -> usize {
+        (self.reservoir.len() + self.ring.len()) / self.dim
     }
 
     /// Current centroids `[m, dim]` (one provisional centroid during warm-up).
@@ -551,7 +566,7 @@ impl StreamingClusterer {
             } else {
                 self.online_step(0, &x);
             }
-            if self.reservoir.len() / self.dim >= self.cfg.warmup {
+            if self.seen >= self.cfg.warmup as u64 {
                 self.refit();
                 self.fitted = true;
                 return nearest(&x, &self.centroids, self.dim).0;
@@ -587,6 +602,15 @@ impl StreamingClusterer {
     }
 
     fn remember(&mut self, x: &[f32]) {
+        if self.cfg.recent > 0 {
+            if self.ring.len() / self.dim < self.cfg.recent {
+                self.ring.extend_from_slice(x);
+            } else {
+                let r = self.ring_next;
+                self.ring[r * self.dim..(r + 1) * self.dim].copy_from_slice(x);
+            }
+            self.ring_next = (self.ring_next + 1) % self.cfg.recent;
+        }
         let cap = self.cfg.memory;
         let len = self.reservoir.len() / self.dim;
         if len < cap {
@@ -615,12 +639,17 @@ impl StreamingClusterer {
         self.since_fit = 0;
         let m = self.cfg.m;
         let dim = self.dim;
-        let n = self.reservoir.len() / dim;
+        // Recent features sit in both buffers until the reservoir fills up; counting them twice
+        // only weights the present more, which is what the ring is for.
+        let mut data = Vec::with_capacity(self.reservoir.len() + self.ring.len());
+        data.extend_from_slice(&self.reservoir);
+        data.extend_from_slice(&self.ring);
+        let n = data.len() / dim;
         if n < m {
             return;
         }
         let seed = self.rng.random::<u64>();
-        let fresh = match kmeans(&self.reservoir, dim, m, seed, self.cfg.n_init) {
+        let fresh = match kmeans(&data, dim, m, seed, self.cfg.n_init) {
             Ok(r) => r,
             Err(e) => {
                 tracing::warn!(error = %e, "streaming re-fit failed; keeping the centroids");
@@ -629,12 +658,7 @@ impl StreamingClusterer {
         };
         let mut best = fresh;
         if self.centroids.len() == m * dim {
-            let warm = lloyd(
-                &self.reservoir,
-                dim,
-                self.centroids.clone(),
-                abs_tol(&self.reservoir, dim),
-            );
+            let warm = lloyd(&data, dim, self.centroids.clone(), abs_tol(&data, dim));
             if warm.inertia <= best.inertia {
                 best = warm;
             }
