@@ -401,3 +401,387 @@ fn sync_config_is_validated_and_defaults_from_yaml_like_json() {
     assert_eq!(c.slop_ns, 5);
     assert_eq!(c.max_wait_ns, SyncConfig::default().max_wait_ns);
 }
+
+// ---------------------------------------------------------------------------------------------
+// Pipeline
+
+use owas::msg::FrameAction;
+use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
+use owas::stream::{
+    segments_of, take_inputs, DecidedFrame, Pipeline, PipelineConfig, SegmentBuilder, StreamInput,
+    WindowModel, WindowOutput,
+};
+use std::sync::{Arc, Mutex};
+
+/// One recorded model call: the padded length and the coordinates it got.
+type Calls = Arc<Mutex<Vec<(usize, Vec<f32>)>>>;
+
+/// Fake model, K = 3, Cd = 2. Per frame with x = x of node 0: x ∈ {0, 1, 2} gives logit 10 for
+/// class x and 0 for the others (confidently known); any other x gives equal logits (novel
+/// under max-softmax: novelty 2/3). feat = [x, number of the call].
+struct Fake {
+    v: usize,
+    calls: Calls,
+    bad_output: bool,
+}
+
+impl WindowModel for Fake {
+    fn infer(&mut self, coords: &[f32], t: usize) -> owas::Result<WindowOutput> {
+        assert_eq!(coords.len(), t * self.v * 3);
+        let call = {
+            let mut c = self.calls.lock().unwrap();
+            c.push((t, coords.to_vec()));
+            c.len() - 1
+        };
+        let mut logits = vec![0f32; 3 * t];
+        let mut feat = vec![0f32; 2 * t];
+        for i in 0..t {
+            let x = coords[i * self.v * 3];
+            if x == 0.0 || x == 1.0 || x == 2.0 {
+                logits[x as usize * t + i] = 10.0;
+            }
+            feat[i] = x;
+            feat[t + i] = call as f32;
+        }
+        if self.bad_output {
+            logits.pop();
+        }
+        Ok(WindowOutput { logits, feat })
+    }
+    fn num_classes(&self) -> usize {
+        3
+    }
+    fn feat_dim(&self) -> usize {
+        2
+    }
+}
+
+fn names() -> Vec<String> {
+    vec!["a".into(), "b".into(), "c".into()]
+}
+
+fn detector() -> NoveltyDetector {
+    NoveltyDetector {
+        kind: ScoreKind::MaxSoftmax,
+        threshold: 0.5,
+    }
+}
+
+fn cluster() -> ClusterConfig {
+    ClusterConfig {
+        m: 2,
+        warmup: 2,
+        refit_every: 4,
+        memory: 16,
+        ..ClusterConfig::default()
+    }
+}
+
+fn pipeline(window: usize, hop: usize, lookahead: usize) -> (Pipeline, Calls) {
+    let l = Layout::bimacs();
+    let calls: Calls = Arc::default();
+    let model = Fake {
+        v: 26,
+        calls: calls.clone(),
+        bad_output: false,
+    };
+    let cfg = PipelineConfig {
+        window,
+        hop,
+        lookahead,
+        sync: cfg(),
+    };
+    let p = Pipeline::new(&l, Box::new(model), names(), detector(), &cluster(), &cfg).unwrap();
+    (p, calls)
+}
+
+/// Skeleton whose node 0 has x = `x` (the fake model's class signal).
+fn skel_x(ms: i64, x: f64) -> Skeleton {
+    let l = Layout::bimacs();
+    let mut s = skeleton(&l, ms, 0.0);
+    s.positions[0].x = x;
+    s
+}
+
+fn decide_all(p: &mut Pipeline, xs: &[f64]) -> Vec<DecidedFrame> {
+    let mut out = Vec::new();
+    for (i, &x) in xs.iter().enumerate() {
+        out.extend(p.push_skeleton(&skel_x(66 * i as i64, x)).unwrap());
+    }
+    out.extend(p.flush().unwrap());
+    out
+}
+
+#[test]
+fn each_frame_is_decided_once_by_the_first_inference_after_it() {
+    let (mut p, calls) = pipeline(8, 3, 0);
+    let xs: Vec<f64> = (0..10).map(|i| (i % 3) as f64).collect();
+    let out = decide_all(&mut p, &xs);
+    assert_eq!(
+        out.iter().map(|d| d.index).collect::<Vec<_>>(),
+        (0..10).collect::<Vec<u64>>()
+    );
+    // Inferences after frames 2, 5, 8 and at flush; frame i is decided by call i / 3.
+    for d in &out {
+        assert_eq!(d.feat[1], (d.index / 3) as f32, "frame {}", d.index);
+        assert_eq!(
+            d.feat[0], xs[d.index as usize] as f32,
+            "column of frame {}",
+            d.index
+        );
+        assert_eq!(d.action.stamp, t(66 * d.index as i64));
+    }
+    let calls = calls.lock().unwrap();
+    // Window lengths 3, 6, 8, 8 padded to multiples of 4: 4, 8, 8, 8.
+    assert_eq!(
+        calls.iter().map(|c| c.0).collect::<Vec<_>>(),
+        vec![4, 8, 8, 8]
+    );
+    // Padding rows are zeros, real rows are not.
+    let (_, c0) = &calls[0];
+    assert!(c0[3 * 26 * 3..].iter().all(|&v| v == 0.0));
+    assert!(c0[2 * 26 * 3..3 * 26 * 3].iter().any(|&v| v != 0.0));
+    // Call 2 holds frames 1..=8: its first row is frame 1 (x = 1).
+    assert_eq!(calls[2].1[0], 1.0);
+    let s = p.stats();
+    assert_eq!((s.frames_in, s.frames_decided, s.inferences), (10, 10, 4));
+}
+
+#[test]
+fn lookahead_delays_decisions_by_that_many_frames() {
+    let (mut p, _calls) = pipeline(8, 2, 3);
+    let mut decided_at = Vec::new(); // (after frame, decided indices)
+    for i in 0..7i64 {
+        let d = p.push_skeleton(&skel_x(66 * i, 0.0)).unwrap();
+        decided_at.push(d.iter().map(|d| d.index).collect::<Vec<_>>());
+    }
+    let tail: Vec<u64> = p.flush().unwrap().iter().map(|d| d.index).collect();
+    // The assembler holds a skeleton until the next one is > max_wait (100 ms) later, i.e.
+    // frame i reaches the window when skeleton i + 2 arrives. Inferences run when the 2nd and
+    // 4th frames enter (skeletons 3, 5) and decide indices < n − 3 (n = frames in).
+    assert_eq!(
+        decided_at,
+        vec![vec![], vec![], vec![], vec![], vec![], vec![0], vec![]]
+    );
+    assert_eq!(tail, vec![1, 2, 3, 4, 5, 6]);
+}
+
+#[test]
+fn decisions_follow_the_class_convention() {
+    let (mut p, _) = pipeline(8, 4, 0);
+    let xs = [0.0, 2.0, 7.0, 7.0, 1.0, 7.0, 7.0, 7.0];
+    let out = decide_all(&mut p, &xs);
+    assert_eq!(out.len(), 8);
+    for d in &out {
+        let a = &d.action;
+        let x = xs[d.index as usize];
+        if x == 7.0 {
+            assert!(a.novel);
+            assert!(a.pseudo_class == 0 || a.pseudo_class == 1);
+            assert_eq!(a.label_id, 3 + a.pseudo_class);
+            assert_eq!(a.label_name, format!("novel-{}", a.pseudo_class));
+            assert!((a.novelty_score - 2.0 / 3.0).abs() < 1e-6);
+            assert!((a.known_confidence - 1.0 / 3.0).abs() < 1e-6);
+        } else {
+            assert!(!a.novel);
+            assert_eq!(a.label_id, x as i32);
+            assert_eq!(a.label_name, names()[x as usize]);
+            assert_eq!(a.pseudo_class, -1);
+            // softmax of (10, 0, 0): 1 / (1 + 2e−10).
+            let pmax = 1.0 / (1.0 + 2.0 * (-10f64).exp());
+            assert!((a.known_confidence as f64 - pmax).abs() < 1e-6);
+        }
+        assert_eq!(d.logits.len(), 3);
+        assert_eq!(d.feat.len(), 2);
+    }
+}
+
+/// A stream with objects, bad messages and novel frames.
+fn messy_take() -> owas::data::Take {
+    let l = Layout::bimacs();
+    let mut tk = owas::data::Take {
+        name: "m".into(),
+        layout: "bimacs".into(),
+        ..Default::default()
+    };
+    for i in 0..40i64 {
+        let x = [0.0, 1.0, 2.0, 5.0, 6.0][(i / 5 % 5) as usize];
+        let mut s = skel_x(66 * i, x);
+        if i == 7 {
+            s.positions.pop(); // wrong joint count
+        }
+        if i == 12 {
+            s.positions[3].x = f64::INFINITY;
+        }
+        tk.skeletons.push(s);
+        if i == 20 {
+            tk.skeletons.push(skel_x(66 * 19, 0.0)); // backwards
+        }
+        if i % 3 != 0 {
+            tk.objects.push(objects(
+                66 * i + 4,
+                vec![object("cup", [i as f64, 0.0, 0.0], 0.9)],
+            ));
+        }
+    }
+    tk.objects.push(objects(66 * 40 + 33, vec![])); // no skeleton near it: skipped
+    let _ = l;
+    tk
+}
+
+#[test]
+fn one_by_one_batched_and_take_feeding_give_identical_output() {
+    let tk = messy_take();
+    let inputs = take_inputs(&tk);
+
+    let (mut a, _) = pipeline(12, 5, 1);
+    let mut out_a = Vec::new();
+    for inp in &inputs {
+        match *inp {
+            StreamInput::Skeleton(s) => out_a.extend(a.push_skeleton(s).unwrap()),
+            StreamInput::Objects(o) => out_a.extend(a.push_objects(o).unwrap()),
+        }
+    }
+    out_a.extend(a.flush().unwrap());
+
+    let (mut b, _) = pipeline(12, 5, 1);
+    let mut out_b = Vec::new();
+    for chunk in inputs.chunks(7) {
+        out_b.extend(b.push_all(chunk.iter().copied()).unwrap());
+    }
+    out_b.extend(b.flush().unwrap());
+
+    let (mut c, _) = pipeline(12, 5, 1);
+    let mut out_c = c.push_all(inputs.iter().copied()).unwrap();
+    out_c.extend(c.flush().unwrap());
+
+    assert_eq!(out_a, out_b);
+    assert_eq!(out_a, out_c);
+    assert_eq!(a.rejects(), b.rejects());
+    assert!(out_a.iter().any(|d| d.action.novel) && out_a.iter().any(|d| !d.action.novel));
+
+    // Frame counts add up: decided + rejected = skeleton messages; objects paired + skipped
+    // + rejected = objects messages.
+    let r = a.rejects();
+    assert_eq!(r.skeletons_in, tk.skeletons.len() as u64);
+    assert_eq!(r.objects_in, tk.objects.len() as u64);
+    assert_eq!(out_a.len() as u64 + r.skeletons_rejected(), r.skeletons_in);
+    assert_eq!(r.wrong_joint_count, 1);
+    assert_eq!(r.non_finite_skeleton, 1);
+    assert_eq!(r.skeleton_stamp_backwards, 1);
+    assert!(r.objects_skipped >= 1);
+    check_sums(r);
+    assert_eq!(a.stats().frames_decided, out_a.len() as u64);
+    assert_eq!(a.num_pending(), 0);
+    // Decided frames are in stream order, each once.
+    assert!(out_a.windows(2).all(|w| w[1].index == w[0].index + 1));
+}
+
+#[test]
+fn pipeline_and_assemble_take_see_the_same_frames() {
+    let tk = messy_take();
+    let l = Layout::bimacs();
+    let asm = assemble_take(&l, &tk, &cfg()).unwrap();
+    let (mut p, _) = pipeline(12, 5, 0);
+    let mut out = p.push_all(take_inputs(&tk)).unwrap();
+    out.extend(p.flush().unwrap());
+    assert_eq!(
+        out.iter().map(|d| d.action.stamp).collect::<Vec<_>>(),
+        asm.stamps
+    );
+    for d in &out {
+        assert_eq!(d.feat[0], asm.coords[d.index as usize * 26 * 3]);
+    }
+}
+
+#[test]
+fn bad_configuration_and_bad_model_output_are_errors() {
+    let l = Layout::bimacs();
+    let calls: Calls = Arc::default();
+    let mk = |bad: bool| {
+        Box::new(Fake {
+            v: 26,
+            calls: calls.clone(),
+            bad_output: bad,
+        })
+    };
+    let over = PipelineConfig {
+        window: 4,
+        hop: 3,
+        lookahead: 2,
+        sync: cfg(),
+    };
+    assert!(Pipeline::new(&l, mk(false), names(), detector(), &cluster(), &over).is_err());
+    let ok = PipelineConfig {
+        window: 4,
+        hop: 2,
+        lookahead: 0,
+        sync: cfg(),
+    };
+    let two_names = vec!["a".to_string(), "b".to_string()];
+    assert!(Pipeline::new(&l, mk(false), two_names, detector(), &cluster(), &ok).is_err());
+    let mut p = Pipeline::new(&l, mk(true), names(), detector(), &cluster(), &ok).unwrap();
+    let mut result = Ok(Vec::new());
+    for i in 0..4 {
+        result = p.push_skeleton(&skel_x(66 * i, 0.0));
+        if result.is_err() {
+            break;
+        }
+    }
+    assert!(result.is_err(), "short logits must be reported");
+    assert!(p
+        .push_frame(owas::stream::Frame {
+            stamp: t(0),
+            nodes: vec![[0.0; 3]; 3]
+        })
+        .is_err());
+}
+
+fn fa(ms: i64, label_id: i32, novel: bool, score: f32) -> FrameAction {
+    FrameAction {
+        stamp: t(ms),
+        label_id,
+        label_name: format!("l{label_id}"),
+        novel,
+        novelty_score: score,
+        known_confidence: 1.0 - score,
+        pseudo_class: if novel { label_id - 3 } else { -1 },
+    }
+}
+
+#[test]
+fn segments_close_when_the_label_changes() {
+    let frames = vec![
+        fa(0, 1, false, 0.1),
+        fa(10, 1, false, 0.3),
+        fa(20, 4, true, 0.8),
+        fa(30, 4, true, 0.6),
+        fa(40, 4, true, 0.7),
+        fa(50, 2, false, 0.2),
+    ];
+    let mut b = SegmentBuilder::new("cam");
+    let closed: Vec<Option<i32>> = frames
+        .iter()
+        .map(|f| b.push(f).map(|s| s.label_id))
+        .collect();
+    assert_eq!(closed, vec![None, None, Some(1), None, None, Some(4)]);
+    let last = b.finish().unwrap();
+    assert_eq!(
+        (last.label_id, last.num_frames, last.start, last.end),
+        (2, 1, t(50), t(50))
+    );
+    assert!(b.finish().is_none());
+
+    let segs = segments_of("cam", &frames);
+    assert_eq!(segs.len(), 3);
+    assert_eq!(segs[0].num_frames, 2);
+    assert!((segs[0].mean_novelty_score - 0.2).abs() < 1e-6);
+    assert_eq!(
+        (segs[1].start, segs[1].end, segs[1].header.stamp),
+        (t(20), t(40), t(40))
+    );
+    assert!(segs[1].novel && segs[1].pseudo_class == 1 && segs[1].label_name == "l4");
+    assert!((segs[1].mean_novelty_score - 0.7).abs() < 1e-6);
+    assert_eq!(segs[1].header.frame_id, "cam");
+    assert_eq!(segs.iter().map(|s| s.num_frames).sum::<u32>(), 6);
+}

@@ -388,6 +388,14 @@ impl FrameAssembler {
         self.drain(false)
     }
 
+    /// Takes one message of either kind; returns the frames that became final.
+    pub fn push(&mut self, input: StreamInput<'_>) -> Vec<Frame> {
+        match input {
+            StreamInput::Skeleton(s) => self.push_skeleton(s),
+            StreamInput::Objects(o) => self.push_objects(o),
+        }
+    }
+
     /// Resolves every pending skeleton (end of stream); returns the remaining frames.
     /// Unpaired buffered objects messages are counted as skipped.
     pub fn flush(&mut self) -> Vec<Frame> {
@@ -677,8 +685,7 @@ impl FrameAssembler {
 /// Assembles a whole take through the same [`FrameAssembler`] the online pipeline uses, and
 /// matches ground truth to the frames (nearest label stamp within the slop).
 ///
-/// Messages are fed in stamp order (a two-way merge that keeps each stream's own order, as a
-/// bag's log time would), so out-of-order input is still seen and counted.
+/// Messages are fed in the order of [`take_inputs`].
 pub fn assemble_take(layout: &Layout, take: &Take, cfg: &SyncConfig) -> Result<AssembledTake> {
     if !take.layout.is_empty() && take.layout != layout.name {
         return Err(Error::Input(format!(
@@ -688,20 +695,8 @@ pub fn assemble_take(layout: &Layout, take: &Take, cfg: &SyncConfig) -> Result<A
     }
     let mut asm = FrameAssembler::new(layout, cfg)?;
     let mut frames = Vec::with_capacity(take.skeletons.len());
-    let (mut i, mut j) = (0, 0);
-    while i < take.skeletons.len() || j < take.objects.len() {
-        let take_skeleton = match (take.skeletons.get(i), take.objects.get(j)) {
-            (Some(s), Some(o)) => s.header.stamp.to_nanos() <= o.header.stamp.to_nanos(),
-            (Some(_), None) => true,
-            _ => false,
-        };
-        if take_skeleton {
-            frames.extend(asm.push_skeleton(&take.skeletons[i]));
-            i += 1;
-        } else {
-            frames.extend(asm.push_objects(&take.objects[j]));
-            j += 1;
-        }
+    for input in take_inputs(take) {
+        frames.extend(asm.push(input));
     }
     frames.extend(asm.flush());
     let mut counts = asm.rejects().clone();
@@ -761,6 +756,39 @@ pub fn assemble_take(layout: &Layout, take: &Take, cfg: &SyncConfig) -> Result<A
     }
     out.rejects = counts;
     Ok(out)
+}
+
+/// One input message of the stream, borrowed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StreamInput<'a> {
+    /// A `Skeleton` message (one frame).
+    Skeleton(&'a Skeleton),
+    /// An `Objects` message.
+    Objects(&'a Objects),
+}
+
+/// A take's skeleton and objects messages as one stream in stamp order: a two-way merge that
+/// keeps each stream's own order (as a bag's log time would), so out-of-order stamps inside a
+/// stream are still seen, and counted, by the assembler. On equal stamps the skeleton comes
+/// first.
+pub fn take_inputs(take: &Take) -> Vec<StreamInput<'_>> {
+    let mut out = Vec::with_capacity(take.skeletons.len() + take.objects.len());
+    let (mut i, mut j) = (0, 0);
+    while i < take.skeletons.len() || j < take.objects.len() {
+        let skeleton_first = match (take.skeletons.get(i), take.objects.get(j)) {
+            (Some(s), Some(o)) => s.header.stamp.to_nanos() <= o.header.stamp.to_nanos(),
+            (Some(_), None) => true,
+            _ => false,
+        };
+        if skeleton_first {
+            out.push(StreamInput::Skeleton(&take.skeletons[i]));
+            i += 1;
+        } else {
+            out.push(StreamInput::Objects(&take.objects[j]));
+            j += 1;
+        }
+    }
+    out
 }
 
 /// Label of the entry nearest to `t` within `slop` in stamp-sorted `labels` (ties: earlier).

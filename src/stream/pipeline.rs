@@ -1,0 +1,378 @@
+//! The online pipeline: frames → ring-buffer window → model every `hop` frames → one decision
+//! per frame. The ROS node and the replay both drive this one type.
+//!
+//! # Window and padding
+//! The window holds the last `window` (T) frames. Before it is full the model sees what is
+//! there. The model needs a time length divisible by 4, so **the pipeline pads**: it appends
+//! zero frames up to the next multiple of 4, passes the padded length to
+//! [`WindowModel::infer`], and reads only the columns of real frames. A model that pads on its
+//! own therefore always receives a length it need not change.
+//!
+//! # Decision policy
+//! Frames are numbered 0, 1, 2, … in the order the assembler emits them. An inference runs
+//! after every `hop`-th frame (after frames hop−1, 2·hop−1, …) on the window ending at the
+//! newest frame n. It decides every frame not yet decided whose index is ≤ n − `lookahead`.
+//! So each frame is decided exactly once, by the first inference in which it has at least
+//! `lookahead` later frames of context: the inference that covers it at the most recent
+//! position it will ever have with that much context. With the default `lookahead = 0` that
+//! is the newest `hop` frames of the window (lowest latency). `hop + lookahead ≤ window`
+//! keeps every undecided frame inside the window. [`Pipeline::flush`] (end of stream) runs one
+//! last inference on the current window and decides every frame still pending, whatever its
+//! context.
+//!
+//! A decision reads the frame's column of logits with [`score_frame`] under the detector's
+//! score kind; known frames get the model class (label id = index among the known classes),
+//! novel frames get a pseudo-class from the [`StreamingClusterer`] fed with their feature
+//! column, in frame order (label id = number of known classes + pseudo-class, name
+//! `novel-<j>`). Everything is a function of the input messages and the seeds, so the same
+//! messages in the same order give the same decisions however they are batched.
+
+use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::layout::Layout;
+use crate::msg::{ActionSegmentation, FrameAction, Header, Objects, Skeleton};
+use crate::openworld::{score_frame, ClusterConfig, NoveltyDetector, StreamingClusterer};
+
+use super::sync::{Frame, FrameAssembler, RejectCounts, StreamInput, SyncConfig};
+
+/// One inference's output for a window of `t` frames.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct WindowOutput {
+    /// Known-class logits `[K, t]`, row-major.
+    pub logits: Vec<f32>,
+    /// Per-frame features `[Cd, t]`, row-major (the decoder map averaged over nodes).
+    pub feat: Vec<f32>,
+}
+
+/// A model that segments one window (the candle EPGCN implements it; tests use fakes).
+pub trait WindowModel {
+    /// Runs the model on `coords` = `[t, V, 3]` row-major; `t` is divisible by 4.
+    fn infer(&mut self, coords: &[f32], t: usize) -> Result<WindowOutput>;
+    /// Number of known classes K (rows of `logits`).
+    fn num_classes(&self) -> usize;
+    /// Feature dimension Cd (rows of `feat`).
+    fn feat_dim(&self) -> usize;
+}
+
+/// Window and hop of the online pipeline, plus the sync knobs of its assembler.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Window length T in frames.
+    pub window: usize,
+    /// Frames between inferences.
+    pub hop: usize,
+    /// Later frames a frame waits for before it is decided (latency traded for context).
+    pub lookahead: usize,
+    /// Frame assembly.
+    pub sync: SyncConfig,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        PipelineConfig {
+            window: 120,
+            hop: 10,
+            lookahead: 0,
+            sync: SyncConfig::default(),
+        }
+    }
+}
+
+impl PipelineConfig {
+    /// Checks that the knobs are consistent.
+    pub fn validate(&self) -> Result<()> {
+        if self.window == 0 || self.hop == 0 {
+            return Err(Error::Config("pipeline window and hop must be >= 1".into()));
+        }
+        if self.hop + self.lookahead > self.window {
+            return Err(Error::Config(format!(
+                "pipeline hop ({}) + lookahead ({}) must not exceed window ({})",
+                self.hop, self.lookahead, self.window
+            )));
+        }
+        self.sync.validate()
+    }
+}
+
+/// One decided frame: the published decision plus the raw model output behind it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecidedFrame {
+    /// Frame number in the stream (0-based, order of assembly).
+    pub index: u64,
+    /// The decision as published on `/owas/actions`.
+    pub action: FrameAction,
+    /// The frame's known-class logits `[K]`.
+    pub logits: Vec<f32>,
+    /// The frame's feature vector `[Cd]` (what offline evaluation clusters).
+    pub feat: Vec<f32>,
+}
+
+/// Counters of the pipeline's work.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PipelineStats {
+    /// Frames that entered the window.
+    pub frames_in: u64,
+    /// Frames decided.
+    pub frames_decided: u64,
+    /// Model runs.
+    pub inferences: u64,
+    /// Frames that left the window undecided because an inference had failed.
+    pub frames_dropped_undecided: u64,
+}
+
+/// The online pipeline (see the module docs for window, padding and decision policy).
+pub struct Pipeline {
+    cfg: PipelineConfig,
+    assembler: FrameAssembler,
+    model: Box<dyn WindowModel + Send>,
+    class_names: Vec<String>,
+    detector: NoveltyDetector,
+    clusterer: StreamingClusterer,
+    num_nodes: usize,
+    window: VecDeque<Frame>,
+    /// Index of the next frame to decide; all earlier frames are decided.
+    next_decide: u64,
+    since_inference: usize,
+    stats: PipelineStats,
+}
+
+impl Pipeline {
+    /// A pipeline for `layout` around `model`, whose known classes are named `class_names`
+    /// (in model order).
+    pub fn new(
+        layout: &Layout,
+        model: Box<dyn WindowModel + Send>,
+        class_names: Vec<String>,
+        detector: NoveltyDetector,
+        cluster: &ClusterConfig,
+        cfg: &PipelineConfig,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        if class_names.len() != model.num_classes() {
+            return Err(Error::Config(format!(
+                "{} class names for a model with {} classes",
+                class_names.len(),
+                model.num_classes()
+            )));
+        }
+        if model.num_classes() == 0 || model.feat_dim() == 0 {
+            return Err(Error::Config(
+                "model has no classes or no feature channels".into(),
+            ));
+        }
+        Ok(Pipeline {
+            assembler: FrameAssembler::new(layout, &cfg.sync)?,
+            clusterer: StreamingClusterer::new(cluster, model.feat_dim()),
+            num_nodes: layout.num_nodes(),
+            window: VecDeque::with_capacity(cfg.window),
+            cfg: cfg.clone(),
+            model,
+            class_names,
+            detector,
+            next_decide: 0,
+            since_inference: 0,
+            stats: PipelineStats::default(),
+        })
+    }
+
+    /// Assembly counts so far (rejected and skipped input by reason).
+    pub fn rejects(&self) -> &RejectCounts {
+        self.assembler.rejects()
+    }
+
+    /// Work counters so far.
+    pub fn stats(&self) -> PipelineStats {
+        self.stats
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.cfg
+    }
+
+    /// Names of the model's known classes.
+    pub fn class_names(&self) -> &[String] {
+        &self.class_names
+    }
+
+    /// Frames assembled but not decided yet (inside the window), plus skeletons still waiting
+    /// for their objects.
+    pub fn num_pending(&self) -> usize {
+        (self.stats.frames_in - self.next_decide) as usize + self.assembler.num_pending()
+    }
+
+    /// Takes one skeleton message; returns the frames decided because of it.
+    pub fn push_skeleton(&mut self, msg: &Skeleton) -> Result<Vec<DecidedFrame>> {
+        let frames = self.assembler.push_skeleton(msg);
+        self.push_frames(frames)
+    }
+
+    /// Takes one objects message; returns the frames decided because of it.
+    pub fn push_objects(&mut self, msg: &Objects) -> Result<Vec<DecidedFrame>> {
+        let frames = self.assembler.push_objects(msg);
+        self.push_frames(frames)
+    }
+
+    /// Takes one message of either kind.
+    pub fn push(&mut self, input: StreamInput<'_>) -> Result<Vec<DecidedFrame>> {
+        let frames = self.assembler.push(input);
+        self.push_frames(frames)
+    }
+
+    /// Takes a batch of messages in order; the same as pushing them one by one.
+    pub fn push_all<'a>(
+        &mut self,
+        inputs: impl IntoIterator<Item = StreamInput<'a>>,
+    ) -> Result<Vec<DecidedFrame>> {
+        let mut out = Vec::new();
+        for input in inputs {
+            out.extend(self.push(input)?);
+        }
+        Ok(out)
+    }
+
+    /// Takes an already assembled frame (bypasses the assembler; its node count must match).
+    pub fn push_frame(&mut self, frame: Frame) -> Result<Vec<DecidedFrame>> {
+        if frame.nodes.len() != self.num_nodes {
+            return Err(Error::Input(format!(
+                "frame at {:?} has {} nodes, layout has {}",
+                frame.stamp,
+                frame.nodes.len(),
+                self.num_nodes
+            )));
+        }
+        let mut out = Vec::new();
+        self.enter(frame, &mut out)?;
+        Ok(out)
+    }
+
+    /// End of stream: resolves pending skeletons and decides every frame still pending.
+    /// Pushing more afterwards continues the same stream (the window is kept).
+    pub fn flush(&mut self) -> Result<Vec<DecidedFrame>> {
+        let frames = self.assembler.flush();
+        let mut out = self.push_frames(frames)?;
+        if self.next_decide < self.stats.frames_in {
+            self.infer_and_decide(self.stats.frames_in, &mut out)?;
+        }
+        Ok(out)
+    }
+
+    fn push_frames(&mut self, frames: Vec<Frame>) -> Result<Vec<DecidedFrame>> {
+        let mut out = Vec::new();
+        for f in frames {
+            self.enter(f, &mut out)?;
+        }
+        Ok(out)
+    }
+
+    fn enter(&mut self, frame: Frame, out: &mut Vec<DecidedFrame>) -> Result<()> {
+        if self.window.len() == self.cfg.window {
+            self.window.pop_front();
+            let evicted = self.stats.frames_in - self.window.len() as u64 - 1;
+            if evicted >= self.next_decide {
+                // Only after a failed inference: the frame can no longer be decided.
+                self.next_decide = evicted + 1;
+                self.stats.frames_dropped_undecided += 1;
+                tracing::warn!(
+                    frame = evicted,
+                    "frame left the window undecided (an inference failed)"
+                );
+            }
+        }
+        self.window.push_back(frame);
+        self.stats.frames_in += 1;
+        self.since_inference += 1;
+        if self.since_inference >= self.cfg.hop {
+            let until = self
+                .stats
+                .frames_in
+                .saturating_sub(self.cfg.lookahead as u64);
+            self.infer_and_decide(until, out)?;
+        }
+        Ok(())
+    }
+
+    /// Runs the model on the window and decides frames `next_decide..until`.
+    fn infer_and_decide(&mut self, until: u64, out: &mut Vec<DecidedFrame>) -> Result<()> {
+        self.since_inference = 0;
+        let t = self.window.len();
+        if t == 0 {
+            return Ok(());
+        }
+        let t_pad = t.div_ceil(4) * 4;
+        let v = self.num_nodes;
+        let mut coords = Vec::with_capacity(t_pad * v * 3);
+        for f in &self.window {
+            coords.extend(f.nodes.iter().flatten());
+        }
+        coords.resize(t_pad * v * 3, 0.0);
+        let y = self.model.infer(&coords, t_pad)?;
+        self.stats.inferences += 1;
+        let k = self.model.num_classes();
+        let cd = self.model.feat_dim();
+        if y.logits.len() != k * t_pad || y.feat.len() != cd * t_pad {
+            return Err(Error::Other(format!(
+                "model returned {} logits and {} features for t = {t_pad}; expected {k}×{t_pad} and {cd}×{t_pad}",
+                y.logits.len(),
+                y.feat.len()
+            )));
+        }
+        let first = self.stats.frames_in - t as u64;
+        let start = self.next_decide.max(first);
+        for idx in start..until.max(start) {
+            let col = (idx - first) as usize;
+            let logits: Vec<f32> = (0..k).map(|c| y.logits[c * t_pad + col]).collect();
+            let feat: Vec<f32> = (0..cd).map(|c| y.feat[c * t_pad + col]).collect();
+            let stamp = self.window[col].stamp;
+            let s = score_frame(&logits, self.detector.kind);
+            let action = if self.detector.is_novel(&s) {
+                let j = self.clusterer.assign(&feat);
+                FrameAction {
+                    stamp,
+                    label_id: (k + j) as i32,
+                    label_name: format!("novel-{j}"),
+                    novel: true,
+                    novelty_score: s.novelty,
+                    known_confidence: s.known_confidence,
+                    pseudo_class: j as i32,
+                }
+            } else {
+                FrameAction {
+                    stamp,
+                    label_id: s.class as i32,
+                    label_name: self.class_names.get(s.class).cloned().unwrap_or_default(),
+                    novel: false,
+                    novelty_score: s.novelty,
+                    known_confidence: s.known_confidence,
+                    pseudo_class: -1,
+                }
+            };
+            out.push(DecidedFrame {
+                index: idx,
+                action,
+                logits,
+                feat,
+            });
+            self.stats.frames_decided += 1;
+        }
+        self.next_decide = self.next_decide.max(until);
+        Ok(())
+    }
+}
+
+/// The `/owas/actions` message for a batch of decided frames (header stamp = the newest
+/// frame's stamp; `None` for an empty batch).
+pub fn actions_message(frame_id: &str, frames: &[DecidedFrame]) -> Option<ActionSegmentation> {
+    let last = frames.last()?;
+    Some(ActionSegmentation {
+        header: Header {
+            stamp: last.action.stamp,
+            frame_id: frame_id.to_string(),
+        },
+        frames: frames.iter().map(|f| f.action.clone()).collect(),
+    })
+}
