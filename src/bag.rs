@@ -338,43 +338,52 @@ impl BagReader {
     }
 
     /// Queues the records of one chunk. `partial` marks a chunk cut short by the end of the file.
+    ///
+    /// A whole chunk is checked (decompression and CRC) before any of its messages is released:
+    /// zstd without a frame checksum can turn corrupt input into plausible garbage, so messages
+    /// from a chunk that fails are dropped and the damage is reported at the chunk. A truncated
+    /// chunk cannot be checked; the messages it holds in full were written intact and are kept.
     fn read_chunk(&mut self, at: u64, header: ChunkHeader, data: &[u8], partial: bool) {
         let declared = header.compressed_size;
+        let checked = header.uncompressed_crc != 0;
+        let (queued, counted) = (self.pending.len(), self.messages);
         let reader = match mcap::read::ChunkReader::new(header, data) {
             Ok(r) => r,
             Err(e) => {
-                let err = self.damage(at, "chunk", e.to_string());
+                let err = self.damage(at, "chunk record", e.to_string());
                 self.fail(err);
                 return;
             }
         };
         for (i, rec) in reader.enumerate() {
-            match rec {
-                Ok(rec) => {
-                    if let Err(err) = self.handle_record(at, rec) {
-                        self.fail(err);
-                        return;
-                    }
-                }
+            let failure = match rec {
+                Ok(rec) => match self.handle_record(at, rec) {
+                    Ok(()) => continue,
+                    Err(err) => err,
+                },
                 Err(e) => {
                     let reason = if partial {
                         format!(
-                            "file ends inside the chunk ({} of {declared} compressed bytes present; \
-                             {e})",
+                            "file is truncated inside the chunk ({} of {declared} compressed \
+                             bytes present; {e})",
                             data.len()
                         )
                     } else {
                         e.to_string()
                     };
-                    let what = format!(
-                        "record #{i} of chunk #{}, after message #{}",
-                        self.chunks, self.messages
-                    );
-                    let err = self.damage(at, &what, reason);
-                    self.fail(err);
-                    return;
+                    let mut what = format!("chunk record #{}, inner record #{i}", self.chunks);
+                    if !partial && checked {
+                        let dropped = self.messages - counted;
+                        self.pending.truncate(queued);
+                        self.messages = counted;
+                        what.push_str(&format!(", {dropped} messages of the chunk dropped"));
+                    }
+                    what.push_str(&format!(", after message #{}", self.messages));
+                    self.damage(at, &what, reason)
                 }
-            }
+            };
+            self.fail(failure);
+            return;
         }
     }
 

@@ -1,0 +1,455 @@
+//! MCAP bags: take round trip, the streaming reader, the on-disk format (checked with mcap's
+//! own whole-file reader), and damage handling (truncation and corruption).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use owas::bag::{self, BagMessage, BagReader, BagWriteOptions, BagWriter, Decoded};
+use owas::data::{Split, Take};
+use owas::msg::{
+    ActionSegment, ActionSegmentation, FrameAction, FrameLabel, Header, Object, Objects, Point,
+    Skeleton, Time,
+};
+use owas::Error;
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("owas-bag-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp dir");
+    dir.join(name)
+}
+
+fn t(ns: i64) -> Time {
+    Time::from_nanos(ns)
+}
+
+/// A take whose three streams have different rates and offsets, like real sensors.
+fn sample_take(frames: usize) -> Take {
+    let mut take = Take {
+        name: "subject3_take7".into(),
+        layout: "bimacs".into(),
+        split: Some(Split::Val),
+        subject: Some("subject3".into()),
+        ..Default::default()
+    };
+    take.meta.insert("seed".into(), "42".into());
+    take.meta.insert(
+        "name".into(),
+        "meta keys may collide with fixed keys".into(),
+    );
+    for i in 0..frames {
+        let ns = 1_000_000_000 + i as i64 * 33_333_333;
+        take.skeletons.push(Skeleton {
+            header: Header {
+                stamp: t(ns),
+                frame_id: "world".into(),
+            },
+            joint_names: if i == 0 {
+                vec!["head".into(), "neck".into()]
+            } else {
+                vec![]
+            },
+            positions: (0..26)
+                .map(|j| Point {
+                    x: i as f64 * 0.01,
+                    y: j as f64 * -0.5,
+                    z: 1.0 + (i * j) as f64 * 1e-3,
+                })
+                .collect(),
+            confidence: (0..26).map(|j| if j == 5 { 0.0 } else { 0.9 }).collect(),
+        });
+        take.objects.push(Objects {
+            header: Header {
+                stamp: t(ns + 4_000_000),
+                frame_id: "world".into(),
+            },
+            objects: vec![Object {
+                label: if i % 2 == 0 {
+                    "knife".into()
+                } else {
+                    "cup".into()
+                },
+                instance_id: (i % 3) as i32,
+                center: Point {
+                    x: 0.1,
+                    y: 0.2,
+                    z: i as f64,
+                },
+                corners: if i % 4 == 0 {
+                    vec![Point::default(); 8]
+                } else {
+                    vec![]
+                },
+                confidence: 0.75,
+            }],
+        });
+        take.labels.push(FrameLabel {
+            stamp: t(ns),
+            label_id: if i % 10 == 9 { -1 } else { (i / 10) as i32 },
+            label_name: if i % 10 == 9 {
+                String::new()
+            } else {
+                format!("action{}", i / 10)
+            },
+        });
+    }
+    take
+}
+
+#[test]
+fn take_round_trip() {
+    let take = sample_take(40);
+    let p = tmp("roundtrip.mcap");
+    bag::write_take(&p, &take).expect("write");
+    let back = bag::read_take(&p).expect("read");
+    assert_eq!(back, take);
+
+    let mut minimal = sample_take(3);
+    minimal.split = None;
+    minimal.subject = None;
+    minimal.meta.clear();
+    minimal.labels.clear();
+    let p = tmp("minimal.mcap");
+    bag::write_take(&p, &minimal).expect("write");
+    assert_eq!(bag::read_take(&p).expect("read"), minimal);
+}
+
+#[test]
+fn streaming_reader_yields_all_types_in_order() {
+    let p = tmp("stream.mcap");
+    let mut w = BagWriter::create(&p).expect("create");
+    let mut md = BTreeMap::new();
+    md.insert("layout".to_string(), "h2o".to_string());
+    w.write_metadata("owas", &md).expect("metadata");
+    let fa = FrameAction {
+        stamp: t(5),
+        label_id: 4,
+        label_name: "novel".into(),
+        novel: true,
+        ..Default::default()
+    };
+    let seg = ActionSegment {
+        start: t(1),
+        end: t(9),
+        num_frames: 9,
+        ..Default::default()
+    };
+    let acts = ActionSegmentation {
+        header: Header::default(),
+        frames: vec![fa.clone(), fa],
+    };
+    w.write(bag::SKELETON_TOPIC, 10, &Skeleton::default())
+        .unwrap();
+    w.write(bag::OBJECTS_TOPIC, 11, &Objects::default())
+        .unwrap();
+    w.write(bag::LABELS_TOPIC, 12, &FrameLabel::default())
+        .unwrap();
+    w.write(bag::ACTIONS_TOPIC, 13, &acts).unwrap();
+    w.write(bag::SEGMENTS_TOPIC, 14, &seg).unwrap();
+    w.write("/other/header", 15, &Header::default()).unwrap();
+    // A topic keeps its type.
+    assert!(w
+        .write(bag::SKELETON_TOPIC, 16, &FrameLabel::default())
+        .is_err());
+    w.finish().expect("finish");
+
+    let r = BagReader::open(&p).expect("open");
+    assert_eq!(
+        r.owas_metadata()
+            .and_then(|m| m.get("layout"))
+            .map(String::as_str),
+        Some("h2o")
+    );
+    let got: Vec<BagMessage> = r.collect::<Result<_, _>>().expect("no damage");
+    let want = vec![
+        (
+            bag::SKELETON_TOPIC,
+            10,
+            Decoded::Skeleton(Skeleton::default()),
+        ),
+        (bag::OBJECTS_TOPIC, 11, Decoded::Objects(Objects::default())),
+        (bag::LABELS_TOPIC, 12, Decoded::Label(FrameLabel::default())),
+        (bag::ACTIONS_TOPIC, 13, Decoded::Actions(acts)),
+        (bag::SEGMENTS_TOPIC, 14, Decoded::Segment(seg)),
+        (
+            "/other/header",
+            15,
+            Decoded::Other {
+                schema: "std_msgs/msg/Header".into(),
+            },
+        ),
+    ];
+    assert_eq!(got.len(), want.len());
+    for (g, (topic, time, msg)) in got.iter().zip(want) {
+        assert_eq!(
+            (g.topic.as_str(), g.log_time_ns, &g.msg),
+            (topic, time, &msg)
+        );
+    }
+}
+
+#[test]
+fn on_disk_format_is_ros2_mcap() {
+    let p = tmp("format.mcap");
+    bag::write_take(&p, &sample_take(5)).expect("write");
+    let bytes = std::fs::read(&p).expect("read file");
+    let mut profile = None;
+    let mut compressions = Vec::new();
+    let mut owas_md = None;
+    for rec in mcap::read::LinearReader::new(&bytes).expect("mcap") {
+        match rec.expect("record") {
+            mcap::records::Record::Header(h) => profile = Some(h.profile),
+            mcap::records::Record::Chunk { header, .. } => compressions.push(header.compression),
+            mcap::records::Record::Metadata(m) if m.name == "owas" => owas_md = Some(m.metadata),
+            _ => {}
+        }
+    }
+    assert_eq!(profile.as_deref(), Some("ros2"));
+    assert!(
+        !compressions.is_empty() && compressions.iter().all(|c| c == "zstd"),
+        "{compressions:?}"
+    );
+    let md = owas_md.expect("owas metadata");
+    assert_eq!(md.get("layout").map(String::as_str), Some("bimacs"));
+    assert_eq!(md.get("split").map(String::as_str), Some("val"));
+    assert_eq!(md.get("subject").map(String::as_str), Some("subject3"));
+    assert_eq!(md.get("meta.seed").map(String::as_str), Some("42"));
+
+    let mut n = 0;
+    for m in mcap::MessageStream::new(&bytes).expect("stream") {
+        let m = m.expect("message");
+        let schema = m.channel.schema.as_ref().expect("schema");
+        assert_eq!(schema.encoding, "ros2msg");
+        assert_eq!(m.channel.message_encoding, "cdr");
+        let text = std::str::from_utf8(&schema.data).expect("utf-8 schema");
+        // Every take topic depends on Time, directly or through Header.
+        assert!(text.contains(&format!(
+            "{}\nMSG: builtin_interfaces/msg/Time\n",
+            "=".repeat(80)
+        )));
+        if m.channel.topic == bag::SKELETON_TOPIC {
+            assert_eq!(schema.name, "owas_msgs/msg/Skeleton");
+        }
+        n += 1;
+    }
+    assert_eq!(n, 15);
+}
+
+/// Top-level records of a bag as (offset, opcode, total length), found by walking the
+/// record framing directly.
+fn top_records(bytes: &[u8]) -> Vec<(u64, u8, u64)> {
+    let mut out = Vec::new();
+    let mut at = 8usize;
+    while at + 9 <= bytes.len() - 8 {
+        let op = bytes[at];
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        out.push((at as u64, op, 9 + len as u64));
+        at += 9 + len;
+    }
+    out
+}
+
+/// Message counts of each chunk, with the chunk's offset and length.
+fn chunks(bytes: &[u8]) -> Vec<(u64, u64, usize)> {
+    let mut out = Vec::new();
+    for (at, op, len) in top_records(bytes) {
+        if op != 0x06 {
+            continue;
+        }
+        let body = &bytes[at as usize + 9..(at + len) as usize];
+        let rec = mcap::parse_record(op, body).expect("chunk");
+        let mcap::records::Record::Chunk { header, data } = rec else {
+            panic!("not a chunk")
+        };
+        let n = mcap::read::ChunkReader::new(header, &data)
+            .expect("chunk reader")
+            .filter(|r| matches!(r, Ok(mcap::records::Record::Message { .. })))
+            .count();
+        out.push((at, len, n));
+    }
+    out
+}
+
+fn all_messages(p: &std::path::Path) -> Vec<BagMessage> {
+    BagReader::open(p)
+        .expect("open")
+        .collect::<Result<_, _>>()
+        .expect("clean bag")
+}
+
+/// Reads a damaged bag: the Ok items before the first error, the first error, and whether
+/// anything came after it.
+fn read_damaged(p: &std::path::Path) -> (Vec<BagMessage>, Error, usize) {
+    let mut ok = Vec::new();
+    let mut it = BagReader::open(p).expect("open");
+    for item in it.by_ref() {
+        match item {
+            Ok(m) => ok.push(m),
+            Err(e) => {
+                let rest = it.count();
+                return (ok, e, rest);
+            }
+        }
+    }
+    panic!(
+        "damaged bag {} read without error ({} messages)",
+        p.display(),
+        ok.len()
+    );
+}
+
+fn small_chunks(zstd: bool) -> BagWriteOptions {
+    BagWriteOptions {
+        chunk_size: 8 << 10,
+        zstd,
+    }
+}
+
+#[test]
+fn truncated_bag_yields_complete_messages_then_says_where() {
+    for zstd in [true, false] {
+        let p = tmp(&format!("full-{zstd}.mcap"));
+        bag::write_take_with(&p, &sample_take(120), &small_chunks(zstd)).expect("write");
+        let full = all_messages(&p);
+        let bytes = std::fs::read(&p).unwrap();
+        let ch = chunks(&bytes);
+        assert!(ch.len() >= 4, "want several chunks, got {}", ch.len());
+        // Cut in the middle of the third chunk.
+        let (at, len, _) = ch[2];
+        let cut = (at + len / 2) as usize;
+        let q = tmp(&format!("cut-{zstd}.mcap"));
+        std::fs::write(&q, &bytes[..cut]).unwrap();
+        let (ok, err, rest) = read_damaged(&q);
+        assert_eq!(rest, 0, "nothing after the damage");
+        let before: usize = ch[..2].iter().map(|c| c.2).sum();
+        assert!(
+            ok.len() >= before,
+            "lost complete chunks: {} < {before}",
+            ok.len()
+        );
+        assert!(ok.len() < full.len());
+        assert_eq!(
+            &ok[..],
+            &full[..ok.len()],
+            "salvaged messages are the bag's prefix"
+        );
+        if !zstd {
+            // Uncompressed, the messages wholly before the cut are recoverable from the chunk.
+            assert!(ok.len() > before, "nothing salvaged from the cut chunk");
+        }
+        match &err {
+            Error::BagDamaged {
+                offset,
+                record,
+                reason,
+                ..
+            } => {
+                assert_eq!(*offset, at, "offset of the cut chunk");
+                assert!(record.contains("chunk"), "{record}");
+                assert!(
+                    reason.contains("truncated") || reason.contains("ends inside"),
+                    "{reason}"
+                );
+            }
+            other => panic!("want BagDamaged, got {other}"),
+        }
+        let text = err.to_string();
+        assert!(text.contains(&format!("byte offset {at}")), "{text}");
+        assert!(bag::read_take(&q).is_err());
+
+        // Cut just after the last chunk, in the summary: every message survives.
+        let last = ch.last().unwrap();
+        let q2 = tmp(&format!("cut-summary-{zstd}.mcap"));
+        std::fs::write(&q2, &bytes[..(last.0 + last.1 + 5) as usize]).unwrap();
+        let (ok2, err2, _) = read_damaged(&q2);
+        assert_eq!(ok2, full);
+        assert!(matches!(err2, Error::BagDamaged { .. }), "{err2}");
+    }
+    // A file cut inside the magic is not an MCAP file at all.
+    let q = tmp("tiny.mcap");
+    std::fs::write(&q, b"\x89MC").unwrap();
+    let (ok, err, _) = read_damaged(&q);
+    assert!(ok.is_empty());
+    assert!(matches!(err, Error::BagDamaged { .. }), "{err}");
+}
+
+#[test]
+fn corrupt_bag_yields_messages_before_damage_and_names_the_chunk() {
+    let p = tmp("corrupt-src.mcap");
+    bag::write_take_with(&p, &sample_take(120), &small_chunks(true)).expect("write");
+    let full = all_messages(&p);
+    let bytes = std::fs::read(&p).unwrap();
+    let ch = chunks(&bytes);
+    let (at, len, _) = ch[1];
+
+    // Garbage over the middle of the second chunk's compressed data.
+    let mut bad = bytes.clone();
+    let mid = (at + len / 2) as usize;
+    for b in &mut bad[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    let q = tmp("corrupt-data.mcap");
+    std::fs::write(&q, &bad).unwrap();
+    let (ok, err, _) = read_damaged(&q);
+    assert!(ok.len() >= ch[0].2, "messages of the intact first chunk");
+    assert_eq!(&ok[..], &full[..ok.len()]);
+    match &err {
+        Error::BagDamaged { offset, record, .. } => {
+            assert_eq!(*offset, at, "{err}");
+            assert!(record.contains("chunk"), "{record}");
+        }
+        other => panic!("want BagDamaged, got {other}"),
+    }
+
+    // A bogus record length in the second chunk's framing.
+    let mut bad = bytes.clone();
+    bad[at as usize + 1..at as usize + 9].copy_from_slice(&u64::MAX.to_le_bytes());
+    let q = tmp("corrupt-len.mcap");
+    std::fs::write(&q, &bad).unwrap();
+    let (ok, err, _) = read_damaged(&q);
+    assert_eq!(ok, full[..ch[0].2].to_vec());
+    assert!(
+        matches!(&err, Error::BagDamaged { offset, .. } if *offset == at),
+        "{err}"
+    );
+
+    // A flipped byte inside an uncompressed chunk is caught by the chunk CRC.
+    let p = tmp("corrupt-src-raw.mcap");
+    bag::write_take_with(&p, &sample_take(120), &small_chunks(false)).expect("write");
+    let full = all_messages(&p);
+    let bytes = std::fs::read(&p).unwrap();
+    let ch = chunks(&bytes);
+    let (at, len, _) = ch[1];
+    let mut bad = bytes.clone();
+    // A float inside a skeleton position keeps the message decodable: only the CRC can tell.
+    let pos = (at + len - 200) as usize;
+    bad[pos] ^= 0x01;
+    let q = tmp("corrupt-crc.mcap");
+    std::fs::write(&q, &bad).unwrap();
+    let mut saw_crc = false;
+    let mut first_ok = 0;
+    for item in BagReader::open(&q).expect("open") {
+        match item {
+            Ok(_) if !saw_crc => first_ok += 1,
+            Ok(_) => panic!("message after the chunk error"),
+            Err(Error::BagDamaged { offset, reason, .. }) if reason.contains("CRC") => {
+                assert_eq!(offset, at);
+                saw_crc = true;
+            }
+            Err(_) => {}
+        }
+    }
+    assert!(saw_crc, "chunk CRC mismatch not reported");
+    assert!(first_ok >= ch[0].2 && first_ok < full.len());
+}
+
+#[test]
+fn read_take_needs_owas_metadata() {
+    let p = tmp("nometa.mcap");
+    let mut w = BagWriter::create(&p).unwrap();
+    w.write(bag::SKELETON_TOPIC, 1, &Skeleton::default())
+        .unwrap();
+    w.finish().unwrap();
+    let err = bag::read_take(&p).unwrap_err().to_string();
+    assert!(err.contains("owas"), "{err}");
+    assert!(bag::read_take(&tmp("does-not-exist.mcap")).is_err());
+}
