@@ -1,1 +1,355 @@
-//! EPGCN and PGCN.
+//! EPGCN and its PGCN baseline, in candle.
+//!
+//! `x ∈ R^{N×3×T×V}` → encoder taps (G4, G7, G10) → decoder (TEU for EPGCN, JPU for PGCN) →
+//! TPP → classifier, giving per-frame `logits [N, K, T]`, the decoder features `feat [N, Cd, T]`
+//! (clustered for novel classes and used by the temporal clustering loss) and `feat_head`.
+//! Parameter names follow the reference PyTorch implementation one to one.
+
+pub mod decoder;
+pub mod encoder;
+pub mod nn;
+
+use candle_core::{DType, Device, Module, Result, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::layout::Layout;
+use decoder::{Jpu, Teu, Tpp};
+use encoder::{Encoder, Taps};
+pub use nn::Mode;
+
+/// Which decoder sits on the encoder taps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DecoderKind {
+    /// PGCN: JPU + pyramid pooling head + (1, V) conv classifier.
+    Pgcn,
+    /// EPGCN: TEU + TPP + node mean + 1×1 conv classifier.
+    Teu,
+}
+
+/// The classifier on the TPP output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClassifierKind {
+    /// A conv with a `(1, V)` kernel over all nodes (PGCN).
+    Joint,
+    /// Mean over nodes, then a 1×1 conv (EPGCN).
+    Mean1x1,
+}
+
+/// Architecture of a model. Stored in every checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Layout name (`bimacs`, `h2o`); fixes V and the graph.
+    pub layout: String,
+    /// Output class names, in logit order.
+    pub classes: Vec<String>,
+    pub decoder: DecoderKind,
+    /// Classifier; `None` picks the decoder's own (joint for PGCN, mean1x1 for TEU).
+    #[serde(default)]
+    pub classifier: Option<ClassifierKind>,
+    /// Encoder stage widths (64, 128, 256 at full size).
+    #[serde(default = "default_widths")]
+    pub encoder_widths: [usize; 3],
+    /// JPU projection width (64 at full size).
+    #[serde(default = "default_jpu")]
+    pub jpu_width: usize,
+    /// TEU width c (134 at full size).
+    #[serde(default = "default_teu")]
+    pub teu_width: usize,
+    /// Input channels per node (x, y, z).
+    #[serde(default = "default_in")]
+    pub in_channels: usize,
+}
+
+fn default_widths() -> [usize; 3] {
+    [64, 128, 256]
+}
+fn default_jpu() -> usize {
+    64
+}
+fn default_teu() -> usize {
+    134
+}
+fn default_in() -> usize {
+    3
+}
+
+impl Config {
+    /// Full-size EPGCN (TEU width 134) on `layout`, with the given output classes.
+    pub fn epgcn(layout: &str, classes: Vec<String>) -> Self {
+        Self {
+            layout: layout.into(),
+            classes,
+            decoder: DecoderKind::Teu,
+            classifier: None,
+            encoder_widths: default_widths(),
+            jpu_width: default_jpu(),
+            teu_width: default_teu(),
+            in_channels: 3,
+        }
+    }
+
+    /// Full-size PGCN on `layout`.
+    pub fn pgcn(layout: &str, classes: Vec<String>) -> Self {
+        Self { decoder: DecoderKind::Pgcn, ..Self::epgcn(layout, classes) }
+    }
+
+    /// The classifier in effect.
+    pub fn classifier_kind(&self) -> ClassifierKind {
+        self.classifier.unwrap_or(match self.decoder {
+            DecoderKind::Pgcn => ClassifierKind::Joint,
+            DecoderKind::Teu => ClassifierKind::Mean1x1,
+        })
+    }
+
+    /// Channels of the decoder map (`feat`).
+    pub fn feat_dim(&self) -> usize {
+        match self.decoder {
+            DecoderKind::Pgcn => Jpu::out_channels(self.jpu_width),
+            DecoderKind::Teu => Teu::out_channels(self.teu_width),
+        }
+    }
+
+    /// Number of output classes K.
+    pub fn num_classes(&self) -> usize {
+        self.classes.len()
+    }
+
+    /// Checks the configuration for consistency.
+    pub fn validate(&self) -> crate::Result<()> {
+        let bad = |m: String| Err(crate::Error::Config(m));
+        Layout::by_name(&self.layout)?;
+        if self.classes.is_empty() {
+            return bad("model has no classes".into());
+        }
+        if self.encoder_widths.iter().any(|&w| w < 4 || w % 4 != 0) {
+            return bad(format!("encoder widths must be multiples of 4, got {:?}", self.encoder_widths));
+        }
+        if self.feat_dim() % 4 != 0 {
+            return bad(format!("decoder width {} must be a multiple of 4", self.feat_dim()));
+        }
+        if self.teu_width == 0 || self.jpu_width == 0 || self.in_channels == 0 {
+            return bad("widths must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// What one forward pass returns.
+#[derive(Debug, Clone)]
+pub struct Output {
+    /// `[N, K, T]` per-frame class scores.
+    pub logits: Tensor,
+    /// `[N, Cd, T]` decoder map averaged over nodes.
+    pub feat: Tensor,
+    /// `[N, Cd/4, T]` TPP output averaged over nodes.
+    pub feat_head: Tensor,
+    /// Encoder taps (cropped to the input length only for G4 when padding was needed).
+    pub taps: Taps,
+    /// `[N, Cd, T, V]` decoder map.
+    pub dec: Tensor,
+}
+
+#[derive(Debug, Clone)]
+enum Dec {
+    Jpu(Jpu),
+    Teu(Teu),
+}
+
+#[derive(Debug, Clone)]
+enum Classifier {
+    Joint(nn::NodeConv),
+    Mean1x1 { weight: Tensor, bias: Tensor },
+}
+
+/// EPGCN (or PGCN, by `Config::decoder`).
+#[derive(Debug, Clone)]
+pub struct Epgcn {
+    cfg: Config,
+    v: usize,
+    pub encoder: Encoder,
+    decoder: Dec,
+    pub tpp: Tpp,
+    cls: Classifier,
+}
+
+impl Epgcn {
+    /// Builds the model; every variable comes from `vb` under the reference names.
+    pub fn new(cfg: &Config, vb: VarBuilder) -> crate::Result<Self> {
+        cfg.validate()?;
+        let layout = Layout::by_name(&cfg.layout)?;
+        let v = layout.num_nodes();
+        let a = Tensor::from_vec(layout.partition(), (3, v, v), vb.device())?;
+        let w = cfg.encoder_widths;
+        let encoder = Encoder::new(cfg.in_channels, w, &a, vb.pp("encoder"))?;
+        let decoder = match cfg.decoder {
+            DecoderKind::Pgcn => Dec::Jpu(Jpu::new(w, cfg.jpu_width, vb.pp("decoder"))?),
+            DecoderKind::Teu => Dec::Teu(Teu::new(w, cfg.teu_width, vb.pp("decoder"))?),
+        };
+        let cd = cfg.feat_dim();
+        let tpp = Tpp::new(cd, v, vb.pp("tpp"))?;
+        let ch = tpp.c_out();
+        let k = cfg.num_classes();
+        let cls = match cfg.classifier_kind() {
+            ClassifierKind::Joint => Classifier::Joint(nn::NodeConv::new(ch, k, v, true, vb.pp("cls"))?),
+            ClassifierKind::Mean1x1 => {
+                let b = 1.0 / (ch as f64).sqrt();
+                let init = candle_nn::Init::Uniform { lo: -b, up: b };
+                Classifier::Mean1x1 {
+                    weight: vb.pp("cls").get_with_hints((k, ch, 1), "weight", init)?,
+                    bias: vb.pp("cls").get_with_hints(k, "bias", init)?,
+                }
+            }
+        };
+        Ok(Self { cfg: cfg.clone(), v, encoder, decoder, tpp, cls })
+    }
+
+    /// The model's configuration.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// Number of graph nodes the model expects.
+    pub fn num_nodes(&self) -> usize {
+        self.v
+    }
+
+    /// Forward pass on `x [N, C, T, V]`. T need not be divisible by 4: the input is padded at
+    /// the end with zeros and the outputs are cropped back to T.
+    pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Output> {
+        let (_n, c, t, v) = x.dims4()?;
+        if v != self.v || c != self.cfg.in_channels {
+            candle_core::bail!(
+                "model expects [N, {}, T, {}] input, got {:?}",
+                self.cfg.in_channels,
+                self.v,
+                x.dims()
+            )
+        }
+        if t == 0 {
+            candle_core::bail!("empty input (T = 0)")
+        }
+        let tp = t.div_ceil(4) * 4;
+        let xp = if tp != t { x.pad_with_zeros(2, 0, tp - t)? } else { x.clone() };
+        let taps = self.encoder.forward_t(&xp, mode)?;
+        let dec = match &self.decoder {
+            Dec::Jpu(j) => j.forward_t(&taps, mode)?,
+            Dec::Teu(d) => d.forward_t(&taps, mode)?,
+        };
+        let h = self.tpp.forward_t(&dec, mode)?;
+        let logits = match &self.cls {
+            Classifier::Joint(conv) => conv.forward(&h)?,
+            Classifier::Mean1x1 { weight, bias } => {
+                let k = self.cfg.num_classes();
+                let w = weight.reshape((k, weight.dim(1)?))?;
+                w.broadcast_matmul(&nn::node_mean(&h)?)?.broadcast_add(&bias.reshape((1, k, 1))?)?
+            }
+        };
+        let feat = nn::node_mean(&dec)?;
+        let feat_head = nn::node_mean(&h)?;
+        let crop = |x: Tensor| if tp != t { x.narrow(2, 0, t) } else { Ok(x) };
+        Ok(Output { logits: crop(logits)?, feat: crop(feat)?, feat_head: crop(feat_head)?, dec: crop(dec)?, taps })
+    }
+}
+
+impl Module for Epgcn {
+    /// Eval-mode logits.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_t(x, Mode::Eval)?.logits)
+    }
+}
+
+/// True for variables that are statistics, not trained parameters.
+pub fn is_buffer(name: &str) -> bool {
+    name.ends_with(".running_mean") || name.ends_with(".running_var")
+}
+
+/// A model with its variables, ready to train or run.
+pub struct Model {
+    pub net: Epgcn,
+    pub varmap: VarMap,
+    pub device: Device,
+}
+
+impl Model {
+    /// A freshly initialised model.
+    pub fn init(cfg: &Config, device: &Device) -> crate::Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let net = Epgcn::new(cfg, vb)?;
+        Ok(Self { net, varmap, device: device.clone() })
+    }
+
+    /// Trainable variables (not BN statistics), sorted by name for determinism.
+    pub fn trainable(&self) -> Vec<(String, Var)> {
+        self.named_vars().into_iter().filter(|(n, _)| !is_buffer(n)).collect()
+    }
+
+    /// All variables by name, sorted.
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        let data = self.varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+        let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// Number of trainable scalars.
+    pub fn num_params(&self) -> usize {
+        self.trainable().iter().map(|(_, v)| v.elem_count()).sum()
+    }
+
+    /// Overwrites variable `name` with `value` (shape must match).
+    pub fn set_var(&self, name: &str, value: &Tensor) -> crate::Result<()> {
+        let data = self.varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+        let var = data
+            .get(name)
+            .ok_or_else(|| crate::Error::Other(format!("model has no variable `{name}`")))?;
+        if var.dims() != value.dims() {
+            return Err(crate::Error::Other(format!(
+                "variable `{name}` has shape {:?}, the value has {:?}",
+                var.dims(),
+                value.dims()
+            )));
+        }
+        var.set(&value.to_dtype(DType::F32)?.to_device(&self.device)?)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(l: &Layout) -> Vec<String> {
+        l.class_names.clone()
+    }
+
+    #[test]
+    fn param_counts_full_size() {
+        let l = Layout::bimacs();
+        let dev = Device::Cpu;
+        let p = Model::init(&Config::pgcn("bimacs", names(&l)), &dev).unwrap();
+        assert_eq!(p.num_params(), 5_421_600);
+        let e = Model::init(&Config::epgcn("bimacs", names(&l)), &dev).unwrap();
+        assert_eq!(e.num_params(), 5_631_412);
+    }
+
+    #[test]
+    fn odd_lengths_are_padded_and_cropped() {
+        let l = Layout::h2o();
+        let mut cfg = Config::epgcn("h2o", names(&l));
+        cfg.encoder_widths = [8, 8, 16];
+        cfg.teu_width = 8;
+        let m = Model::init(&cfg, &Device::Cpu).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (1, 3, 13, 50), &Device::Cpu).unwrap();
+        let out = m.net.forward_t(&x, Mode::Eval).unwrap();
+        assert_eq!(out.logits.dims(), &[1, 37, 13]);
+        assert_eq!(out.feat.dims(), &[1, 16, 13]);
+        assert_eq!(out.feat_head.dims(), &[1, 4, 13]);
+        let bad = Tensor::zeros((1, 3, 8, 26), DType::F32, &Device::Cpu).unwrap();
+        assert!(m.net.forward_t(&bad, Mode::Eval).is_err());
+    }
+}
