@@ -785,3 +785,70 @@ fn segments_close_when_the_label_changes() {
     assert_eq!(segs[1].header.frame_id, "cam");
     assert_eq!(segs.iter().map(|s| s.num_frames).sum::<u32>(), 6);
 }
+
+#[test]
+fn assembler_memory_is_bounded() {
+    let l = Layout::bimacs();
+    let c = SyncConfig {
+        slop_ns: 10 * MS,
+        max_wait_ns: 10_000 * MS,
+        max_pending: 3,
+        max_objects_buffer: 5,
+    };
+    let mut a = FrameAssembler::new(&l, &c).unwrap();
+    // Skeletons 1 ms apart never wait max_wait: only max_pending bounds them.
+    let mut n = 0;
+    for i in 0..50 {
+        n += a.push_skeleton(&skeleton(&l, i, 1.0)).len();
+        assert!(a.num_pending() <= 3);
+    }
+    // Objects far in the future of every skeleton pile up only to max_objects_buffer.
+    for i in 0..50 {
+        n += a.push_objects(&objects(1_000_000 + i, vec![])).len();
+    }
+    n += a.flush().len();
+    assert_eq!(n, 50);
+    let r = a.rejects();
+    assert_eq!(r.objects_skipped, 50);
+    assert_eq!(r.frames_without_objects, 50);
+    check_sums(r);
+}
+
+#[test]
+fn new_stream_restarts_time_but_keeps_pseudo_class_ids() {
+    let xs = [0.0, 5.0, 5.0, 50.0, 50.0, 5.0, 1.0, 50.0];
+    // Two takes through one pipeline, both starting at stamp 0 …
+    let (mut p, _) = pipeline(8, 4, 0);
+    let mut first = decide_all(&mut p, &xs);
+    first.extend(p.new_stream().unwrap());
+    let second = decide_all(&mut p, &xs);
+    assert_eq!(first.len(), 8);
+    assert_eq!(
+        second.len(),
+        8,
+        "stamps restarting at 0 are not rejected after new_stream"
+    );
+    assert_eq!(second[0].index, 8);
+    assert_eq!(p.total_rejects().frames_out, 16);
+    assert_eq!(p.rejects().frames_out, 8);
+    // … give, in the second take, the ids the clusterer reached at the end of the first:
+    // novel frames with equal features get equal ids.
+    let id_of = |x: f32, v: &[DecidedFrame]| {
+        v.iter()
+            .filter(|d| d.feat[0] == x)
+            .map(|d| d.action.pseudo_class)
+            .collect::<Vec<_>>()
+    };
+    // (feat = [x, call]: x = 5 and x = 50 lie far apart, the call number drifts slowly.)
+    let (a5, a6) = (id_of(5.0, &second), id_of(50.0, &second));
+    assert!(a5.iter().all(|&j| j == a5[0]) && a6.iter().all(|&j| j == a6[0]));
+    assert_ne!(a5[0], a6[0]);
+    assert_eq!(a5[0], *id_of(5.0, &first).last().unwrap());
+    assert_eq!(a6[0], *id_of(50.0, &first).last().unwrap());
+    // Without new_stream the restarted stamps would all be rejected as going backwards.
+    let (mut q, _) = pipeline(8, 4, 0);
+    decide_all(&mut q, &xs);
+    assert!(decide_all(&mut q, &xs).is_empty());
+    assert_eq!(q.rejects().skeleton_stamp_backwards, 7);
+    assert_eq!(q.rejects().skeleton_stamp_repeated, 1);
+}

@@ -138,6 +138,8 @@ pub struct Pipeline {
     next_decide: u64,
     since_inference: usize,
     stats: PipelineStats,
+    /// Assembly counts of streams ended by [`Pipeline::new_stream`].
+    past_rejects: RejectCounts,
 }
 
 impl Pipeline {
@@ -176,10 +178,11 @@ impl Pipeline {
             next_decide: 0,
             since_inference: 0,
             stats: PipelineStats::default(),
+            past_rejects: RejectCounts::default(),
         })
     }
 
-    /// Assembly counts so far (rejected and skipped input by reason).
+    /// Assembly counts of the current stream (rejected and skipped input by reason).
     pub fn rejects(&self) -> &RejectCounts {
         self.assembler.rejects()
     }
@@ -259,6 +262,32 @@ impl Pipeline {
             self.infer_and_decide(self.stats.frames_in, &mut out)?;
         }
         Ok(out)
+    }
+
+    /// Ends the current stream like [`Pipeline::flush`], then starts a new one (a new take
+    /// or recording): the window and the time sync start afresh, so stamps may restart, while
+    /// the novel-frame clusterer keeps its state so pseudo-class ids stay stable across
+    /// streams. Frame indices keep counting up.
+    pub fn new_stream(&mut self) -> Result<Vec<DecidedFrame>> {
+        let out = self.flush()?;
+        let fresh = FrameAssembler::new_like(&self.assembler)?;
+        let old = std::mem::replace(&mut self.assembler, fresh);
+        self.past_rejects.add(old.rejects());
+        self.window.clear();
+        self.since_inference = 0;
+        Ok(out)
+    }
+
+    /// Assembly counts over all streams since the pipeline was made.
+    pub fn total_rejects(&self) -> RejectCounts {
+        let mut r = self.past_rejects.clone();
+        r.add(self.assembler.rejects());
+        r
+    }
+
+    /// The online clusterer of novel-frame features (for reports).
+    pub fn clusterer(&self) -> &StreamingClusterer {
+        &self.clusterer
     }
 
     fn push_frames(&mut self, frames: Vec<Frame>) -> Result<Vec<DecidedFrame>> {

@@ -289,6 +289,25 @@ impl FrameAssembler {
         })
     }
 
+    /// A fresh assembler with the same layout and knobs as `other` (a new stream).
+    pub fn new_like(other: &FrameAssembler) -> Result<Self> {
+        other.cfg.validate()?;
+        Ok(FrameAssembler {
+            cfg: other.cfg.clone(),
+            num_joints: other.num_joints,
+            num_nodes: other.num_nodes,
+            objects: other.objects.clone(),
+            joint_names: other.joint_names.clone(),
+            joint_index: other.joint_index.clone(),
+            object_index: other.object_index.clone(),
+            pending: VecDeque::new(),
+            buffer: VecDeque::new(),
+            last_skeleton_ns: None,
+            last_objects_ns: None,
+            counts: RejectCounts::default(),
+        })
+    }
+
     /// Counts so far.
     pub fn rejects(&self) -> &RejectCounts {
         &self.counts
