@@ -1,1 +1,240 @@
-//! checkpoint
+//! Model files: safetensors with the model's description in the header metadata.
+//!
+//! A model file must describe itself: the metadata key `owas.model` holds a JSON
+//! [`ModelMeta`] (architecture, layout, output classes, novel classes, calibrated novelty
+//! threshold, training provenance). Tensors use the reference implementation's names, so the
+//! weights can be read by any safetensors tool. Extra tensors (optimizer state in training
+//! checkpoints) live under the `train.` prefix and are ignored when a model is loaded.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::layout::Layout;
+use crate::model::{Config, Model};
+use crate::openworld::NoveltyDetector;
+
+/// Value of the `format` metadata key of every owas model file.
+pub const FORMAT: &str = "owas-model";
+/// Version of the metadata schema.
+pub const VERSION: u32 = 1;
+
+/// Everything about a model that is not a weight.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelMeta {
+    /// Architecture and output classes.
+    pub model: Config,
+    /// Classes held out of training (names), detected as novel at test time.
+    #[serde(default)]
+    pub novel_classes: Vec<String>,
+    /// Novelty detector calibrated on validation ID frames, when calibrated.
+    #[serde(default)]
+    pub novelty: Option<NoveltyDetector>,
+    /// Target ID recall the threshold was calibrated for.
+    #[serde(default)]
+    pub calibration_recall: Option<f64>,
+    /// Free-form provenance: training config, epoch, validation metrics, seed.
+    #[serde(default)]
+    pub training: Option<serde_json::Value>,
+}
+
+impl ModelMeta {
+    /// Metadata for an untrained model.
+    pub fn new(model: Config) -> Self {
+        Self { model, novel_classes: Vec::new(), novelty: None, calibration_recall: None, training: None }
+    }
+
+    /// The layout this model is for.
+    pub fn layout(&self) -> Result<Layout> {
+        Layout::by_name(&self.model.layout)
+    }
+}
+
+/// Writes `model` with `meta` (and optional extra tensors, named `train.*`) to `path`
+/// atomically: a temporary file in the same folder is renamed over the target, so a kill
+/// never leaves a half-written model.
+pub fn save(path: &Path, model: &Model, meta: &ModelMeta, extra: &[(String, Tensor)]) -> Result<()> {
+    let mut tensors: Vec<(String, Tensor)> =
+        model.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+    for (n, t) in extra {
+        if !n.starts_with("train.") {
+            return Err(Error::Other(format!("extra tensor `{n}` must be named train.*")));
+        }
+        tensors.push((n.clone(), t.clone()));
+    }
+    let mut md = HashMap::new();
+    md.insert("format".to_string(), FORMAT.to_string());
+    md.insert("owas.version".to_string(), VERSION.to_string());
+    md.insert(
+        "owas.model".to_string(),
+        serde_json::to_string(meta).map_err(|e| Error::Other(format!("model metadata: {e}")))?,
+    );
+    let views: Vec<(String, Tensor)> =
+        tensors.into_iter().map(|(n, t)| Ok((n, t.to_device(&Device::Cpu)?.contiguous()?))).collect::<Result<_>>()?;
+    let bytes = safetensors::serialize(views.iter().map(|(n, t)| (n.as_str(), t)), Some(md))
+        .map_err(|e| Error::Other(format!("serialising {}: {e}", path.display())))?;
+    write_atomic(path, &bytes)
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp: PathBuf = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
+    f.sync_all().map_err(|e| Error::io(&tmp, e))?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+fn not_a_model(path: &Path, reason: impl Into<String>) -> Error {
+    Error::NotAModel { path: path.to_path_buf(), reason: reason.into() }
+}
+
+/// Reads only the metadata of a model file.
+pub fn read_meta(path: &Path) -> Result<ModelMeta> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    meta_of(path, &bytes)
+}
+
+fn meta_of(path: &Path, bytes: &[u8]) -> Result<ModelMeta> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| not_a_model(path, format!("not a safetensors file ({e})")))?;
+    let md = header.metadata().as_ref().ok_or_else(|| not_a_model(path, "no metadata in the header"))?;
+    match md.get("format") {
+        Some(f) if f == FORMAT => {}
+        Some(f) => return Err(not_a_model(path, format!("metadata format is `{f}`, expected `{FORMAT}`"))),
+        None => return Err(not_a_model(path, "safetensors file without an owas model description")),
+    }
+    let v: u32 = md
+        .get("owas.version")
+        .and_then(|v| v.parse().ok())
+        .ok_or_else(|| not_a_model(path, "missing owas.version"))?;
+    if v > VERSION {
+        return Err(not_a_model(path, format!("model format version {v} is newer than this owas ({VERSION})")));
+    }
+    let json = md.get("owas.model").ok_or_else(|| not_a_model(path, "missing owas.model"))?;
+    let meta: ModelMeta =
+        serde_json::from_str(json).map_err(|e| not_a_model(path, format!("bad owas.model metadata: {e}")))?;
+    meta.model.validate()?;
+    Ok(meta)
+}
+
+/// A loaded model file: the model, its metadata and any `train.*` tensors.
+pub struct Loaded {
+    pub model: Model,
+    pub meta: ModelMeta,
+    pub extra: HashMap<String, Tensor>,
+}
+
+/// Loads a model file onto `device`.
+pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let meta = meta_of(path, &bytes)?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .map_err(|e| not_a_model(path, format!("unreadable tensors: {e}")))?;
+    let model = Model::init(&meta.model, device)?;
+    let mut extra = HashMap::new();
+    let mut missing = Vec::new();
+    for (name, _) in model.named_vars() {
+        match tensors.get(&name) {
+            Some(t) => model
+                .set_var(&name, t)
+                .map_err(|e| not_a_model(path, format!("{e} (file does not match its own description)")))?,
+            None => missing.push(name),
+        }
+    }
+    if !missing.is_empty() {
+        return Err(not_a_model(
+            path,
+            format!("{} tensors missing, e.g. `{}`", missing.len(), missing[0]),
+        ));
+    }
+    for (name, t) in tensors {
+        if name.starts_with("train.") {
+            extra.insert(name, t.to_device(device)?);
+        }
+    }
+    Ok(Loaded { model, meta, extra })
+}
+
+/// Loads a model and checks that it was made for `layout`.
+pub fn load_for_layout(path: &Path, layout: &str, device: &Device) -> Result<Loaded> {
+    let meta = read_meta(path)?;
+    if meta.model.layout != layout {
+        return Err(Error::LayoutMismatch {
+            path: path.to_path_buf(),
+            model: meta.model.layout.clone(),
+            wanted: layout.to_string(),
+        });
+    }
+    load(path, device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Mode;
+
+    fn tiny(layout: &str) -> Config {
+        let l = Layout::by_name(layout).unwrap();
+        let mut c = Config::epgcn(layout, l.known_classes().iter().map(|&i| l.class_names[i].clone()).collect());
+        c.encoder_widths = [8, 8, 16];
+        c.teu_width = 8;
+        c
+    }
+
+    #[test]
+    fn round_trip_keeps_weights_and_meta() {
+        let dir = tempdir();
+        let p = dir.join("m.safetensors");
+        let m = Model::init(&tiny("bimacs"), &Device::Cpu).unwrap();
+        let mut meta = ModelMeta::new(m.net.config().clone());
+        meta.novel_classes = vec!["screw".into()];
+        meta.novelty = Some(NoveltyDetector { kind: Default::default(), threshold: 0.25 });
+        save(&p, &m, &meta, &[("train.step".into(), Tensor::new(&[3f32], &Device::Cpu).unwrap())]).unwrap();
+        let l = load(&p, &Device::Cpu).unwrap();
+        assert_eq!(l.meta, meta);
+        assert!(l.extra.contains_key("train.step"));
+        let x = Tensor::randn(0f32, 1.0, (1, 3, 8, 26), &Device::Cpu).unwrap();
+        let a = m.net.forward_t(&x, Mode::Eval).unwrap().logits;
+        let b = l.model.net.forward_t(&x, Mode::Eval).unwrap().logits;
+        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(d, 0.0);
+    }
+
+    #[test]
+    fn other_layout_and_non_models_are_clear_errors() {
+        let dir = tempdir();
+        let p = dir.join("m.safetensors");
+        let m = Model::init(&tiny("h2o"), &Device::Cpu).unwrap();
+        save(&p, &m, &ModelMeta::new(m.net.config().clone()), &[]).unwrap();
+        let e = load_for_layout(&p, "bimacs", &Device::Cpu).err().unwrap();
+        assert!(matches!(e, Error::LayoutMismatch { .. }), "{e}");
+        assert!(e.to_string().contains("h2o") && e.to_string().contains("bimacs"));
+
+        let junk = dir.join("junk.safetensors");
+        std::fs::write(&junk, b"definitely not a model").unwrap();
+        assert!(matches!(load(&junk, &Device::Cpu).err().unwrap(), Error::NotAModel { .. }));
+
+        // A valid safetensors file without owas metadata.
+        let plain = dir.join("plain.safetensors");
+        let t = Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap();
+        candle_core::safetensors::save(&HashMap::from([("w".to_string(), t)]), &plain).unwrap();
+        let e = load(&plain, &Device::Cpu).err().unwrap();
+        assert!(e.to_string().contains("not an owas model"), "{e}");
+    }
+
+    fn tempdir() -> PathBuf {
+        let d = std::env::temp_dir().join(format!("owas-ckpt-{}-{}", std::process::id(), rand::random::<u64>()));
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+}
