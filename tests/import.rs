@@ -808,3 +808,57 @@ fn cli_writes_one_bag_per_take() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent/h2o"));
 }
+
+// ---------------------------------------------------------------------------------------
+// The imported messages go through the one message → frame path without rejects.
+
+#[test]
+fn imported_takes_assemble_cleanly() {
+    use owas::stream::{assemble_take, SyncConfig};
+    let cases = [
+        (Format::GcnHau, fixtures().join("gcn_hau/generated_data")),
+        (Format::Kit, kit_root()),
+        (Format::H2o, h2o_root()),
+    ];
+    for (format, src) in cases {
+        for take in import_all(format, &src, &ImportOptions::default()).unwrap() {
+            let layout = owas::Layout::by_name(&take.layout).unwrap();
+            let a = assemble_take(&layout, &take, &SyncConfig::default()).unwrap();
+            let r = &a.rejects;
+            assert_eq!(a.num_frames(), take.skeletons.len(), "{}", take.name);
+            assert_eq!(
+                r.skeletons_rejected() + r.objects_rejected(),
+                0,
+                "{}: {r:?}",
+                take.name
+            );
+            assert_eq!(
+                r.unknown_object_labels + r.bad_corners + r.frames_unlabelled,
+                0,
+                "{}: {r:?}",
+                take.name
+            );
+            let want: Vec<i64> = take.labels.iter().map(|l| l.label_id as i64).collect();
+            assert_eq!(a.labels, want, "{}", take.name);
+            // Every joint and object the importer emitted lands on its node.
+            let v = layout.num_nodes();
+            for (i, sk) in take.skeletons.iter().enumerate() {
+                for (j, p) in sk.positions.iter().enumerate() {
+                    let got = &a.coords[(i * v + j) * 3..(i * v + j) * 3 + 3];
+                    let want = if sk.confidence[j] > 0.0 {
+                        [p.x, p.y, p.z]
+                    } else {
+                        [0.0; 3]
+                    };
+                    for k in 0..3 {
+                        assert!(
+                            (got[k] as f64 - want[k]).abs() < 1e-3,
+                            "{} frame {i} joint {j}",
+                            take.name
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
