@@ -17,6 +17,7 @@ pub mod metrics;
 pub mod model;
 pub mod msg;
 pub mod openworld;
+pub mod plot;
 pub mod ros;
 pub mod stream;
 pub mod train;

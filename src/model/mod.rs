@@ -8,6 +8,7 @@
 pub mod decoder;
 pub mod encoder;
 pub mod nn;
+pub mod runner;
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
