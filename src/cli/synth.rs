@@ -1,10 +1,248 @@
-//! `owas synth`.
+//! `owas synth`: write the synthetic open-world benchmark as MCAP bags, and run the
+//! nearest-centroid baseline on it.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+
+use crate::data::baseline::{self, BaselineReport};
+use crate::data::synth::{self, SynthConfig};
+use crate::layout::Layout;
 
 /// Arguments of `owas synth`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Layout to generate.
+    #[arg(long, default_value = "bimacs")]
+    pub layout: String,
+    /// Output folder: `<split>/<take>.mcap` and `manifest.json` are written there.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// YAML config (see `config/synth_<layout>.yaml`); missing keys take the layout defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Master seed (overrides the config).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Number of subjects.
+    #[arg(long)]
+    pub subjects: Option<usize>,
+    /// Recordings per task and subject.
+    #[arg(long)]
+    pub takes_per_task: Option<usize>,
+    /// Comma-separated task names to generate (default: all).
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Option<Vec<String>>,
+    /// Any config key, as `key=value` (value in YAML, e.g. `noise_mm=[2,4]`); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Replace an existing output folder's contents.
+    #[arg(long)]
+    pub force: bool,
+    /// Run the nearest-centroid baseline on a data set folder (default: the `--out` folder
+    /// after generating it) and write `baseline.json` there.
+    #[arg(long, num_args = 0..=1, value_name = "DIR")]
+    pub baseline: Option<Option<PathBuf>>,
+    /// Print the effective config as YAML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
 
 /// Runs `owas synth`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`owas synth` is not available in this build")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let cfg = effective_config(&args)?;
+    if args.print_config {
+        print!("{}", serde_yaml::to_string(&cfg)?);
+        return Ok(());
+    }
+    if let Some(out) = &args.out {
+        generate_to(&cfg, out, args.force)?;
+    }
+    match (&args.baseline, &args.out) {
+        (Some(Some(dir)), _) => run_baseline(dir, &args.layout)?,
+        (Some(None), Some(out)) => run_baseline(out, &cfg.layout)?,
+        (Some(None), None) => bail!("--baseline needs a folder (or --out)"),
+        (None, None) => bail!("nothing to do: give --out DIR (and/or --baseline DIR)"),
+        (None, Some(_)) => {}
+    }
+    Ok(())
+}
+
+fn effective_config(args: &Args) -> anyhow::Result<SynthConfig> {
+    let text = match &args.config {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
+        }
+        None => String::new(),
+    };
+    let mut value: serde_yaml::Value = if text.trim().is_empty() {
+        serde_yaml::Value::Mapping(Default::default())
+    } else {
+        serde_yaml::from_str(&text).context("config is not YAML")?
+    };
+    let map = value
+        .as_mapping_mut()
+        .context("config must be a YAML mapping")?;
+    if args.config.is_none() || !map.contains_key("layout") {
+        map.insert("layout".into(), args.layout.clone().into());
+    } else if map.get("layout").and_then(|v| v.as_str()) != Some(args.layout.as_str())
+        && args.layout != "bimacs"
+    {
+        bail!("--layout {} contradicts the config's layout", args.layout);
+    }
+    let mut put = |k: &str, v: serde_yaml::Value| {
+        map.insert(k.into(), v);
+    };
+    if let Some(s) = args.seed {
+        put("seed", s.into());
+    }
+    if let Some(s) = args.subjects {
+        put("subjects", (s as u64).into());
+    }
+    if let Some(s) = args.takes_per_task {
+        put("takes_per_task", (s as u64).into());
+    }
+    if let Some(t) = &args.tasks {
+        put("tasks", serde_yaml::to_value(t)?);
+    }
+    for kv in &args.set {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--set `{kv}`: expected KEY=VALUE"))?;
+        let v: serde_yaml::Value =
+            serde_yaml::from_str(v).with_context(|| format!("--set `{kv}`: value is not YAML"))?;
+        put(k.trim(), v);
+    }
+    let text = serde_yaml::to_string(&value)?;
+    Ok(SynthConfig::from_yaml(&text, &args.layout)?)
+}
+
+/// Generates the whole plan into `out`, with a progress bar, and writes `manifest.json`.
+pub fn generate_to(cfg: &SynthConfig, out: &Path, force: bool) -> anyhow::Result<()> {
+    let manifest_path = out.join("manifest.json");
+    if manifest_path.exists() && !force {
+        bail!(
+            "{} already holds a data set (use --force to replace it)",
+            out.display()
+        );
+    }
+    for split in ["train", "val", "test"] {
+        let d = out.join(split);
+        if force && d.is_dir() {
+            for e in std::fs::read_dir(&d)? {
+                let p = e?.path();
+                if p.extension().is_some_and(|x| x == "mcap") {
+                    std::fs::remove_file(&p)?;
+                }
+            }
+        }
+    }
+    let layout = Layout::by_name(&cfg.layout)?;
+    let specs = synth::plan(cfg)?;
+    let bar = ProgressBar::new(specs.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {wide_msg}")
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(format!("synth {}", cfg.layout));
+    let mut entries = vec![];
+    let mut frames_by_split: BTreeMap<&str, u64> = BTreeMap::new();
+    let mut class_frames: BTreeMap<&str, Vec<u64>> = BTreeMap::new();
+    for spec in &specs {
+        let take = synth::generate_take(cfg, spec)?;
+        let split = spec.split.as_str();
+        let dir = out.join(split);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let rel = format!("{split}/{}.mcap", take.name);
+        bar.set_message(take.name.clone());
+        crate::bag::write_take(&out.join(&rel), &take)?;
+        let n = take.skeletons.len() as u64;
+        *frames_by_split.entry(split).or_default() += n;
+        let counts = class_frames
+            .entry(split)
+            .or_insert_with(|| vec![0; layout.num_classes()]);
+        for l in &take.labels {
+            if let Some(c) = usize::try_from(l.label_id)
+                .ok()
+                .and_then(|c| counts.get_mut(c))
+            {
+                *c += 1;
+            }
+        }
+        entries.push(json!({
+            "name": take.name,
+            "file": rel,
+            "split": split,
+            "subject": spec.subject,
+            "task": spec.task,
+            "take": spec.take,
+            "hand": spec.hand,
+            "novel_variant": spec.novel_variant,
+            "frames": n,
+            "seconds": n as f64 / layout.fps,
+        }));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let class_frames: BTreeMap<&str, BTreeMap<&str, u64>> = class_frames
+        .into_iter()
+        .map(|(s, v)| {
+            let m = v
+                .iter()
+                .enumerate()
+                .filter(|(_, &n)| n > 0)
+                .map(|(c, &n)| (layout.class_names[c].as_str(), n))
+                .collect();
+            (s, m)
+        })
+        .collect();
+    let manifest = json!({
+        "generator": synth::GENERATOR_VERSION,
+        "layout": cfg.layout,
+        "fps": layout.fps,
+        "unit": layout.unit,
+        "seed": cfg.seed,
+        "config": cfg,
+        "novel_classes": layout.novel_classes.iter().map(|&c| layout.class_names[c].clone()).collect::<Vec<_>>(),
+        "frames": frames_by_split,
+        "class_frames": class_frames,
+        "takes": entries,
+    });
+    std::fs::create_dir_all(out)?;
+    std::fs::write(
+        &manifest_path,
+        serde_json::to_string_pretty(&manifest)? + "\n",
+    )
+    .with_context(|| format!("writing {}", manifest_path.display()))?;
+    tracing::info!(takes = specs.len(), out = %out.display(), "synthetic data set written");
+    Ok(())
+}
+
+fn run_baseline(dir: &Path, layout_arg: &str) -> anyhow::Result<()> {
+    // The manifest names the layout; without one, trust --layout.
+    let layout_name = std::fs::read_to_string(dir.join("manifest.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("layout").and_then(|l| l.as_str()).map(str::to_string))
+        .unwrap_or_else(|| layout_arg.to_string());
+    let layout = Layout::by_name(&layout_name)?;
+    let report: BaselineReport = baseline::evaluate_dir(&layout, dir)?;
+    let text = serde_json::to_string_pretty(&report)? + "\n";
+    std::fs::write(dir.join("baseline.json"), &text)
+        .with_context(|| format!("writing {}", dir.join("baseline.json").display()))?;
+    println!(
+        "nearest-centroid baseline ({}): test ID frame accuracy {:.1} % ({} frames), all test frames {:.1} % ({} frames); train {:.1} %, val {:.1} %",
+        layout.name,
+        100.0 * report.test_id_accuracy,
+        report.test.id.total,
+        100.0 * report.test_all_accuracy,
+        report.test.all.total,
+        100.0 * report.train.id.rate(),
+        100.0 * report.val.id.rate(),
+    );
+    Ok(())
 }

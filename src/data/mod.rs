@@ -4,6 +4,7 @@
 //! `bag` module writes to MCAP. Training, replay and the node all read those messages back
 //! through `stream`, so there is exactly one path from messages to model input.
 
+pub mod baseline;
 pub mod import;
 pub mod synth;
 
