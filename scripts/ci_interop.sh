@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Cross-checks owas bags against an independent implementation, both directions:
+#   1. owas writes bags (examples/bag_interop.rs) with a JSON dump of their content; Python
+#      `mcap` + `mcap-ros2-support` (decoding with the schema stored in the bag) and rclpy's
+#      deserialize_message read them and compare field by field.
+#   2. mcap-ros2-support writes bags with the owas_msgs schemas of the built ROS package; owas
+#      reads them and compares with the Python-side dump.
+# Each checker is also run once against a deliberately altered dump and must fail, so a
+# checker that silently passes everything is caught. Exits non-zero on any mismatch.
+#
+#   scripts/ci_interop.sh            (venv: $OWAS_ROS_VENV or /work/venvs/ros)
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="${OWAS_ROS_VENV:-/work/venvs/ros}"
+cd "$ROOT"
+
+bash scripts/ros_venv.sh "$VENV"
+PY="$VENV/bin/python"
+cargo build --release --example bag_interop
+BIN="${CARGO_TARGET_DIR:-$ROOT/target}/release/examples/bag_interop"
+
+WORK="$(mktemp -d)"
+trap 'rm -rf "$WORK"' EXIT
+passed=0
+failed=0
+run() {
+  local name="$1"; shift
+  if "$@"; then passed=$((passed + 1)); echo "PASS $name"; else failed=$((failed + 1)); echo "FAIL $name"; fi
+}
+# Must fail: the checker is given a dump with one value changed.
+run_must_fail() {
+  local name="$1"; shift
+  if "$@" >"$WORK/neg.log" 2>&1; then
+    failed=$((failed + 1)); echo "FAIL $name (an altered dump was accepted)"; cat "$WORK/neg.log"
+  else
+    passed=$((passed + 1)); echo "PASS $name"
+  fi
+}
+alter() {  # alter IN OUT: changes one float32 of the first message (a skeleton)
+  "$PY" - "$1" "$2" <<'PY'
+import json, sys
+d = json.load(open(sys.argv[1], encoding="utf-8"))
+m = d["messages"][0]["msg"]
+m["confidence"][-1] = m["confidence"][-1] + 0.25
+json.dump(d, open(sys.argv[2], "w", encoding="utf-8"))
+PY
+}
+
+"$BIN" write "$WORK/rust"
+for b in owas_take owas_outputs; do
+  run "python reads $b.mcap" "$PY" scripts/check_bags.py read "$WORK/rust/$b.mcap" "$WORK/rust/$b.json"
+done
+alter "$WORK/rust/owas_take.json" "$WORK/rust/altered.json"
+run_must_fail "python rejects an altered dump" "$PY" scripts/check_bags.py read "$WORK/rust/owas_take.mcap" "$WORK/rust/altered.json"
+
+"$PY" scripts/check_bags.py write "$WORK/py"
+run "owas reads python_take.mcap" "$BIN" check "$WORK/py/python_take.mcap" "$WORK/py/python_take.json" --take
+run "owas reads python_outputs.mcap" "$BIN" check "$WORK/py/python_outputs.mcap" "$WORK/py/python_outputs.json"
+alter "$WORK/py/python_take.json" "$WORK/py/altered.json"
+run_must_fail "owas rejects an altered dump" "$BIN" check "$WORK/py/python_take.mcap" "$WORK/py/altered.json" --take
+
+echo "interop: $passed passed, $failed failed"
+[[ "$failed" -eq 0 ]]
