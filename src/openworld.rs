@@ -189,7 +189,7 @@ fn check_points(data: &[f32], dim: usize) -> Result<usize> {
     if dim == 0 {
         return Err(Error::Input("feature dimension must be positive".into()));
     }
-    if data.len() % dim != 0 {
+    if !data.len().is_multiple_of(dim) {
         return Err(Error::Input(format!(
             "{} values are not a whole number of {dim}-dimensional points",
             data.len()
@@ -688,10 +688,8 @@ impl StreamingClusterer {
         }
         let mut centroids = vec![0f32; m * dim];
         let mut counts = vec![1usize; m];
-        for c in 0..m {
-            let id = id_of[c];
-            centroids[id * dim..(id + 1) * dim]
-                .copy_from_slice(&best.centroids[c * dim..(c + 1) * dim]);
+        for (c, &id) in best.centroids.chunks_exact(dim).zip(&id_of) {
+            centroids[id * dim..(id + 1) * dim].copy_from_slice(c);
         }
         for &l in &best.labels {
             counts[id_of[l]] += 1;

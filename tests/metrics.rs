@@ -73,7 +73,13 @@ fn f1_on_a_hand_worked_example() {
     // P .4, R 2/3, F1 50.
     let gt: Vec<i64> = [vec![0; 10], vec![1; 10], vec![2; 10]].concat();
     let pr: Vec<i64> = [vec![0; 10], vec![1; 4], vec![3; 2], vec![1; 4], vec![2; 10]].concat();
-    let f1 = f1_at_k(&[pr.clone()], &[gt.clone()], &F1_OVERLAPS, &quirk(true)).unwrap();
+    let f1 = f1_at_k(
+        std::slice::from_ref(&pr),
+        std::slice::from_ref(&gt),
+        &F1_OVERLAPS,
+        &quirk(true),
+    )
+    .unwrap();
     close(f1[0], 75.0, "F1@10");
     close(f1[1], 75.0, "F1@25");
     close(f1[2], 50.0, "F1@50");
