@@ -214,9 +214,9 @@ struct ChannelInfo {
 ///
 /// Yields `Err` once for damage and then ends; a single message whose payload does not decode
 /// as its schema's type is reported as an `Err` item and reading goes on.
-pub struct BagReader {
+pub struct BagReader<R = File> {
     path: PathBuf,
-    file: File,
+    file: R,
     reader: LinearReader,
     /// File offset of the next top-level record the linear reader will yield.
     offset: u64,
@@ -229,11 +229,19 @@ pub struct BagReader {
     done: bool,
 }
 
-impl BagReader {
+impl BagReader<File> {
     /// Opens `path` and reads ahead to the first message, so that metadata written before the
     /// messages (as [`write_take`] does) is available from [`BagReader::metadata`] at once.
     pub fn open(path: &Path) -> Result<Self> {
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        Ok(Self::from_reader(file, path))
+    }
+}
+
+impl<R: Read + Seek> BagReader<R> {
+    /// Reads a bag from any seekable byte source positioned at its start; `name` is used in
+    /// errors. Like [`BagReader::open`], it reads ahead to the first message.
+    pub fn from_reader(file: R, path: &Path) -> Self {
         let opts = LinearReaderOptions::default()
             .with_emit_chunks(true)
             .with_validate_data_section_crc(true)
@@ -254,7 +262,7 @@ impl BagReader {
         while r.pending.is_empty() && !r.done {
             r.step();
         }
-        Ok(r)
+        r
     }
 
     /// The entries of the metadata record `name` seen so far.
@@ -346,6 +354,16 @@ impl BagReader {
     fn read_chunk(&mut self, at: u64, header: ChunkHeader, data: &[u8], partial: bool) {
         let declared = header.compressed_size;
         let checked = header.uncompressed_crc != 0;
+        // The decompressor sizes its buffer from this field; a corrupt value must not allocate.
+        if header.uncompressed_size > RECORD_LIMIT as u64 {
+            let reason = format!(
+                "chunk claims {} uncompressed bytes (limit {RECORD_LIMIT})",
+                header.uncompressed_size
+            );
+            let err = self.damage(at, "chunk record", reason);
+            self.fail(err);
+            return;
+        }
         let (queued, counted) = (self.pending.len(), self.messages);
         let reader = match mcap::read::ChunkReader::new(header, data) {
             Ok(r) => r,
@@ -508,7 +526,7 @@ impl BagReader {
     }
 }
 
-impl Iterator for BagReader {
+impl<R: Read + Seek> Iterator for BagReader<R> {
     type Item = Result<BagMessage>;
 
     fn next(&mut self) -> Option<Self::Item> {

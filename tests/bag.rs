@@ -453,3 +453,20 @@ fn read_take_needs_owas_metadata() {
     assert!(err.contains("owas"), "{err}");
     assert!(bag::read_take(&tmp("does-not-exist.mcap")).is_err());
 }
+
+#[test]
+fn reads_from_any_seekable_source() {
+    let p = tmp("cursor.mcap");
+    let take = sample_take(4);
+    bag::write_take(&p, &take).expect("write");
+    let bytes = std::fs::read(&p).unwrap();
+    let from_file = all_messages(&p);
+    let r = BagReader::from_reader(std::io::Cursor::new(bytes), std::path::Path::new("mem"));
+    assert_eq!(
+        r.owas_metadata().and_then(|m| m.get("name")),
+        Some(&take.name)
+    );
+    let from_mem: Vec<BagMessage> = r.collect::<Result<_, _>>().expect("clean");
+    assert_eq!(from_mem, from_file);
+    assert_eq!(from_mem.len(), 12);
+}
