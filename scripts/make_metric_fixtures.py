@@ -5,6 +5,7 @@ tests/metrics.rs checks the Rust metrics against these numbers.
 
     scripts/setup_metrics_venv.sh            # venv at /work/venvs/metrics (pinned versions)
     /work/venvs/metrics/bin/python scripts/make_metric_fixtures.py [--shared DIR] [--out FILE]
+    /work/venvs/metrics/bin/python scripts/make_metric_fixtures.py --check   # exit 1 if stale
 
 The reference runs with its defaults (mstcn_quirk=True, bg_class=()) unless a case says
 otherwise; some cases use the other settings to cover both branches.  K-means differs between
@@ -236,6 +237,8 @@ def main():
     ap.add_argument("--shared", help="the shared/ folder (default: searched)")
     ap.add_argument("--out", default=str(REPO / "tests" / "fixtures" / "metrics" / "reference.json"))
     ap.add_argument("--seed", type=int, default=20240611)
+    ap.add_argument("--check", action="store_true",
+                    help="do not write; exit 1 unless the regenerated fixture equals --out")
     args = ap.parse_args()
     sys.path.insert(0, str(find_shared(args.shared) / "reference"))
     import metrics as M  # noqa: E402  (the reference implementation)
@@ -257,8 +260,13 @@ def main():
         evaluate=evaluate_cases(M, rng),
     )
     out = Path(args.out)
+    text = json.dumps(doc, separators=(",", ":")) + "\n"
+    if args.check:
+        same = out.is_file() and out.read_text() == text
+        print(f"{out}: {'up to date' if same else 'differs from the reference output'}")
+        sys.exit(0 if same else 1)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+    out.write_text(text)
     print(f"wrote {out} ({out.stat().st_size} bytes)")
 
 

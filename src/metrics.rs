@@ -353,7 +353,9 @@ pub struct FrameRecord {
     pub novelty: f32,
     /// Whether the detector flagged the frame novel.
     pub novel: bool,
-    /// The frame's feature vector (`feat` of the model); may be empty when ACC_OOD is not wanted.
+    /// The frame's feature vector (`feat` of the model). Only frames whose truth is novel or
+    /// that are flagged novel need one (the ACC_OOD variants cluster those); leave it empty
+    /// elsewhere to save memory, or everywhere when ACC_OOD is not wanted.
     #[serde(default)]
     pub feat: Vec<f32>,
     /// Pseudo-class the online clusterer gave a flagged frame (0..M), if any.

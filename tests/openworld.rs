@@ -309,3 +309,34 @@ fn streaming_memory_is_bounded_on_long_streams() {
     }
     assert_eq!(sc.buffered(), 70);
 }
+
+#[test]
+fn streaming_is_deterministic_for_a_seed() {
+    let centres: Vec<Vec<f32>> = vec![vec![0.0, 0.0], vec![6.0, 0.0], vec![0.0, 6.0]];
+    let s = stream(&centres, &[(0, 40), (1, 40), (2, 40), (1, 20)], 4);
+    let cfg = ClusterConfig {
+        m: 3,
+        warmup: 8,
+        refit_every: 16,
+        ..Default::default()
+    };
+    let run = || {
+        let mut sc = StreamingClusterer::new(&cfg, 2);
+        s.iter().map(|(_, x)| sc.assign(x)).collect::<Vec<_>>()
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn detector_and_cluster_config_round_trip_through_serde() {
+    let d = NoveltyDetector {
+        kind: ScoreKind::MaxLogit,
+        threshold: -3.5,
+    };
+    let json = serde_json::to_string(&d).unwrap();
+    assert_eq!(serde_json::from_str::<NoveltyDetector>(&json).unwrap(), d);
+    // missing knobs take their defaults
+    let c: ClusterConfig = serde_json::from_str(r#"{"m": 8}"#).unwrap();
+    assert_eq!(c.m, 8);
+    assert_eq!(c.memory, ClusterConfig::default().memory);
+}
