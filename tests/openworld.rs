@@ -340,3 +340,44 @@ fn detector_and_cluster_config_round_trip_through_serde() {
     assert_eq!(c.m, 8);
     assert_eq!(c.memory, ClusterConfig::default().memory);
 }
+
+#[test]
+fn streaming_gives_a_late_class_its_own_id() {
+    let dim = 4;
+    let centres: Vec<Vec<f32>> = (0..3)
+        .map(|c| (0..dim).map(|d| if d == c { 10.0 } else { 0.0 }).collect())
+        .collect();
+    let cfg = ClusterConfig {
+        m: 3,
+        memory: 64,
+        recent: 32,
+        warmup: 16,
+        refit_every: 32,
+        n_init: 3,
+        ..Default::default()
+    };
+    let mut sc = StreamingClusterer::new(&cfg, dim);
+    // a long history of two classes, then a third one appears
+    let history: Vec<(usize, usize)> = (0..20).flat_map(|_| [(0, 50), (1, 50)]).collect();
+    let mut last_ids = vec![Vec::new(); 3];
+    for (c, x) in stream(&centres, &history, 6) {
+        let id = sc.assign(&x);
+        last_ids[c].push(id);
+    }
+    let late = stream(&centres, &[(2, 150), (0, 40), (1, 40)], 7);
+    let mut ids_of = vec![Vec::new(); 3];
+    for (i, (c, x)) in late.iter().enumerate() {
+        let id = sc.assign(x);
+        // judge the third class once the ring has had time to hold it and a re-fit ran
+        if i >= 80 {
+            ids_of[*c].push(id);
+        }
+    }
+    let (c_id, c_share) = majority(&ids_of[2], 3);
+    assert!(c_share >= 0.95, "late class purity {c_share}");
+    for old in [0, 1] {
+        let (id, share) = majority(&ids_of[old], 3);
+        assert!(share >= 0.95, "class {old} purity {share}");
+        assert_ne!(id, c_id, "late class shares an id with class {old}");
+    }
+}
