@@ -292,6 +292,11 @@ impl<R: Read + Seek> BagReader<R> {
                     self.salvage_truncated();
                     return;
                 }
+                Some(Err(mcap::McapError::BadMagic)) => {
+                    let err = self.damage(0, "start magic", "not an MCAP file".to_string());
+                    self.fail(err);
+                    return;
+                }
                 Some(Err(e)) => {
                     let err = self.damage(self.offset, "top-level record", e.to_string());
                     self.fail(err);
@@ -419,6 +424,16 @@ impl<R: Read + Seek> BagReader<R> {
             let err = Error::io(&self.path, e);
             self.fail(err);
             return;
+        }
+        if rest.is_empty() {
+            if let Ok(len) = self.file.seek(SeekFrom::End(0)) {
+                if len < mcap::MAGIC.len() as u64 {
+                    let reason = format!("file is {len} bytes, shorter than the MCAP magic");
+                    let err = self.damage(0, "start magic", reason);
+                    self.fail(err);
+                    return;
+                }
+            }
         }
         let opcode = rest.first().copied();
         if opcode == Some(op::CHUNK) {

@@ -369,7 +369,12 @@ fn truncated_bag_yields_complete_messages_then_says_where() {
     std::fs::write(&q, b"\x89MC").unwrap();
     let (ok, err, _) = read_damaged(&q);
     assert!(ok.is_empty());
-    assert!(matches!(err, Error::BagDamaged { .. }), "{err}");
+    assert!(matches!(err, Error::BagDamaged { offset: 0, .. }), "{err}");
+    // Neither is a file that does not start with the magic.
+    std::fs::write(&q, b"not an mcap file at all").unwrap();
+    let (ok, err, _) = read_damaged(&q);
+    assert!(ok.is_empty());
+    assert!(matches!(err, Error::BagDamaged { offset: 0, .. }), "{err}");
 }
 
 #[test]
