@@ -18,6 +18,8 @@ pub mod model;
 pub mod msg;
 pub mod openworld;
 pub mod plot;
+pub mod replay;
+pub mod report;
 pub mod ros;
 pub mod stream;
 pub mod train;

@@ -1,10 +1,129 @@
-//! `owas eval`.
+//! `owas eval`: the paper's protocol in one command.
+//!
+//! The test takes (split `test` in the bags' metadata; every bag when none states a split) are
+//! run through the replay's code, i.e. the same online [`crate::stream::Pipeline`] the node
+//! runs, take after take, without writing output bags. One implementation serves the replay,
+//! the node and the evaluation, so the numbers are the ones a robot gets with the same config.
+//! The metrics then cover the closed-set test (arg-max over the known classes on known-class
+//! frames), the open-set test (novel frames read as "unknown"), segmental F1, AUROC, and the
+//! OOD test with K-means, M = the number of novel classes, on the novel frames (oracle) and on
+//! the flagged frames (end-to-end). `--hop` trades the node's latency setting for speed:
+//! `--hop` equal to the window decides every frame from one non-overlapping window.
+
+use std::path::PathBuf;
+
+use crate::config::RuntimeConfig;
+use crate::metrics::TABLE_HEADER;
+use crate::replay::{replay_bags, test_bags, ReplayOptions, Runtime};
+use crate::report;
+use crate::train::find_bags;
 
 /// Arguments of `owas eval`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Model file (overrides `model:` of the config).
+    #[arg(long, short)]
+    pub model: Option<PathBuf>,
+    /// Folder of bags (searched recursively); its test-split takes are evaluated.
+    #[arg(long, short)]
+    pub data: PathBuf,
+    /// Runtime config (YAML); defaults apply without it.
+    #[arg(long, short)]
+    pub config: Option<PathBuf>,
+    /// Folder for report.json, report.md and plots/.
+    #[arg(long, short, default_value = "eval_out")]
+    pub out: PathBuf,
+    /// Evaluate every bag, not only the test split.
+    #[arg(long)]
+    pub all: bool,
+    /// Override the pipeline window (frames).
+    #[arg(long)]
+    pub window: Option<usize>,
+    /// Override the pipeline hop (frames between inferences).
+    #[arg(long)]
+    pub hop: Option<usize>,
+    /// Override the novelty threshold.
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// Do not draw plots.
+    #[arg(long)]
+    pub no_plots: bool,
+}
 
 /// Runs `owas eval`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`owas eval` is not available in this build")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let mut cfg = match &args.config {
+        Some(p) => RuntimeConfig::from_file(p)?,
+        None => RuntimeConfig::default(),
+    };
+    if let Some(w) = args.window {
+        cfg.pipeline.window = w;
+    }
+    if let Some(h) = args.hop {
+        cfg.pipeline.hop = h;
+    }
+    if let Some(t) = args.threshold {
+        cfg.novelty.threshold = Some(t);
+    }
+    cfg.validate()?;
+    let rt = Runtime::load(&cfg, args.model.as_deref())?;
+    let all = find_bags(std::slice::from_ref(&args.data))?;
+    let bags = if args.all {
+        all.clone()
+    } else {
+        test_bags(&all)?
+    };
+    if bags.is_empty() {
+        anyhow::bail!(
+            "no test bags under {} ({} bags in all; --all evaluates every bag)",
+            args.data.display(),
+            all.len()
+        );
+    }
+    tracing::info!(bags = bags.len(), "evaluating");
+    let opts = ReplayOptions {
+        out_dir: None,
+        keep_features: true,
+        progress: true,
+    };
+    let results = replay_bags(&rt, &bags, &opts)?;
+    let points = if args.no_plots {
+        0
+    } else {
+        report::DEFAULT_TSNE_POINTS
+    };
+    let rep = if args.no_plots {
+        let r = report::build(&rt, &results)?;
+        std::fs::create_dir_all(&args.out)?;
+        report::write_json(&args.out.join("report.json"), &r)?;
+        std::fs::write(args.out.join("report.md"), report::markdown(&r, &[]))?;
+        r
+    } else {
+        report::write_all(&args.out, &rt, &results, points)?
+    };
+    let Some(m) = &rep.metrics else {
+        anyhow::bail!("the test bags carry no ground truth (/owas/labels): nothing to evaluate");
+    };
+    let name = rt
+        .model_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    println!(
+        "{} test sequences, {} labelled frames ({} known, {} novel)",
+        rep.sequences.len(),
+        m.frames,
+        m.known_frames,
+        m.novel_frames
+    );
+    println!("model | {TABLE_HEADER}");
+    println!("{name} | {}", m.table_row());
+    println!(
+        "edit {:.2}; ACC_OOD end-to-end {}; h end-to-end {}",
+        m.edit,
+        m.acc_ood_e2e.map_or("-".into(), |v| format!("{v:.2}")),
+        m.h_score_e2e.map_or("-".into(), |v| format!("{v:.2}"))
+    );
+    println!("report in {}", args.out.join("report.md").display());
+    Ok(())
 }

@@ -1,10 +1,81 @@
-//! `owas replay`.
+//! `owas replay`: the online pipeline over bags, with output bags, a summary and, when the bags
+//! carry ground truth, an evaluation report with plots.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::config::RuntimeConfig;
+use crate::replay::{replay_bags, ReplayOptions, Runtime};
+use crate::report;
+use crate::train::find_bags;
 
 /// Arguments of `owas replay`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Bags, or folders searched recursively for `*.mcap`, replayed in sorted order.
+    #[arg(required = true, value_name = "BAG_OR_DIR")]
+    pub inputs: Vec<PathBuf>,
+    /// Model file (overrides `model:` of the config).
+    #[arg(long, short)]
+    pub model: Option<PathBuf>,
+    /// Runtime config (YAML, see config/bimacs.yaml); defaults apply without it.
+    #[arg(long, short)]
+    pub config: Option<PathBuf>,
+    /// Output folder: one output bag per input (inputs copied, plus /owas/actions and
+    /// /owas/segments), report.json, report.md and plots/.
+    #[arg(long, short, default_value = "replay_out")]
+    pub out: PathBuf,
+    /// Also write one CSV row per frame to this file.
+    #[arg(long, value_name = "frames.csv")]
+    pub export_frames: Option<PathBuf>,
+    /// Override the novelty threshold (novel iff score > threshold).
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// Do not draw plots (the report is still written).
+    #[arg(long)]
+    pub no_plots: bool,
+    /// Most points in the t-SNE plot.
+    #[arg(long, default_value_t = report::DEFAULT_TSNE_POINTS)]
+    pub tsne_points: usize,
+}
 
 /// Runs `owas replay`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`owas replay` is not available in this build")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let mut cfg = match &args.config {
+        Some(p) => RuntimeConfig::from_file(p)?,
+        None => RuntimeConfig::default(),
+    };
+    if let Some(t) = args.threshold {
+        cfg.novelty.threshold = Some(t);
+    }
+    let rt = Runtime::load(&cfg, args.model.as_deref())?;
+    let bags = find_bags(&args.inputs)?;
+    if bags.is_empty() {
+        anyhow::bail!("no *.mcap bags in {:?}", args.inputs);
+    }
+    let opts = ReplayOptions {
+        out_dir: Some(args.out.clone()),
+        keep_features: true,
+        progress: true,
+    };
+    let results = replay_bags(&rt, &bags, &opts)?;
+    if let Some(csv) = &args.export_frames {
+        report::write_frames_csv(csv, &rt, &results)
+            .with_context(|| format!("exporting frames to {}", csv.display()))?;
+    }
+    let points = if args.no_plots { 0 } else { args.tsne_points };
+    let rep = if args.no_plots {
+        let r = report::build(&rt, &results)?;
+        report::write_json(&args.out.join("report.json"), &r)?;
+        let md = args.out.join("report.md");
+        std::fs::write(&md, report::markdown(&r, &[]))
+            .with_context(|| format!("writing {}", md.display()))?;
+        r
+    } else {
+        report::write_all(&args.out, &rt, &results, points)?
+    };
+    print!("{}", report::summary(&rep));
+    println!("outputs in {}", args.out.display());
+    Ok(())
 }

@@ -1,0 +1,829 @@
+//! Evaluation reports of a replay (or `owas eval`): `report.json`, `report.md`, PNG plots and
+//! the per-frame export `frames.csv`.
+//!
+//! Every number in the report comes from [`crate::metrics::evaluate`] over the replayed
+//! frames, with ACC_OOD's K-means using M = the number of novel classes the model was trained
+//! without (the paper's protocol). `report.json` holds only deterministic values (no times, no
+//! output paths), so two runs over the same input give the same bytes; the plots are drawn
+//! only when ground truth is present.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::metrics::{self, EvalConfig, Report, SequenceRecords, TABLE_HEADER, UNKNOWN};
+use crate::openworld::{ClusterConfig, NoveltyDetector};
+use crate::plot::{self, Lane, ScatterGroup};
+use crate::replay::{Runtime, SequenceResult};
+use crate::stream::{PipelineConfig, RejectCounts};
+
+/// Most points the t-SNE plot embeds (a stratified subsample of the labelled frames).
+pub const DEFAULT_TSNE_POINTS: usize = 1500;
+
+/// The model behind a report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelInfo {
+    /// Model file as given.
+    pub path: String,
+    /// Layout name.
+    pub layout: String,
+    /// Output (known) class names in model order.
+    pub classes: Vec<String>,
+    /// Novel class names.
+    pub novel_classes: Vec<String>,
+    /// Novelty decision in effect.
+    pub detector: NoveltyDetector,
+    /// ID recall the model's threshold was calibrated for.
+    pub calibration_recall: Option<f64>,
+}
+
+/// What happened in one replayed sequence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SequenceSummary {
+    /// Sequence name.
+    pub name: String,
+    /// Input bag as given.
+    pub bag: String,
+    /// File name of the output bag, when written (in the output folder).
+    pub output_bag: Option<String>,
+    /// Split from the bag's metadata.
+    pub split: Option<String>,
+    /// Decided frames.
+    pub frames: usize,
+    /// Frames with ground truth.
+    pub labelled_frames: usize,
+    /// Frames flagged novel.
+    pub flagged_frames: usize,
+    /// Closed segments.
+    pub segments: usize,
+    /// `/owas/actions` messages.
+    pub action_messages: usize,
+    /// Open-set frame accuracy of this sequence (percent), with ground truth.
+    pub acc_open: Option<f64>,
+    /// Assembly and label-matching counts.
+    pub rejects: RejectCounts,
+    /// Messages that did not decode.
+    pub undecodable_messages: u64,
+    /// Messages of other topics or types.
+    pub other_messages: u64,
+    /// Messages fed out of log-time order.
+    pub out_of_order_messages: u64,
+}
+
+/// Sums over all sequences.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Totals {
+    /// Bags replayed.
+    pub bags: usize,
+    /// Decided frames.
+    pub frames: usize,
+    /// Frames with ground truth.
+    pub labelled_frames: usize,
+    /// Frames flagged novel.
+    pub flagged_frames: usize,
+    /// Closed segments.
+    pub segments: usize,
+    /// `/owas/actions` messages.
+    pub action_messages: usize,
+    /// Assembly and label-matching counts.
+    pub rejects: RejectCounts,
+    /// Messages that did not decode.
+    pub undecodable_messages: u64,
+    /// Messages of other topics or types.
+    pub other_messages: u64,
+}
+
+/// Frame counts of truth classes (rows) against predictions (columns).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Confusion {
+    /// Truth class names (layout classes that occur).
+    pub rows: Vec<String>,
+    /// Prediction names: the model's classes, then `novel-j` for each pseudo-class.
+    pub cols: Vec<String>,
+    /// `counts[row][col]`.
+    pub counts: Vec<Vec<u64>>,
+}
+
+/// The whole report (`report.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Program and version.
+    pub tool: String,
+    /// The model.
+    pub model: ModelInfo,
+    /// Pipeline settings.
+    pub pipeline: PipelineConfig,
+    /// Online clusterer settings (`m` resolved).
+    pub cluster: ClusterConfig,
+    /// Settings of the metrics (K-means M, seed, restarts).
+    pub eval: EvalConfig,
+    /// Per-sequence summaries, in replay order.
+    pub sequences: Vec<SequenceSummary>,
+    /// Sums.
+    pub totals: Totals,
+    /// Every metric of the protocol; `None` without ground truth.
+    pub metrics: Option<Report>,
+    /// Confusion counts; `None` without ground truth.
+    pub confusion: Option<Confusion>,
+}
+
+/// Metric settings for `rt`'s model: M = its number of novel classes.
+pub fn eval_config(rt: &Runtime) -> EvalConfig {
+    EvalConfig {
+        m: (!rt.classes.novel.is_empty()).then_some(rt.classes.novel.len()),
+        ..EvalConfig::default()
+    }
+}
+
+/// Open-set label sequences (truth, prediction) of one sequence, as the metrics read them.
+fn open_labels(rt: &Runtime, r: &SequenceResult) -> (Vec<i64>, Vec<i64>) {
+    r.frames
+        .iter()
+        .map(|f| {
+            let t = if f.truth >= 0 && rt.classes.novel.contains(&(f.truth as usize)) {
+                UNKNOWN
+            } else {
+                f.truth
+            };
+            let p = if f.novel {
+                UNKNOWN
+            } else {
+                rt.classes.known.get(f.closed_set).map_or(-3, |&c| c as i64)
+            };
+            (t, p)
+        })
+        .unzip()
+}
+
+/// Builds the report of a replay (metrics only when some sequence has ground truth).
+pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
+    let layout = &rt.layout;
+    let eval = eval_config(rt);
+    let mut totals = Totals {
+        bags: results.len(),
+        ..Totals::default()
+    };
+    let mut sequences = Vec::with_capacity(results.len());
+    for r in results {
+        let labelled = r.frames.iter().filter(|f| f.truth >= 0).count();
+        let flagged = r.frames.iter().filter(|f| f.novel).count();
+        let acc_open = if labelled > 0 {
+            let (t, p) = open_labels(rt, r);
+            Some(metrics::frame_accuracy(&[p], &[t])?)
+        } else {
+            None
+        };
+        totals.frames += r.frames.len();
+        totals.labelled_frames += labelled;
+        totals.flagged_frames += flagged;
+        totals.segments += r.segments;
+        totals.action_messages += r.action_messages;
+        totals.rejects.add(&r.rejects);
+        totals.undecodable_messages += r.undecodable_messages;
+        totals.other_messages += r.other_messages;
+        sequences.push(SequenceSummary {
+            name: r.name.clone(),
+            bag: r.bag.display().to_string(),
+            output_bag: r
+                .output_bag
+                .as_ref()
+                .and_then(|p| p.file_name())
+                .map(|s| s.to_string_lossy().into_owned()),
+            split: r.split.map(|s| s.as_str().to_string()),
+            frames: r.frames.len(),
+            labelled_frames: labelled,
+            flagged_frames: flagged,
+            segments: r.segments,
+            action_messages: r.action_messages,
+            acc_open,
+            rejects: r.rejects.clone(),
+            undecodable_messages: r.undecodable_messages,
+            other_messages: r.other_messages,
+            out_of_order_messages: r.out_of_order_messages,
+        });
+    }
+    let with_truth: Vec<&SequenceResult> = results.iter().filter(|r| r.has_truth()).collect();
+    let (metrics, confusion) = if with_truth.is_empty() {
+        (None, None)
+    } else {
+        let feat_dim = rt.meta.model.feat_dim();
+        let records: Vec<SequenceRecords> =
+            with_truth.iter().map(|r| r.records(feat_dim)).collect();
+        let report = metrics::evaluate(&records, &rt.classes, &eval)?;
+        // Confusion: truth classes that occur × model classes and pseudo-classes.
+        let m = rt.cluster.m;
+        let k = rt.class_names.len();
+        let mut cols = rt.class_names.clone();
+        cols.extend((0..m).map(|j| format!("novel-{j}")));
+        let mut counts = vec![vec![0u64; k + m]; layout.num_classes()];
+        for r in &with_truth {
+            for f in r.frames.iter().filter(|f| f.truth >= 0) {
+                let col = if f.novel {
+                    k + (f.pseudo_class.max(0) as usize).min(m.saturating_sub(1))
+                } else {
+                    f.closed_set.min(k.saturating_sub(1))
+                };
+                if let Some(row) = counts.get_mut(f.truth as usize) {
+                    row[col] += 1;
+                }
+            }
+        }
+        let present: Vec<usize> = (0..layout.num_classes())
+            .filter(|&c| counts[c].iter().any(|&n| n > 0))
+            .collect();
+        let confusion = Confusion {
+            rows: present
+                .iter()
+                .map(|&c| layout.class_names[c].clone())
+                .collect(),
+            cols,
+            counts: present.iter().map(|&c| counts[c].clone()).collect(),
+        };
+        (Some(report), Some(confusion))
+    };
+    Ok(EvalReport {
+        tool: concat!("owas ", env!("CARGO_PKG_VERSION")).to_string(),
+        model: ModelInfo {
+            path: rt.model_path.display().to_string(),
+            layout: layout.name.clone(),
+            classes: rt.class_names.clone(),
+            novel_classes: rt
+                .classes
+                .novel
+                .iter()
+                .map(|&c| layout.class_names[c].clone())
+                .collect(),
+            detector: rt.detector.clone(),
+            calibration_recall: rt.meta.calibration_recall,
+        },
+        pipeline: rt.config.pipeline.clone(),
+        cluster: rt.cluster.clone(),
+        eval,
+        sequences,
+        totals,
+        metrics,
+        confusion,
+    })
+}
+
+/// Writes `report.json` (pretty, trailing newline).
+pub fn write_json(path: &Path, report: &EvalReport) -> Result<()> {
+    let mut s = serde_json::to_string_pretty(report)
+        .map_err(|e| Error::Other(format!("serialising the report: {e}")))?;
+    s.push('\n');
+    std::fs::write(path, s).map_err(|e| Error::io(path, e))
+}
+
+/// Reads a `report.json` back.
+pub fn read_json(path: &Path) -> Result<EvalReport> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Input(format!("{}: {e}", path.display())))
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |v| format!("{v:.2}"))
+}
+
+/// Non-zero fields of a set of counts, `name: n`, in declaration order.
+pub fn nonzero_counts(c: &RejectCounts) -> Vec<(String, u64)> {
+    let v = serde_json::to_value(c).unwrap_or_default();
+    // serde_json keeps declaration order only with its preserve_order feature; sort by the
+    // order of a fixed list instead would duplicate the struct, so names are sorted here.
+    let mut out: Vec<(String, u64)> = v
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| v.as_u64().filter(|&n| n > 0).map(|n| (k.clone(), n)))
+                .collect()
+        })
+        .unwrap_or_default();
+    out.sort();
+    out
+}
+
+/// The input problems of a set of counts (everything except the plain in/out counters).
+fn problems(c: &RejectCounts) -> Vec<(String, u64)> {
+    const PLAIN: [&str; 4] = ["skeletons_in", "objects_in", "frames_out", "objects_paired"];
+    nonzero_counts(c)
+        .into_iter()
+        .filter(|(k, _)| !PLAIN.contains(&k.as_str()))
+        .collect()
+}
+
+/// `report.md`: the Table I row, every metric, the sequences, input problems and the plots.
+pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
+    let mut s = String::new();
+    let m = &report.model;
+    let _ = writeln!(s, "# owas evaluation report\n");
+    let _ = writeln!(
+        s,
+        "- model: `{}` (layout `{}`, {} known classes; novel: {})",
+        m.path,
+        m.layout,
+        m.classes.len(),
+        if m.novel_classes.is_empty() {
+            "none".to_string()
+        } else {
+            m.novel_classes.join(", ")
+        }
+    );
+    let _ = writeln!(
+        s,
+        "- novelty: `{:?}` score, novel iff score > {}",
+        m.detector.kind, m.detector.threshold
+    );
+    let p = &report.pipeline;
+    let _ = writeln!(
+        s,
+        "- pipeline: window {}, hop {}, lookahead {}; online clusterer M = {}",
+        p.window, p.hop, p.lookahead, report.cluster.m
+    );
+    let t = &report.totals;
+    let _ = writeln!(
+        s,
+        "- {} sequences, {} frames ({} labelled, {} flagged novel), {} segments\n",
+        t.bags, t.frames, t.labelled_frames, t.flagged_frames, t.segments
+    );
+    match &report.metrics {
+        Some(r) => {
+            let _ = writeln!(s, "## Table I row (paper's protocol)\n");
+            let cols: Vec<&str> = TABLE_HEADER.split(" | ").collect();
+            let _ = writeln!(s, "| {} |", cols.join(" | "));
+            let _ = writeln!(s, "|{}", " --- |".repeat(cols.len()));
+            let _ = writeln!(s, "| {} |\n", r.table_row());
+            let _ = writeln!(s, "## All metrics\n");
+            let _ = writeln!(s, "| metric | value |\n| --- | --- |");
+            let rows: Vec<(&str, String)> = vec![
+                ("ACC_close (known frames, arg-max)", fmt_opt(r.acc_close)),
+                ("ACC_open", fmt_opt(r.acc_open)),
+                ("F1@10", fmt_opt(Some(r.f1_10))),
+                ("F1@25", fmt_opt(Some(r.f1_25))),
+                ("F1@50", fmt_opt(Some(r.f1_50))),
+                ("edit score", fmt_opt(Some(r.edit))),
+                ("ID recall (known kept known)", fmt_opt(r.id_recall)),
+                ("novel recall (novel flagged)", fmt_opt(r.novel_recall)),
+                ("AUROC", fmt_opt(r.auroc)),
+                ("ACC_OOD oracle (K-means M)", fmt_opt(r.acc_ood)),
+                ("ACC_OOD end-to-end", fmt_opt(r.acc_ood_e2e)),
+                ("ACC_OOD online pseudo-classes", fmt_opt(r.acc_ood_online)),
+                ("h-score (oracle)", fmt_opt(r.h_score)),
+                ("h-score (end-to-end)", fmt_opt(r.h_score_e2e)),
+                ("K-means clusters M", r.clusters.to_string()),
+                ("labelled frames", r.frames.to_string()),
+                (
+                    "known / novel / other frames",
+                    format!(
+                        "{} / {} / {}",
+                        r.known_frames, r.novel_frames, r.other_frames
+                    ),
+                ),
+                ("flagged frames", r.flagged_frames.to_string()),
+            ];
+            for (k, v) in rows {
+                let _ = writeln!(s, "| {k} | {v} |");
+            }
+            s.push('\n');
+        }
+        None => {
+            let _ = writeln!(
+                s,
+                "No ground truth (`/owas/labels`) in the input: no metrics.\n"
+            );
+        }
+    }
+    let _ = writeln!(s, "## Sequences\n");
+    let _ = writeln!(
+        s,
+        "| sequence | split | frames | labelled | flagged | segments | ACC_open | rejected skeletons | undecodable |"
+    );
+    let _ = writeln!(s, "|{}", " --- |".repeat(9));
+    for q in &report.sequences {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            q.name,
+            q.split.as_deref().unwrap_or("-"),
+            q.frames,
+            q.labelled_frames,
+            q.flagged_frames,
+            q.segments,
+            fmt_opt(q.acc_open),
+            q.rejects.skeletons_rejected(),
+            q.undecodable_messages
+        );
+    }
+    s.push('\n');
+    let _ = writeln!(s, "## Input problems\n");
+    let probs = problems(&t.rejects);
+    if probs.is_empty() && t.undecodable_messages == 0 {
+        let _ = writeln!(s, "None.\n");
+    } else {
+        for (k, n) in probs {
+            let _ = writeln!(s, "- {k}: {n}");
+        }
+        if t.undecodable_messages > 0 {
+            let _ = writeln!(s, "- undecodable_messages: {}", t.undecodable_messages);
+        }
+        s.push('\n');
+    }
+    if !plots.is_empty() {
+        let _ = writeln!(s, "## Plots\n");
+        for p in plots {
+            let _ = writeln!(s, "![{p}]({p})");
+        }
+    }
+    s
+}
+
+/// The short stdout summary: frames, segments, rejects and the headline metrics.
+pub fn summary(report: &EvalReport) -> String {
+    let mut s = String::new();
+    let t = &report.totals;
+    let _ = writeln!(
+        s,
+        "replayed {} bag(s): {} frames ({} labelled, {} flagged novel), {} segments, {} action messages",
+        t.bags, t.frames, t.labelled_frames, t.flagged_frames, t.segments, t.action_messages
+    );
+    let r = &t.rejects;
+    let probs = problems(r);
+    if probs.is_empty() && t.undecodable_messages == 0 {
+        let _ = writeln!(
+            s,
+            "input: {} skeletons, {} objects messages, nothing rejected",
+            r.skeletons_in, r.objects_in
+        );
+    } else {
+        let _ = writeln!(
+            s,
+            "input: {} skeletons ({} rejected), {} objects messages ({} rejected), {} undecodable messages",
+            r.skeletons_in,
+            r.skeletons_rejected(),
+            r.objects_in,
+            r.objects_rejected(),
+            t.undecodable_messages
+        );
+        let list: Vec<String> = probs.iter().map(|(k, n)| format!("{k} {n}")).collect();
+        let _ = writeln!(s, "  {}", list.join(", "));
+    }
+    if let Some(m) = &report.metrics {
+        let _ = writeln!(s, "{TABLE_HEADER}");
+        let _ = writeln!(s, "{}", m.table_row());
+        let _ = writeln!(
+            s,
+            "edit {:.2}, ID recall {}, novel recall {}, ACC_OOD e2e {}, online {}",
+            m.edit,
+            fmt_opt(m.id_recall),
+            fmt_opt(m.novel_recall),
+            fmt_opt(m.acc_ood_e2e),
+            fmt_opt(m.acc_ood_online)
+        );
+    }
+    s
+}
+
+#[derive(Serialize)]
+struct CsvRow<'a> {
+    sequence: &'a str,
+    frame: u64,
+    stamp_ns: i64,
+    truth: i64,
+    truth_name: &'a str,
+    prediction: i32,
+    prediction_name: String,
+    closed_set: usize,
+    novel: u8,
+    score: f32,
+    known_confidence: f32,
+    pseudo_class: i32,
+}
+
+/// Column names of `frames.csv`, in order.
+pub const FRAMES_CSV_COLUMNS: [&str; 12] = [
+    "sequence",
+    "frame",
+    "stamp_ns",
+    "truth",
+    "truth_name",
+    "prediction",
+    "prediction_name",
+    "closed_set",
+    "novel",
+    "score",
+    "known_confidence",
+    "pseudo_class",
+];
+
+/// Writes one row per decided frame: sequence, frame (0-based within the sequence), stamp in
+/// ns, truth (layout class id, −1 = none) and its name, the published prediction (label id:
+/// model class, or `C_known + pseudo_class` when novel) and its name, the closed-set arg-max
+/// model class, the novel flag (0/1), the novelty score, the known-class confidence and the
+/// pseudo-class (−1 when known). Floats are written in their shortest exact form.
+pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> Result<()> {
+    let e = |x: csv::Error| Error::Other(format!("writing {}: {x}", path.display()));
+    let mut w = csv::Writer::from_path(path).map_err(e)?;
+    for r in results {
+        for f in &r.frames {
+            let truth_name = if f.truth >= 0 {
+                rt.layout
+                    .class_names
+                    .get(f.truth as usize)
+                    .map_or("", String::as_str)
+            } else {
+                ""
+            };
+            let prediction_name = if f.novel {
+                format!("novel-{}", f.pseudo_class)
+            } else {
+                rt.class_names
+                    .get(f.label_id.max(0) as usize)
+                    .cloned()
+                    .unwrap_or_default()
+            };
+            w.serialize(CsvRow {
+                sequence: &r.name,
+                frame: f.frame,
+                stamp_ns: f.stamp_ns,
+                truth: f.truth,
+                truth_name,
+                prediction: f.label_id,
+                prediction_name,
+                closed_set: f.closed_set,
+                novel: u8::from(f.novel),
+                score: f.score,
+                known_confidence: f.known_confidence,
+                pseudo_class: f.pseudo_class,
+            })
+            .map_err(e)?;
+        }
+    }
+    w.flush().map_err(|x| Error::io(path, x))
+}
+
+/// A file-name-safe version of a sequence name.
+fn file_stem(name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if s.is_empty() {
+        "sequence".into()
+    } else {
+        s
+    }
+}
+
+/// Labelled frames with features, stratified by truth class: at most `max_points` in all,
+/// evenly spaced within each class. Returns `(truth, feature)` pairs.
+fn tsne_sample<'a>(
+    results: &'a [SequenceResult],
+    feat_dim: usize,
+    max_points: usize,
+) -> Vec<(usize, &'a [f32])> {
+    let mut by_class: std::collections::BTreeMap<usize, Vec<&'a [f32]>> = Default::default();
+    for r in results {
+        let mut feats = r.features.chunks(feat_dim.max(1));
+        for f in r.frames.iter().filter(|f| f.truth >= 0) {
+            if r.features.is_empty() {
+                break;
+            }
+            if let Some(v) = feats.next() {
+                by_class.entry(f.truth as usize).or_default().push(v);
+            }
+        }
+    }
+    let groups = by_class.len().max(1);
+    let mut quota = max_points / groups;
+    // Hand what small classes leave unused to the larger ones.
+    let small: usize = by_class
+        .values()
+        .filter(|v| v.len() < quota)
+        .map(|v| quota - v.len())
+        .sum();
+    let large = by_class
+        .values()
+        .filter(|v| v.len() >= quota)
+        .count()
+        .max(1);
+    quota += small / large;
+    let mut out = Vec::new();
+    for (c, v) in by_class {
+        let take = v.len().min(quota);
+        for i in 0..take {
+            out.push((c, v[i * v.len() / take]));
+        }
+    }
+    out
+}
+
+/// 2-D Barnes–Hut t-SNE (`bhtsne`) of the points, seeded so the picture is reproducible up to
+/// floating-point summation order. `None` when there are too few points.
+fn tsne(points: &[&[f32]]) -> Option<Vec<(f64, f64)>> {
+    let n = points.len();
+    if n < 40 {
+        return None;
+    }
+    let perplexity = 30f32.min(((n - 1) / 3) as f32 - 1.0);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let normal = Normal::new(0.0f32, 1e-4).ok()?;
+    let init: Vec<f32> = (0..2 * n).map(|_| normal.sample(&mut rng)).collect();
+    let run = || {
+        let mut t = bhtsne::tSNE::<f32, &[f32], 2>::new(points);
+        t.perplexity(perplexity)
+            .epochs(500)
+            .initial_embedding(init)
+            .barnes_hut(0.5, |a, b| {
+                a.iter()
+                    .zip(b.iter())
+                    .map(|(x, y)| (x - y) * (x - y))
+                    .sum::<f32>()
+                    .sqrt()
+            });
+        t.embedding()
+    };
+    // bhtsne asserts on parameters it dislikes; a plot is not worth aborting the report.
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
+        Ok(y) => Some(y.chunks(2).map(|p| (p[0] as f64, p[1] as f64)).collect()),
+        Err(_) => {
+            tracing::warn!("t-SNE failed; no feature plot");
+            None
+        }
+    }
+}
+
+/// Draws the plots of a report with ground truth into `dir`: `confusion.png`, `tsne.png`,
+/// `novelty.png` and `timeline/<sequence>.png`. Returns the paths relative to `dir`.
+pub fn write_plots(
+    dir: &Path,
+    rt: &Runtime,
+    results: &[SequenceResult],
+    report: &EvalReport,
+    max_tsne_points: usize,
+) -> Result<Vec<String>> {
+    let Some(conf) = &report.confusion else {
+        return Ok(Vec::new());
+    };
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let layout = &rt.layout;
+    let mut out = Vec::new();
+
+    plot::confusion_matrix(
+        &dir.join("confusion.png"),
+        "Confusion (frames)",
+        &conf.rows,
+        &conf.cols,
+        &conf.counts,
+    )?;
+    out.push("confusion.png".to_string());
+
+    // Novelty score distributions: ID frames against each novel class.
+    let with_truth: Vec<&SequenceResult> = results.iter().filter(|r| r.has_truth()).collect();
+    let frames = || {
+        with_truth
+            .iter()
+            .flat_map(|r| r.frames.iter())
+            .filter(|f| f.truth >= 0)
+    };
+    let mut groups = vec![(
+        "ID (known classes)".to_string(),
+        frames()
+            .filter(|f| rt.classes.known.contains(&(f.truth as usize)))
+            .map(|f| f.score)
+            .collect::<Vec<f32>>(),
+    )];
+    for &c in &rt.classes.novel {
+        let v: Vec<f32> = frames()
+            .filter(|f| f.truth as usize == c)
+            .map(|f| f.score)
+            .collect();
+        if !v.is_empty() {
+            groups.push((format!("novel: {}", layout.class_names[c]), v));
+        }
+    }
+    plot::histograms(
+        &dir.join("novelty.png"),
+        &format!("Novelty score ({:?})", rt.detector.kind),
+        "novelty score",
+        &groups,
+        Some(("threshold".to_string(), rt.detector.threshold as f64)),
+        40,
+    )?;
+    out.push("novelty.png".to_string());
+
+    // t-SNE of the decoder features, coloured by truth class.
+    let feat_dim = rt.meta.model.feat_dim();
+    let sample = tsne_sample(results, feat_dim, max_tsne_points);
+    let pts: Vec<&[f32]> = sample.iter().map(|s| s.1).collect();
+    if let Some(y) = tsne(&pts) {
+        // The sample comes grouped by class, so each class is one run.
+        let mut groups: Vec<ScatterGroup> = Vec::new();
+        let mut last = None;
+        for (&(c, _), p) in sample.iter().zip(y) {
+            if last != Some(c) {
+                last = Some(c);
+                let novel = rt.classes.novel.contains(&c);
+                groups.push(ScatterGroup {
+                    name: if novel {
+                        format!("novel ({})", layout.class_names[c])
+                    } else {
+                        layout.class_names[c].clone()
+                    },
+                    colour: plot::class_colour(c),
+                    highlight: novel,
+                    points: Vec::new(),
+                });
+            }
+            if let Some(g) = groups.last_mut() {
+                g.points.push(p);
+            }
+        }
+        plot::scatter(
+            &dir.join("tsne.png"),
+            &format!("t-SNE of frame features ({} frames)", pts.len()),
+            &groups,
+        )?;
+        out.push("tsne.png".to_string());
+    }
+
+    // Timelines: truth above prediction; predictions in the truth's colours (novel frames by
+    // pseudo-class in shades of grey).
+    let tdir = dir.join("timeline");
+    std::fs::create_dir_all(&tdir).map_err(|e| Error::io(&tdir, e))?;
+    let nc = layout.num_classes();
+    let mut names = layout.class_names.clone();
+    let mut colours: Vec<_> = (0..nc).map(plot::class_colour).collect();
+    for j in 0..rt.cluster.m {
+        names.push(format!("novel-{j}"));
+        let g = (40 + (j * 160) / rt.cluster.m.max(1)) as u8;
+        colours.push(plotters::style::RGBColor(g, g, g));
+    }
+    let mut used_stems = std::collections::BTreeSet::new();
+    for r in &with_truth {
+        let truth = Lane {
+            name: "truth".into(),
+            labels: r
+                .frames
+                .iter()
+                .map(|f| (f.truth >= 0).then_some(f.truth as usize))
+                .collect(),
+        };
+        let pred = Lane {
+            name: "prediction".into(),
+            labels: r
+                .frames
+                .iter()
+                .map(|f| {
+                    if f.novel {
+                        Some(
+                            nc + (f.pseudo_class.max(0) as usize)
+                                .min(rt.cluster.m.saturating_sub(1)),
+                        )
+                    } else {
+                        rt.classes.known.get(f.closed_set).copied()
+                    }
+                })
+                .collect(),
+        };
+        let mut stem = file_stem(&r.name);
+        while !used_stems.insert(stem.clone()) {
+            stem.push('_');
+        }
+        let rel = format!("timeline/{stem}.png");
+        plot::timeline(&dir.join(&rel), &r.name, &[truth, pred], &names, &colours)?;
+        out.push(rel);
+    }
+    Ok(out)
+}
+
+/// Writes `report.json`, `report.md` and (with ground truth) the plots under `plots/` into
+/// `dir`; returns the report.
+pub fn write_all(
+    dir: &Path,
+    rt: &Runtime,
+    results: &[SequenceResult],
+    max_tsne_points: usize,
+) -> Result<EvalReport> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let report = build(rt, results)?;
+    write_json(&dir.join("report.json"), &report)?;
+    let plots: Vec<String> = if report.metrics.is_some() {
+        write_plots(&dir.join("plots"), rt, results, &report, max_tsne_points)?
+            .into_iter()
+            .map(|p| format!("plots/{p}"))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let md: PathBuf = dir.join("report.md");
+    std::fs::write(&md, markdown(&report, &plots)).map_err(|e| Error::io(&md, e))?;
+    Ok(report)
+}
