@@ -862,3 +862,53 @@ fn imported_takes_assemble_cleanly() {
         }
     }
 }
+
+#[test]
+fn cli_imports_kit_and_h2o_into_split_folders() {
+    let cases = [
+        (
+            "kit",
+            kit_root(),
+            vec![
+                "test/subject_1_task_1_k_cooking_take_0_r.mcap",
+                "test/subject_1_task_1_k_cooking_take_0_l.mcap",
+            ],
+        ),
+        ("h2o", h2o_root(), vec!["train/subject1_h1_0.mcap"]),
+    ];
+    for (format, src, bags) in cases {
+        let out = tempfile::tempdir().unwrap();
+        let run = std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
+            .args(["import", format])
+            .arg(&src)
+            .arg("--out")
+            .arg(out.path())
+            .env("OWAS_LOG", "warn")
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "{format}: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        for bag in bags {
+            let take = owas::bag::read_take(&out.path().join(bag)).unwrap();
+            assert!(
+                !take.skeletons.is_empty() && take.labels.len() == take.skeletons.len(),
+                "{bag}"
+            );
+            assert_eq!(take.meta.get("format").map(String::as_str), Some(format));
+        }
+    }
+    // --flat puts everything in OUT itself.
+    let out = tempfile::tempdir().unwrap();
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
+        .args(["import", "h2o", "--flat"])
+        .arg(h2o_root())
+        .arg("--out")
+        .arg(out.path())
+        .output()
+        .unwrap();
+    assert!(run.status.success());
+    assert!(out.path().join("subject1_h1_0.mcap").is_file());
+}

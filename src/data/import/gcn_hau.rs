@@ -49,10 +49,7 @@ pub fn for_each_take(src: &Path, sink: &mut dyn FnMut(Take) -> Result<()>) -> Re
                 n += 1;
             }
             Some("npz") => {
-                for take in read_npz(&layout, &f)? {
-                    sink(take)?;
-                    n += 1;
-                }
+                n += read_npz(&layout, &f, sink)?;
             }
             _ => {}
         }
@@ -173,12 +170,47 @@ pub fn read_test_json(layout: &Layout, path: &Path) -> Result<Take> {
     Ok(take)
 }
 
-/// Reads all windows of one train/val npz.
-pub fn read_npz(layout: &Layout, path: &Path) -> Result<Vec<Take>> {
+/// Reads the windows of one train/val npz, handing each to `sink` as soon as it is built (the
+/// arrays are held once; the much larger message form only one window at a time). Returns
+/// the number of windows.
+pub fn read_npz(
+    layout: &Layout,
+    path: &Path,
+    sink: &mut dyn FnMut(Take) -> Result<()>,
+) -> Result<usize> {
+    let v = layout.num_nodes();
+    let (data, label, n, t, c) = load_npz(path, v)?;
+    let stem = path
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("windows");
+    let split = Split::parse(stem);
+    if split.is_none() {
+        tracing::warn!(file = %path.display(), "npz name is not train/val/test: takes get no split");
+    }
+    let dir = path
+        .parent()
+        .and_then(|p| p.file_name())
+        .and_then(|s| s.to_str())
+        .unwrap_or("npz");
+    for i in 0..n {
+        let frames = &data[i * t * v * c..(i + 1) * t * v * c];
+        let mut take = nodes_to_take(layout, path, frames, t, c, &label[i * t..(i + 1) * t])?;
+        take.name = format!("{dir}_{stem}_{i:05}");
+        take.split = split;
+        take.meta.insert("window".into(), i.to_string());
+        sink(take)?;
+    }
+    tracing::debug!(file = %path.display(), windows = n, frames = t, "imported GCN-HAU windows");
+    Ok(n)
+}
+
+/// Flat `data` (`[N, T, V, C]`) and `label` (`[N, T]`) of a GCN-HAU npz, with N, T, C; the
+/// tensors are freed on return so that only one copy of the arrays stays alive.
+fn load_npz(path: &Path, v: usize) -> Result<(Vec<f32>, Vec<i64>, usize, usize, usize)> {
     let arrays = Tensor::read_npz_by_name(path, &["data", "label"])
         .map_err(|e| bad(path, format!("cannot read `data` and `label` arrays: {e}")))?;
     let (data, label) = (&arrays[0], &arrays[1]);
-    let v = layout.num_nodes();
     let shape_err = |what: &str| bad(path, what.to_string());
     // The feeder accepts both (N, T, V, C) and its own (N, C, T, V, M) order.
     let data = match data.dims() {
@@ -219,30 +251,7 @@ pub fn read_npz(layout: &Layout, path: &Path) -> Result<Vec<Take>> {
     let label: Vec<i64> = to_vec(&label, DType::I64)?
         .to_vec1()
         .map_err(|e| bad(path, e.to_string()))?;
-    let stem = path
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .unwrap_or("windows");
-    let split = Split::parse(stem);
-    if split.is_none() {
-        tracing::warn!(file = %path.display(), "npz name is not train/val/test: takes get no split");
-    }
-    let dir = path
-        .parent()
-        .and_then(|p| p.file_name())
-        .and_then(|s| s.to_str())
-        .unwrap_or("npz");
-    let mut takes = Vec::with_capacity(n);
-    for i in 0..n {
-        let frames = &data[i * t * v * c..(i + 1) * t * v * c];
-        let mut take = nodes_to_take(layout, path, frames, t, c, &label[i * t..(i + 1) * t])?;
-        take.name = format!("{dir}_{stem}_{i:05}");
-        take.split = split;
-        take.meta.insert("window".into(), i.to_string());
-        takes.push(take);
-    }
-    tracing::debug!(file = %path.display(), windows = n, frames = t, "imported GCN-HAU windows");
-    Ok(takes)
+    Ok((data, label, n, t, c))
 }
 
 /// Builds a take from `[t, V, c]` node values and per-frame layout class ids.
