@@ -29,6 +29,8 @@ pub enum Error {
     Bag { path: PathBuf, what: String },
     #[error("bag {path} is damaged at byte offset {offset} ({record}): {reason}")]
     BagDamaged { path: PathBuf, offset: u64, record: String, reason: String },
+    #[error("ROS 2: {0}")]
+    Ros(String),
 }
 
 /// Result with the library's [`Error`].
