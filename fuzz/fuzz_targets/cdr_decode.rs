@@ -5,12 +5,12 @@
 use libfuzzer_sys::fuzz_target;
 use owas::msg::{
     cdr, ActionSegment, ActionSegmentation, FrameAction, FrameLabel, Header, Object, Objects,
-    Point, Skeleton, Time,
+    Point, RosMessage, Skeleton, Time,
 };
 
 fn check<M>(data: &[u8])
 where
-    M: serde::Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug,
+    M: RosMessage + std::fmt::Debug,
 {
     if let Ok(m) = cdr::decode::<M>(data) {
         let bytes = cdr::encode(&m).expect("a decoded message must encode");
