@@ -136,8 +136,7 @@ fn gcn_hau_npz_windows_and_splits() {
         label.iter().map(|&l| l as i32).collect::<Vec<_>>()
     );
     let frame: Vec<Vec<f32>> = data.get(7).unwrap().to_vec2().unwrap();
-    for j in 0..12 {
-        let n = &frame[j];
+    for (j, n) in frame.iter().take(12).enumerate() {
         assert!(close(
             train.skeletons[7].positions[j],
             [n[0] as f64, n[1] as f64, n[2] as f64],

@@ -205,9 +205,12 @@ pub fn read_npz(
     Ok(n)
 }
 
-/// Flat `data` (`[N, T, V, C]`) and `label` (`[N, T]`) of a GCN-HAU npz, with N, T, C; the
-/// tensors are freed on return so that only one copy of the arrays stays alive.
-fn load_npz(path: &Path, v: usize) -> Result<(Vec<f32>, Vec<i64>, usize, usize, usize)> {
+/// Flat `data` (`[N, T, V, C]`), flat `label` (`[N, T]`), and N, T, C of a GCN-HAU npz.
+type NpzArrays = (Vec<f32>, Vec<i64>, usize, usize, usize);
+
+/// Reads a GCN-HAU npz into [`NpzArrays`]; the tensors are freed on return so that only one
+/// copy of the arrays stays alive.
+fn load_npz(path: &Path, v: usize) -> Result<NpzArrays> {
     let arrays = Tensor::read_npz_by_name(path, &["data", "label"])
         .map_err(|e| bad(path, format!("cannot read `data` and `label` arrays: {e}")))?;
     let (data, label) = (&arrays[0], &arrays[1]);

@@ -284,7 +284,7 @@ fn expand_labels(
     path: &Path,
     hand: &str,
 ) -> Result<Vec<i64>> {
-    if list.len() < 3 || list.len() % 2 == 0 {
+    if list.len() < 3 || list.len().is_multiple_of(2) {
         return Err(bad(
             path,
             format!(

@@ -134,7 +134,7 @@ pub(crate) fn subdirs(dir: &Path) -> Result<Vec<String>> {
             }
         }
     }
-    out.sort_by(|a, b| natural_key(a).cmp(&natural_key(b)));
+    out.sort_by_key(|a| natural_key(a));
     Ok(out)
 }
 
@@ -205,7 +205,7 @@ mod tests {
     #[test]
     fn natural_order() {
         let mut v = vec!["take_10", "take_2", "take_0"];
-        v.sort_by(|a, b| natural_key(a).cmp(&natural_key(b)));
+        v.sort_by_key(|a| natural_key(a));
         assert_eq!(v, ["take_0", "take_2", "take_10"]);
     }
 
