@@ -1,0 +1,552 @@
+//! `owas replay`: determinism, the per-frame export against the report, output bag contents,
+//! clear errors (wrong layout, missing model, truncated bag) and bad input that is counted.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::Device;
+use owas::bag::{self, BagReader, Decoded};
+use owas::checkpoint::{self, ModelMeta};
+use owas::config::RuntimeConfig;
+use owas::data::synth::{self, SynthConfig};
+use owas::data::{Split, Take};
+use owas::layout::Layout;
+use owas::metrics::{self, ClassSets, FrameRecord, SequenceRecords};
+use owas::model::{Config, Model};
+use owas::msg::Point;
+use owas::openworld::{NoveltyDetector, ScoreKind};
+use owas::replay::{decide_messages, replay_bags, ReplayOptions, Runtime};
+use owas::report;
+use owas::stream::{assemble_take, take_inputs};
+
+fn tempdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("owas-replay-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A tiny random-weight model for `layout` with a given threshold on max-softmax novelty.
+fn tiny_model(dir: &Path, layout: &str, threshold: Option<f32>) -> PathBuf {
+    let l = Layout::by_name(layout).unwrap();
+    let names = l
+        .known_classes()
+        .iter()
+        .map(|&i| l.class_names[i].clone())
+        .collect();
+    let mut c = Config::epgcn(layout, names);
+    c.encoder_widths = [8, 8, 16];
+    c.teu_width = 8;
+    let m = Model::init(&c, &Device::Cpu).unwrap();
+    let mut meta = ModelMeta::new(c);
+    meta.novel_classes = l
+        .novel_classes
+        .iter()
+        .map(|&i| l.class_names[i].clone())
+        .collect();
+    meta.novelty = threshold.map(|t| NoveltyDetector {
+        kind: ScoreKind::MaxSoftmax,
+        threshold: t,
+    });
+    let p = dir.join(format!("{layout}.safetensors"));
+    checkpoint::save(&p, &m, &meta, &[]).unwrap();
+    p
+}
+
+/// Two short synthetic Bimacs takes: the test subject's pouring (with the novel `drink`) and a
+/// training subject's, cut to `frames` frames each.
+fn takes(frames: usize) -> Vec<Take> {
+    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
+    cfg.subjects = 2;
+    cfg.takes_per_task = 1;
+    cfg.tasks = vec!["pouring".into()];
+    cfg.both_hands = false;
+    synth::plan(&cfg)
+        .unwrap()
+        .iter()
+        .map(|s| {
+            let mut t = synth::generate_take(&cfg, s).unwrap();
+            cut(&mut t, frames);
+            t
+        })
+        .collect()
+}
+
+/// Keeps `frames` skeletons (with their objects and labels), centred on the first novel
+/// label when the take has one, so that short takes still hold known and novel frames.
+fn cut(t: &mut Take, frames: usize) {
+    let n = t.skeletons.len();
+    if n <= frames {
+        return;
+    }
+    let novel = Layout::bimacs().novel_classes;
+    let centre = t
+        .labels
+        .iter()
+        .find(|l| l.label_id >= 0 && novel.contains(&(l.label_id as usize)))
+        .map(|l| t.skeletons.partition_point(|s| s.header.stamp < l.stamp))
+        .unwrap_or(0);
+    let start = centre.saturating_sub(frames / 2).min(n - frames);
+    let lo = t.skeletons[start].header.stamp.to_nanos();
+    let hi = t.skeletons[start + frames - 1].header.stamp.to_nanos();
+    t.skeletons = t.skeletons[start..start + frames].to_vec();
+    t.objects
+        .retain(|o| (lo..=hi).contains(&o.header.stamp.to_nanos()));
+    t.labels.retain(|l| (lo..=hi).contains(&l.stamp.to_nanos()));
+}
+
+fn small_config(dir: &Path, threshold: Option<f32>) -> PathBuf {
+    let mut text = String::from(
+        "layout: bimacs\nframe_id: test_cam\npipeline:\n  window: 32\n  hop: 8\ncluster:\n  warmup: 8\n  refit_every: 32\n",
+    );
+    if let Some(t) = threshold {
+        text.push_str(&format!("novelty:\n  threshold: {t}\n"));
+    }
+    let p = dir.join("runtime.yaml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Writes the takes as bags; a median novelty threshold from a first pass so that both
+/// decisions occur with random weights.
+struct Fixture {
+    dir: PathBuf,
+    bags: Vec<PathBuf>,
+    takes: Vec<Take>,
+    model: PathBuf,
+    config: PathBuf,
+}
+
+fn fixture(tag: &str) -> Fixture {
+    let dir = tempdir(tag);
+    let takes = takes(160);
+    let bag_dir = dir.join("bags");
+    std::fs::create_dir_all(&bag_dir).unwrap();
+    let bags: Vec<PathBuf> = takes
+        .iter()
+        .map(|t| {
+            let p = bag_dir.join(format!("{}.mcap", t.name));
+            bag::write_take(&p, t).unwrap();
+            p
+        })
+        .collect();
+    let model = tiny_model(&dir, "bimacs", Some(0.5));
+    // First pass: the scores of this model, for a threshold that splits them.
+    let cfg = RuntimeConfig::from_file(&small_config(&dir, None)).unwrap();
+    let rt = Runtime::load(&cfg, Some(&model)).unwrap();
+    let res = replay_bags(&rt, &bags, &ReplayOptions::default()).unwrap();
+    let mut scores: Vec<f32> = res
+        .iter()
+        .flat_map(|r| r.frames.iter().map(|f| f.score))
+        .collect();
+    scores.sort_by(f32::total_cmp);
+    let median = scores[scores.len() / 2];
+    let config = small_config(&dir, Some(median));
+    Fixture {
+        dir,
+        bags,
+        takes,
+        model,
+        config,
+    }
+}
+
+fn owas() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_owas"))
+}
+
+fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
+    let o = owas()
+        .arg("replay")
+        .args(&f.bags)
+        .arg("--model")
+        .arg(&f.model)
+        .arg("--config")
+        .arg(&f.config)
+        .arg("--out")
+        .arg(out)
+        .arg("--export-frames")
+        .arg(csv)
+        .arg("--tsne-points")
+        .arg("200")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "replay failed: {stderr}");
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn replay_end_to_end() {
+    let f = fixture("e2e");
+    let (a, b) = (f.dir.join("out_a"), f.dir.join("out_b"));
+    let stdout = run_replay(&f, &a, &f.dir.join("a.csv"));
+    run_replay(&f, &b, &f.dir.join("b.csv"));
+
+    // Determinism: every output file byte-identical.
+    let read = |p: PathBuf| std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    for bag in &f.bags {
+        let name = bag.file_name().unwrap();
+        assert_eq!(
+            read(a.join(name)),
+            read(b.join(name)),
+            "output bag {name:?} differs"
+        );
+    }
+    assert_eq!(read(a.join("report.json")), read(b.join("report.json")));
+    assert_eq!(read(f.dir.join("a.csv")), read(f.dir.join("b.csv")));
+
+    // The summary names frames, segments and the headline metrics.
+    assert!(
+        stdout.contains("frames") && stdout.contains("segments"),
+        "{stdout}"
+    );
+    assert!(stdout.contains(metrics::TABLE_HEADER), "{stdout}");
+
+    let rep = report::read_json(&a.join("report.json")).unwrap();
+    let m = rep
+        .metrics
+        .clone()
+        .expect("ground truth present: metrics expected");
+    for p in ["confusion.png", "novelty.png", "tsne.png"] {
+        let bytes = read(a.join("plots").join(p));
+        assert_eq!(&bytes[1..4], b"PNG", "{p} is not a PNG");
+    }
+    assert_eq!(
+        std::fs::read_dir(a.join("plots/timeline")).unwrap().count(),
+        f.bags.len()
+    );
+    let md = std::fs::read_to_string(a.join("report.md")).unwrap();
+    assert!(md.contains(&m.table_row()), "{md}");
+
+    // The per-frame export reproduces the report's metrics through crate::metrics.
+    let layout = Layout::bimacs();
+    let mut rdr = csv::Reader::from_path(f.dir.join("a.csv")).unwrap();
+    let headers: Vec<String> = rdr.headers().unwrap().iter().map(str::to_string).collect();
+    assert_eq!(headers, report::FRAMES_CSV_COLUMNS);
+    let col = |n: &str| headers.iter().position(|h| h == n).unwrap();
+    let mut seqs: Vec<SequenceRecords> = Vec::new();
+    let mut rows = 0usize;
+    for rec in rdr.records() {
+        let rec = rec.unwrap();
+        rows += 1;
+        let name = rec[col("sequence")].to_string();
+        if seqs.last().is_none_or(|s| s.name != name) {
+            seqs.push(SequenceRecords {
+                name,
+                frames: Vec::new(),
+            });
+        }
+        let novel = &rec[col("novel")] == "1";
+        let pseudo: i64 = rec[col("pseudo_class")].parse().unwrap();
+        let prediction: i64 = rec[col("prediction")].parse().unwrap();
+        let closed: usize = rec[col("closed_set")].parse().unwrap();
+        // The published label id is the closed-set class for known frames, C_known + pseudo
+        // for novel ones.
+        let k = layout.known_classes().len() as i64;
+        assert_eq!(prediction, if novel { k + pseudo } else { closed as i64 });
+        seqs.last_mut().unwrap().frames.push(FrameRecord {
+            truth: rec[col("truth")].parse().unwrap(),
+            pred: closed,
+            novelty: rec[col("score")].parse().unwrap(),
+            novel,
+            feat: Vec::new(),
+            pseudo: (pseudo >= 0).then_some(pseudo as usize),
+        });
+    }
+    assert_eq!(rows, rep.totals.frames);
+    let classes = ClassSets::from_layout(&layout);
+    let again = metrics::evaluate(&seqs, &classes, &rep.eval).unwrap();
+    // report.json went through JSON text, whose float parsing may differ in the last ulp.
+    let close = |a: Option<f64>, b: Option<f64>, what: &str| match (a, b) {
+        (Some(a), Some(b)) => assert!((a - b).abs() < 1e-9, "{what}: {a} vs {b}"),
+        (a, b) => assert_eq!(a, b, "{what}"),
+    };
+    close(again.acc_close, m.acc_close, "acc_close");
+    close(again.acc_open, m.acc_open, "acc_open");
+    close(Some(again.f1_10), Some(m.f1_10), "f1_10");
+    close(Some(again.f1_25), Some(m.f1_25), "f1_25");
+    close(Some(again.f1_50), Some(m.f1_50), "f1_50");
+    close(Some(again.edit), Some(m.edit), "edit");
+    close(again.auroc, m.auroc, "auroc");
+    close(again.id_recall, m.id_recall, "id_recall");
+    close(again.novel_recall, m.novel_recall, "novel_recall");
+    close(again.acc_ood_online, m.acc_ood_online, "acc_ood_online");
+    assert_eq!(again.flagged_frames, m.flagged_frames);
+    assert!(
+        m.novel_frames > 0 && m.known_frames > 0,
+        "fixture must hold both: {m:?}"
+    );
+    assert!(
+        m.flagged_frames > 0 && m.flagged_frames < m.frames,
+        "threshold must split: {m:?}"
+    );
+
+    // The output bag holds the inputs and one decision per input frame.
+    let out_bag = a.join(f.bags[0].file_name().unwrap());
+    let take = &f.takes[0];
+    let (mut skel, mut objs, mut labels, mut decided, mut segments) = (0, 0, 0, Vec::new(), 0);
+    let mut reader = BagReader::open(&out_bag).unwrap();
+    assert_eq!(
+        reader.owas_metadata().unwrap().get("name"),
+        Some(&take.name)
+    );
+    for m in reader.by_ref() {
+        match m.unwrap().msg {
+            Decoded::Skeleton(_) => skel += 1,
+            Decoded::Objects(_) => objs += 1,
+            Decoded::Label(_) => labels += 1,
+            Decoded::Actions(a) => {
+                assert_eq!(a.header.frame_id, "test_cam");
+                decided.extend(a.frames)
+            }
+            Decoded::Segment(_) => segments += 1,
+            Decoded::Other { schema } => panic!("unexpected {schema}"),
+        }
+    }
+    assert_eq!(
+        (skel, objs, labels),
+        (take.skeletons.len(), take.objects.len(), take.labels.len())
+    );
+    assert_eq!(decided.len(), rep.sequences[0].frames);
+    assert_eq!(segments, rep.sequences[0].segments);
+    // Frames come out in stamp order, each once.
+    assert!(decided.windows(2).all(|w| w[0].stamp < w[1].stamp));
+
+    // The same messages through the pipeline directly give the same decisions (what the node
+    // parity test builds on); the first bag is the first stream of a fresh pipeline.
+    let cfg = RuntimeConfig::from_file(&f.config).unwrap();
+    let rt = Runtime::load(&cfg, Some(&f.model)).unwrap();
+    let mut p = rt.pipeline().unwrap();
+    let direct: Vec<_> = decide_messages(&mut p, take_inputs(take))
+        .unwrap()
+        .into_iter()
+        .map(|d| d.action)
+        .collect();
+    assert_eq!(direct, decided);
+}
+
+#[test]
+fn labels_match_assemble_take() {
+    let dir = tempdir("labels");
+    let takes = takes(120);
+    let model = tiny_model(&dir, "bimacs", Some(0.5));
+    let mut cfg = RuntimeConfig::default();
+    cfg.pipeline.window = 24;
+    cfg.pipeline.hop = 24;
+    let rt = Runtime::load(&cfg, Some(&model)).unwrap();
+    let layout = Layout::bimacs();
+    for t in &takes {
+        let p = dir.join(format!("{}.mcap", t.name));
+        bag::write_take(&p, t).unwrap();
+        let r = replay_bags(&rt, &[p], &ReplayOptions::default())
+            .unwrap()
+            .remove(0);
+        let asm = assemble_take(&layout, t, &cfg.pipeline.sync).unwrap();
+        let truth: Vec<i64> = r.frames.iter().map(|f| f.truth).collect();
+        assert_eq!(truth, asm.labels, "take {}", t.name);
+        let stamps: Vec<i64> = r.frames.iter().map(|f| f.stamp_ns).collect();
+        let want: Vec<i64> = asm.stamps.iter().map(|s| s.to_nanos()).collect();
+        assert_eq!(stamps, want);
+        assert_eq!(r.rejects, asm.rejects);
+        assert_eq!(r.split, t.split);
+    }
+}
+
+fn replay_err(args: &[&std::ffi::OsStr]) -> String {
+    let o = owas().arg("replay").args(args).output().unwrap();
+    assert!(!o.status.success(), "replay should fail");
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn clear_errors() {
+    let dir = tempdir("errors");
+    let t = &takes(40)[0];
+    let bag = dir.join("take.mcap");
+    bag::write_take(&bag, t).unwrap();
+    let h2o = tiny_model(&dir, "h2o", Some(0.5));
+    let bimacs = tiny_model(&dir, "bimacs", Some(0.5));
+    let cfg = small_config(&dir, None);
+    let out = dir.join("out");
+
+    // A model for another layout than the config's.
+    let e = replay_err(&[
+        bag.as_os_str(),
+        "--model".as_ref(),
+        h2o.as_os_str(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+    ]);
+    assert!(
+        e.contains("h2o") && e.contains("bimacs") && e.contains("layout"),
+        "{e}"
+    );
+    // No config: the model's layout, but the bag's is another.
+    let e = replay_err(&[
+        bag.as_os_str(),
+        "--model".as_ref(),
+        h2o.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert!(e.contains("bag") && e.contains("layout `bimacs`"), "{e}");
+    // A missing model.
+    let missing = dir.join("nope.safetensors");
+    let e = replay_err(&[bag.as_os_str(), "--model".as_ref(), missing.as_os_str()]);
+    assert!(e.contains("nope.safetensors"), "{e}");
+    // A model without a calibrated threshold.
+    let uncal = dir.join("uncal");
+    std::fs::create_dir_all(&uncal).unwrap();
+    let uncal = tiny_model(&uncal, "bimacs", None);
+    let e = replay_err(&[bag.as_os_str(), "--model".as_ref(), uncal.as_os_str()]);
+    assert!(e.contains("no calibrated novelty threshold"), "{e}");
+    // A config with a typo names the file and the key.
+    let typo = dir.join("typo.yaml");
+    std::fs::write(&typo, "pipeline:\n  hopp: 3\n").unwrap();
+    let e = replay_err(&[
+        bag.as_os_str(),
+        "--model".as_ref(),
+        bimacs.as_os_str(),
+        "--config".as_ref(),
+        typo.as_os_str(),
+    ]);
+    assert!(e.contains("typo.yaml") && e.contains("hopp"), "{e}");
+    // A truncated bag: the error names the bag, and no output bag is left behind.
+    let bytes = std::fs::read(&bag).unwrap();
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = replay_err(&[
+        cut.as_os_str(),
+        "--model".as_ref(),
+        bimacs.as_os_str(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert!(e.contains("cut.mcap") && e.contains("truncated"), "{e}");
+    let left: Vec<_> = std::fs::read_dir(&out)
+        .map(|d| d.filter_map(|e| e.ok()).map(|e| e.file_name()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+/// Writes a bag whose skeleton channel carries one payload that is not CDR of a Skeleton.
+fn bag_with_garbage(path: &Path, take: &Take) {
+    use std::collections::BTreeMap;
+    let mut w = mcap::WriteOptions::new()
+        .profile("ros2")
+        .create(std::io::BufWriter::new(
+            std::fs::File::create(path).unwrap(),
+        ))
+        .unwrap();
+    w.write_metadata(&mcap::records::Metadata {
+        name: "owas".into(),
+        metadata: bag::take_metadata(take),
+    })
+    .unwrap();
+    use owas::msg::RosMessage;
+    let sk = w
+        .add_schema(
+            owas::msg::Skeleton::TYPE_NAME,
+            "ros2msg",
+            owas::msg::Skeleton::schema_text().as_bytes(),
+        )
+        .unwrap();
+    let ob = w
+        .add_schema(
+            owas::msg::Objects::TYPE_NAME,
+            "ros2msg",
+            owas::msg::Objects::schema_text().as_bytes(),
+        )
+        .unwrap();
+    let cs = w
+        .add_channel(sk, bag::SKELETON_TOPIC, "cdr", &BTreeMap::new())
+        .unwrap();
+    let co = w
+        .add_channel(ob, bag::OBJECTS_TOPIC, "cdr", &BTreeMap::new())
+        .unwrap();
+    let mut seq = 0;
+    let mut put = |w: &mut mcap::Writer<_>, ch: u16, t: u64, data: &[u8]| {
+        seq += 1;
+        let h = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: seq,
+            log_time: t,
+            publish_time: t,
+        };
+        w.write_to_known_channel(&h, data).unwrap();
+    };
+    for (i, s) in take.skeletons.iter().enumerate() {
+        let t = s.header.stamp.to_nanos() as u64;
+        if i == 5 {
+            put(&mut w, cs, t, &[0, 1, 0, 0, 0xff, 0xff, 0xff, 0x7f]);
+        } else {
+            put(&mut w, cs, t, &owas::msg::cdr::encode(s).unwrap());
+        }
+        if let Some(o) = take.objects.get(i) {
+            put(
+                &mut w,
+                co,
+                o.header.stamp.to_nanos() as u64,
+                &owas::msg::cdr::encode(o).unwrap(),
+            );
+        }
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn bad_messages_are_counted_and_replay_finishes() {
+    let dir = tempdir("bad");
+    let mut t = takes(60).remove(0);
+    // Wrong joint count, a NaN joint, a repeated stamp.
+    t.skeletons[10].positions.pop();
+    t.skeletons[20].positions[0] = Point {
+        x: f64::NAN,
+        y: 0.0,
+        z: 0.0,
+    };
+    t.skeletons[30].header.stamp = t.skeletons[29].header.stamp;
+    t.labels.clear();
+    let bag = dir.join("bad.mcap");
+    bag_with_garbage(&bag, &t);
+    let model = tiny_model(&dir, "bimacs", Some(0.5));
+    let cfg = small_config(&dir, None);
+    let out = dir.join("out");
+    let o = owas()
+        .arg("replay")
+        .arg(&bag)
+        .arg("--model")
+        .arg(&model)
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        stdout.contains("3 rejected") && stdout.contains("1 undecodable"),
+        "{stdout}"
+    );
+    let rep = report::read_json(&out.join("report.json")).unwrap();
+    let r = &rep.totals.rejects;
+    assert_eq!(
+        (
+            r.wrong_joint_count,
+            r.non_finite_skeleton,
+            r.skeleton_stamp_repeated
+        ),
+        (1, 1, 1)
+    );
+    assert_eq!(rep.totals.undecodable_messages, 1);
+    // 60 skeletons: one undecodable, three rejected.
+    assert_eq!(rep.totals.frames, 56);
+    assert!(rep.metrics.is_none(), "no labels: no metrics");
+    assert!(!out.join("plots").exists(), "no plots without ground truth");
+    let split = rep.sequences[0].split.clone();
+    assert_eq!(split.as_deref(), t.split.map(Split::as_str));
+}
