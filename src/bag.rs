@@ -352,33 +352,60 @@ impl<R: Read + Seek> BagReader<R> {
 
     /// Queues the records of one chunk. `partial` marks a chunk cut short by the end of the file.
     ///
-    /// A whole chunk is checked (decompression and CRC) before any of its messages is released:
+    /// A whole chunk is decompressed and its CRC checked before any of its messages is released:
     /// zstd without a frame checksum can turn corrupt input into plausible garbage, so messages
     /// from a chunk that fails are dropped and the damage is reported at the chunk. A truncated
     /// chunk cannot be checked; the messages it holds in full were written intact and are kept.
+    ///
+    /// Decompression is done here rather than by mcap's `ChunkReader`, which trusts the record
+    /// lengths inside a chunk and allocates whatever a corrupt one claims; here every buffer is
+    /// bounded by the chunk's declared size, itself capped at `RECORD_LIMIT`.
     fn read_chunk(&mut self, at: u64, header: ChunkHeader, data: &[u8], partial: bool) {
-        let declared = header.compressed_size;
-        let checked = header.uncompressed_crc != 0;
-        // The decompressor sizes its buffer from this field; a corrupt value must not allocate.
+        let what = format!("chunk record #{}", self.chunks);
         if header.uncompressed_size > RECORD_LIMIT as u64 {
             let reason = format!(
                 "chunk claims {} uncompressed bytes (limit {RECORD_LIMIT})",
                 header.uncompressed_size
             );
-            let err = self.damage(at, "chunk record", reason);
+            let err = self.damage(at, &what, reason);
             self.fail(err);
             return;
         }
-        let (queued, counted) = (self.pending.len(), self.messages);
-        let reader = match mcap::read::ChunkReader::new(header, data) {
-            Ok(r) => r,
-            Err(e) => {
-                let err = self.damage(at, "chunk record", e.to_string());
+        let size = header.uncompressed_size as usize;
+        let (records, decode_err) = match decompress(&header.compression, data, size) {
+            Ok(out) => (out, None),
+            Err((out, e)) => (out, Some(e)),
+        };
+        if !partial {
+            let problem = if let Some(e) = &decode_err {
+                Some(format!("{} decompression failed: {e}", header.compression))
+            } else if records.len() != size {
+                Some(format!(
+                    "chunk holds {} bytes, its header says {size}",
+                    records.len()
+                ))
+            } else if header.uncompressed_crc != 0
+                && crc32fast::hash(&records) != header.uncompressed_crc
+            {
+                Some(format!(
+                    "chunk CRC mismatch (stored {:08x}, computed {:08x}); its messages are dropped",
+                    header.uncompressed_crc,
+                    crc32fast::hash(&records)
+                ))
+            } else {
+                None
+            };
+            if let Some(reason) = problem {
+                let err = self.damage(
+                    at,
+                    &format!("{what}, after message #{}", self.messages),
+                    reason,
+                );
                 self.fail(err);
                 return;
             }
-        };
-        for (i, rec) in reader.enumerate() {
+        }
+        for (i, rec) in mcap::read::LinearReader::sans_magic(&records).enumerate() {
             let failure = match rec {
                 Ok(rec) => match self.handle_record(at, rec) {
                     Ok(()) => continue,
@@ -387,27 +414,26 @@ impl<R: Read + Seek> BagReader<R> {
                 Err(e) => {
                     let reason = if partial {
                         format!(
-                            "file is truncated inside the chunk ({} of {declared} compressed \
-                             bytes present; {e})",
-                            data.len()
+                            "file is truncated inside the chunk ({} of {} compressed bytes \
+                             present; {e})",
+                            data.len(),
+                            header.compressed_size
                         )
                     } else {
                         e.to_string()
                     };
-                    let mut what = format!("chunk record #{}, inner record #{i}", self.chunks);
-                    if !partial && checked {
-                        let dropped = self.messages - counted;
-                        self.pending.truncate(queued);
-                        self.messages = counted;
-                        what.push_str(&format!(", {dropped} messages of the chunk dropped"));
-                    }
-                    what.push_str(&format!(", after message #{}", self.messages));
-                    self.damage(at, &what, reason)
+                    let place = format!(
+                        "{what}, inner record #{i}, after message #{}",
+                        self.messages
+                    );
+                    self.damage(at, &place, reason)
                 }
             };
             self.fail(failure);
             return;
         }
+        // A partial chunk ends here without error when its last record happened to be complete;
+        // the caller reports the truncation either way.
     }
 
     /// The linear reader hit the end of the file inside the record that starts at `self.offset`.
@@ -573,6 +599,27 @@ fn decode_payload(schema: &str, encoding: &str, data: &[u8]) -> Result<Decoded> 
             schema: schema.to_string(),
         },
     })
+}
+
+/// Decompresses a chunk's records, reading at most `size` bytes of output. On failure returns
+/// what was decompressed before it, so a truncated chunk still yields its complete records.
+fn decompress(compression: &str, data: &[u8], size: usize) -> Result<Vec<u8>, (Vec<u8>, String)> {
+    let mut out = Vec::with_capacity(size.min(data.len().saturating_mul(8)).min(RECORD_LIMIT));
+    let res = match compression {
+        "" => {
+            out.extend_from_slice(&data[..data.len().min(size)]);
+            Ok(())
+        }
+        "zstd" => zstd::stream::read::Decoder::new(data)
+            .and_then(|d| d.take(size as u64).read_to_end(&mut out).map(|_| ())),
+        "lz4" => lz4::Decoder::new(data)
+            .and_then(|d| d.take(size as u64).read_to_end(&mut out).map(|_| ())),
+        other => return Err((out, format!("unsupported chunk compression `{other}`"))),
+    };
+    match res {
+        Ok(()) => Ok(out),
+        Err(e) => Err((out, e.to_string())),
+    }
 }
 
 /// Parses the fixed part of a chunk record body that may be cut short; returns the header and

@@ -475,3 +475,30 @@ fn reads_from_any_seekable_source() {
     assert_eq!(from_mem, from_file);
     assert_eq!(from_mem.len(), 12);
 }
+
+#[test]
+fn fuzz_found_inputs_are_reported_not_fatal() {
+    // A chunk whose inner record claims an absurd length: mcap's ChunkReader tried to allocate
+    // it (found by fuzz/bag_reader). It must come back as damage.
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).expect("fixture dir") {
+        let p = entry.expect("entry").path();
+        if !p
+            .file_name()
+            .is_some_and(|f| f.to_string_lossy().starts_with("fuzz_"))
+        {
+            continue;
+        }
+        n += 1;
+        let items: Vec<_> = BagReader::open(&p).expect("open").collect();
+        assert!(
+            items
+                .iter()
+                .any(|i| matches!(i, Err(Error::BagDamaged { .. }))),
+            "{} read without a damage report",
+            p.display()
+        );
+    }
+    assert!(n >= 1, "no fuzz fixtures found");
+}
