@@ -49,6 +49,9 @@ pub struct RuntimeConfig {
     /// Online pseudo-class clustering of novel frames. `m = 0` (the default) means the number
     /// of novel classes the model was trained without.
     pub cluster: ClusterConfig,
+    /// The ROS 2 node (`owas node`): names, topics, QoS, back-pressure.
+    #[serde(default)]
+    pub node: crate::ros::NodeConfig,
 }
 
 impl Default for RuntimeConfig {
@@ -63,6 +66,7 @@ impl Default for RuntimeConfig {
                 m: 0,
                 ..ClusterConfig::default()
             },
+            node: crate::ros::NodeConfig::default(),
         }
     }
 }
@@ -258,6 +262,28 @@ mod tests {
         assert_eq!(c.cluster_for(&sets).m, 3);
         let c = RuntimeConfig::from_yaml("cluster:\n  m: 7\n", "t").unwrap();
         assert_eq!(c.cluster_for(&sets).m, 7);
+    }
+
+    #[test]
+    fn shipped_configs_parse_and_state_the_defaults() {
+        // Each file promises that a missing key takes the value it shows: apart from the
+        // layout-specific lines, it must equal the built-in defaults.
+        let b = RuntimeConfig::from_yaml(include_str!("../config/bimacs.yaml"), "bimacs.yaml")
+            .unwrap();
+        assert_eq!(b.layout.as_deref(), Some("bimacs"));
+        let d = RuntimeConfig {
+            layout: b.layout.clone(),
+            ..RuntimeConfig::default()
+        };
+        assert_eq!(b, d);
+        let h = RuntimeConfig::from_yaml(include_str!("../config/h2o.yaml"), "h2o.yaml").unwrap();
+        assert_eq!(h.layout.as_deref(), Some("h2o"));
+        let mut d = RuntimeConfig {
+            layout: h.layout.clone(),
+            ..RuntimeConfig::default()
+        };
+        d.pipeline.sync.slop_ns = 12_000_000;
+        assert_eq!(h, d);
     }
 
     #[test]

@@ -1,10 +1,79 @@
-//! `owas node`.
+//! `owas node`: the ROS 2 node.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use anyhow::Context;
+
+use crate::config::RuntimeConfig;
+use crate::replay::Runtime;
 
 /// Arguments of `owas node`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Runtime config (YAML, e.g. config/bimacs.yaml); its `node:` section configures the node.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Model file (overrides `model:` in the config).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Node name (overrides `node.name`).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Node namespace (overrides `node.namespace`).
+    #[arg(long)]
+    pub namespace: Option<String>,
+    /// Topic remap `from:=to` (repeatable; added to `node.remap`).
+    #[arg(long = "remap", value_name = "FROM:=TO")]
+    pub remap: Vec<String>,
+    /// DDS domain (overrides `node.domain_id` and ROS_DOMAIN_ID).
+    #[arg(long)]
+    pub domain_id: Option<u16>,
+    /// Print the effective node config as YAML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
 
-/// Runs `owas node`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`owas node` is not available in this build")
+/// The runtime config with the command line applied.
+pub fn effective_config(args: &Args) -> anyhow::Result<RuntimeConfig> {
+    let mut cfg = match &args.config {
+        Some(p) => RuntimeConfig::from_file(p)?,
+        None => RuntimeConfig::default(),
+    };
+    let n = &mut cfg.node;
+    if let Some(name) = &args.name {
+        n.name = name.clone();
+    }
+    if let Some(ns) = &args.namespace {
+        n.namespace = ns.clone();
+    }
+    if let Some(d) = args.domain_id {
+        n.domain_id = Some(d);
+    }
+    n.add_remaps(args.remap.iter().map(String::as_str))?;
+    if n.frame_id.is_empty() {
+        n.frame_id = cfg.frame_id.clone();
+    }
+    cfg.node.validate()?;
+    Ok(cfg)
+}
+
+/// Runs `owas node` until SIGINT or SIGTERM.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let cfg = effective_config(&args)?;
+    if args.print_config {
+        print!("{}", serde_yaml::to_string(&cfg.node)?);
+        return Ok(());
+    }
+    let rt = Runtime::load(&cfg, args.model.as_deref())?;
+    let pipeline = rt.pipeline()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())
+            .with_context(|| format!("installing the handler for signal {sig}"))?;
+    }
+    let report = crate::ros::run_node(&cfg.node, &rt.layout, pipeline, stop, None)?;
+    eprintln!("{}", serde_json::to_string(&report)?);
+    Ok(())
 }

@@ -191,7 +191,8 @@ pub struct NodeConfig {
     pub input_qos: QosConfig,
     /// QoS of the publications.
     pub output_qos: QosConfig,
-    /// Header `frame_id` of the outputs; empty = the skeleton messages' frame id.
+    /// Header `frame_id` of the outputs; empty = the runtime config's `frame_id` (what the
+    /// replay writes), or the skeleton messages' frame id where there is none.
     pub frame_id: String,
     /// Overload policy between the DDS thread and the inference thread.
     pub backpressure: BackpressureConfig,
