@@ -1,0 +1,72 @@
+# Runtime configuration for the H2O layout (50 nodes: 2 x 21 hand joints + the 8 box
+# corners of the manipulated object, metres, 30 fps), read by `owas replay`, `owas eval`
+# and `owas node`:
+#   owas replay BAGS... --model MODEL --config config/h2o.yaml
+# Every key is optional: a missing key takes the value shown here (the built-in default).
+# Unknown keys are errors. Times are in nanoseconds, lengths in frames.
+
+# Layout the deployment expects. A model trained for another layout is refused.
+# Leave it out (or null) to accept whatever layout the model file names.
+layout: h2o
+
+# Model file (self-describing safetensors: layout, classes, novel classes, calibrated
+# threshold). Relative paths are relative to the working directory. `--model` overrides it.
+# model: models/epgcn_h2o.safetensors
+
+# frame_id of the headers of /owas/actions and /owas/segments.
+frame_id: camera
+
+pipeline:
+  # Window T: the model sees the last `window` frames (4 s at 30 fps; the training windows
+  # have the same length).
+  window: 120
+  # Run the model every `hop` frames and decide the newest frames of the window. Smaller
+  # means lower latency and more compute (one inference per `hop` frames).
+  hop: 10
+  # Frames a decision waits for, to see some future context (adds lookahead / fps seconds
+  # of latency). hop + lookahead must not exceed window.
+  lookahead: 0
+  # Pairing of skeleton and objects messages into graph frames.
+  sync:
+    # Largest |skeleton stamp - objects stamp| that still pairs (also used to match ground
+    # truth labels to frames). 12 ms is under half the 33 ms frame period.
+    slop_ns: 12000000
+    # A skeleton waits at most this long (measured on the skeleton stream) for its objects
+    # before it becomes a frame with zero object nodes. Must be >= slop_ns.
+    max_wait_ns: 250000000
+    # Most skeletons waiting for objects at once (bounds memory).
+    max_pending: 64
+    # Most objects messages kept for pairing at once (bounds memory).
+    max_objects_buffer: 256
+
+novelty:
+  # Score that is thresholded: max_softmax (1 - max softmax probability, the paper's),
+  # max_logit (-max logit) or energy (-logsumexp of the logits). Leave it out to use the
+  # score the model's threshold was calibrated for.
+  # score: max_softmax
+  # Threshold override: a frame is novel iff its score > threshold. Leave it out to use the
+  # threshold calibrated on validation frames and stored in the model file; a model without
+  # one is refused until a threshold is given here (or with --threshold).
+  # threshold: 0.5
+
+# Online clustering of novel frames into pseudo-classes (published label id =
+# number of known classes + pseudo-class).
+cluster:
+  # Number of pseudo-classes M; 0 = the number of novel classes the model was trained
+  # without (8 for H2O: the put in, apply, read, spray and squeeze variants held out).
+  m: 0
+  # Seed of every random choice of the clusterer.
+  seed: 0
+  # Features kept for re-fits as a uniform sample over the whole stream ...
+  memory: 768
+  # ... and from the most recent frames, so that a class appearing late is represented.
+  # Memory is (memory + recent) x feature size, whatever the stream's length.
+  recent: 256
+  # Novel frames seen before the first fit (until then every novel frame is novel-0).
+  warmup: 32
+  # Re-fit the centroids every this many novel frames.
+  refit_every: 256
+  # K-means restarts per re-fit.
+  n_init: 3
+  # Cap on a centroid's sample count in the online update (keeps following slow drift).
+  max_weight: 1000
