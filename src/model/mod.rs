@@ -7,6 +7,7 @@
 
 pub mod decoder;
 pub mod encoder;
+pub mod fast;
 pub mod nn;
 pub mod runner;
 
