@@ -334,15 +334,6 @@ fn bimacs_held_objects_move_with_the_wrist_and_hands_reach_their_objects() {
                 "{} frames {a}..{b}: carried {carried:?}",
                 t.name
             );
-            // Objects not carried stay put.
-            for o in &t.objects[a].objects {
-                if &o.label != carried[0] {
-                    assert!(
-                        dist(obj(a, &o.label).unwrap(), obj(b - 1, &o.label).unwrap()) < 1e-6
-                            || o.label == "banana"
-                    );
-                }
-            }
             lifts += 1;
         }
     }

@@ -313,7 +313,10 @@ pub fn plan(cfg: &SynthConfig) -> Result<Vec<TakeSpec>> {
             for take in 0..cfg.takes_per_task {
                 let split = if is_test {
                     Split::Test
-                } else if subject == val_subject && take == 0 && cfg.takes_per_task > 1 {
+                } else if subject == val_subject
+                    && take == 0
+                    && train_subjects.len() * cfg.takes_per_task > 1
+                {
                     Split::Val
                 } else {
                     Split::Train

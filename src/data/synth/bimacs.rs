@@ -569,33 +569,33 @@ fn scene_for(task: &str) -> Vec<(usize, f64, f64)> {
     match task {
         "cooking" => vec![
             (KNIFE, -260.0, 300.0),
-            (BOARD, 0.0, 340.0),
-            (BANANA, 180.0, 330.0),
+            (BOARD, -60.0, 340.0),
+            (BANANA, 90.0, 320.0),
         ],
         "cooking_with_bowls" => vec![
             (KNIFE, -280.0, 300.0),
-            (BOARD, -40.0, 330.0),
-            (BANANA, 60.0, 380.0),
-            (BOWL, 200.0, 360.0),
-            (WHISK, -230.0, 420.0),
+            (BOARD, -60.0, 330.0),
+            (BANANA, -60.0, 330.0),
+            (BOWL, 40.0, 380.0),
+            (WHISK, -250.0, 330.0),
         ],
         "pouring" => vec![
-            (BOTTLE, -250.0, 380.0),
-            (CUP, 40.0, 330.0),
-            (BOWL, 220.0, 380.0),
+            (BOTTLE, -250.0, 360.0),
+            (CUP, 30.0, 330.0),
+            (BOWL, 150.0, 380.0),
         ],
         "wiping" => vec![(SPONGE, -240.0, 300.0), (BOWL, 140.0, 380.0)],
         "cereals" => vec![
-            (CEREALS, -280.0, 420.0),
-            (BOTTLE, -140.0, 440.0),
-            (BOWL, 60.0, 330.0),
+            (CEREALS, -260.0, 380.0),
+            (BOTTLE, -130.0, 420.0),
+            (BOWL, 40.0, 330.0),
             (WHISK, -300.0, 280.0),
         ],
         "hard_drive" | "free_hard_drive" => {
-            vec![(SCREWDRIVER, -250.0, 300.0), (HARDDRIVE, 20.0, 350.0)]
+            vec![(SCREWDRIVER, -250.0, 300.0), (HARDDRIVE, 0.0, 340.0)]
         }
-        "hammering" => vec![(HAMMER_O, -260.0, 320.0), (WEDGE, 20.0, 350.0)],
-        "sawing" => vec![(SAW_O, -260.0, 300.0), (WEDGE, 20.0, 360.0)],
+        "hammering" => vec![(HAMMER_O, -260.0, 320.0), (WEDGE, 0.0, 350.0)],
+        "sawing" => vec![(SAW_O, -260.0, 300.0), (WEDGE, 0.0, 360.0)],
         _ => vec![],
     }
 }
@@ -1052,13 +1052,18 @@ fn body(hip: V3, s: f64, swivel: f64, wd: V3, ws: V3, t: f64) -> (Vec<[f64; 3]>,
         5.0 * (0.17 * t + 2.0).sin(),
     );
     let mid = hip + sway;
-    // Lean forward (toward +z) when a hand reaches far; turn toward the dominant hand.
-    let fwd = ((wd.z - mid.z).max(ws.z - mid.z) - 200.0 * s).max(0.0);
-    let lean = (fwd / (350.0 * s)).min(1.0) * 0.5;
+    // Lean forward (toward +z) as far as a hand's target is beyond a comfortable reach of
+    // the upright shoulder; turn toward the dominant hand.
+    let reach = 570.0 * s;
+    let need = |w: V3, side: f64| {
+        let sh0 = mid + V3::new(side * 165.0 * s, 475.0 * s, 0.0);
+        ((w - sh0).norm() - 0.8 * reach).max(0.0)
+    };
+    let lean = (need(wd, -1.0).max(need(ws, 1.0)) / (200.0 * s)).min(1.0) * 0.65;
     let focus = wd * 0.65 + ws * 0.35;
     let yaw_body = (0.25 * (focus.x - mid.x).atan2((focus.z - mid.z).max(1.0))).clamp(-0.25, 0.25);
     let r_body = Rotation3::from_axis_angle(&V3::y_axis(), yaw_body)
-        * Rotation3::from_axis_angle(&V3::x_axis(), -lean);
+        * Rotation3::from_axis_angle(&V3::x_axis(), lean);
     let neck = mid + r_body * V3::new(0.0, 500.0 * s, 0.0);
     let sh = [
         neck + r_body * V3::new(-165.0 * s, -25.0 * s, 0.0),
@@ -1066,7 +1071,7 @@ fn body(hip: V3, s: f64, swivel: f64, wd: V3, ws: V3, t: f64) -> (Vec<[f64; 3]>,
     ];
     let yaw_head = (0.6 * (focus.x - neck.x).atan2((focus.z - neck.z).max(1.0))).clamp(-0.6, 0.6);
     let r_head = Rotation3::from_axis_angle(&V3::y_axis(), yaw_head)
-        * Rotation3::from_axis_angle(&V3::x_axis(), -lean * 0.5 - 0.2);
+        * Rotation3::from_axis_angle(&V3::x_axis(), lean * 0.5 + 0.2);
     let nose = neck + r_head * V3::new(0.0, 190.0 * s, 70.0 * s);
     let head = |v: V3| nose + r_head * (v * s);
     let (e_d, w_d) = arm(sh[0], wd, 300.0 * s, 270.0 * s, swivel, -1.0);

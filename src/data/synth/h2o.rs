@@ -238,6 +238,7 @@ impl<'a> Sim<'a> {
     }
 
     /// Runs `n` frames in which each hand moves from its current pose toward a key pose
+    /// (`to` and `window` are ordered [dominant, other]; `extra` sees poses by hand index)
     /// on a minimum-jerk profile, plus a per-frame offset from `extra(t, seconds) -> deltas`.
     fn segment(
         &mut self,
@@ -251,9 +252,9 @@ impl<'a> Sim<'a> {
         for i in 0..n {
             let t = (i + 1) as f64 / n as f64;
             let mut poses = from;
-            for h in 0..2 {
-                if let Some(k) = to[h] {
-                    let (a, b) = window[h];
+            for (slot, h) in [self.dom, 1 - self.dom].into_iter().enumerate() {
+                if let Some(k) = to[slot] {
+                    let (a, b) = window[slot];
                     let u = min_jerk((t - a) / (b - a).max(1e-6));
                     poses[h] = from[h].lerp(&k, u);
                 }
@@ -272,12 +273,8 @@ impl<'a> Sim<'a> {
         let n = self.n(dur);
         let c = self.class("background")?;
         let held_by = self.obj.held.map(|h| h.0);
-        let mut to = [None, None];
-        for (h, slot) in to.iter_mut().enumerate() {
-            if held_by != Some(h) {
-                *slot = Some(self.rest[h]);
-            }
-        }
+        // Key poses are given as [dominant, other].
+        let to = [self.dom, 1 - self.dom].map(|h| (held_by != Some(h)).then_some(self.rest[h]));
         let sway = [self.sway(0, 0.0), self.sway(1, 0.0)];
         let style = self.style.clone();
         self.segment(c, n, to, [(0.0, 0.8), (0.0, 0.8)], &move |_t, s, p| {
