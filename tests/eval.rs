@@ -1,0 +1,216 @@
+//! `owas eval`: the test split only, the Table I row, and the same numbers as a replay of the
+//! same bags (one implementation).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::Device;
+use owas::bag;
+use owas::checkpoint::{self, ModelMeta};
+use owas::data::synth::{self, SynthConfig};
+use owas::data::{Split, Take};
+use owas::layout::Layout;
+use owas::metrics::TABLE_HEADER;
+use owas::model::{Config, Model};
+use owas::openworld::{NoveltyDetector, ScoreKind};
+use owas::report;
+
+fn tempdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("owas-eval-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn tiny_model(dir: &Path) -> PathBuf {
+    let l = Layout::bimacs();
+    let names = l
+        .known_classes()
+        .iter()
+        .map(|&i| l.class_names[i].clone())
+        .collect();
+    let mut c = Config::epgcn("bimacs", names);
+    c.encoder_widths = [8, 8, 16];
+    c.teu_width = 8;
+    let m = Model::init(&c, &Device::Cpu).unwrap();
+    let mut meta = ModelMeta::new(c);
+    meta.novel_classes = l
+        .novel_classes
+        .iter()
+        .map(|&i| l.class_names[i].clone())
+        .collect();
+    meta.novelty = Some(NoveltyDetector {
+        kind: ScoreKind::MaxSoftmax,
+        threshold: 1e-6,
+    });
+    let p = dir.join("tiny_bimacs.safetensors");
+    checkpoint::save(&p, &m, &meta, &[]).unwrap();
+    p
+}
+
+/// Keeps `frames` skeletons centred on the first novel label (if any).
+fn cut(t: &mut Take, frames: usize) {
+    let n = t.skeletons.len();
+    if n <= frames {
+        return;
+    }
+    let novel = Layout::bimacs().novel_classes;
+    let centre = t
+        .labels
+        .iter()
+        .find(|l| l.label_id >= 0 && novel.contains(&(l.label_id as usize)))
+        .map(|l| t.skeletons.partition_point(|s| s.header.stamp < l.stamp))
+        .unwrap_or(0);
+    let start = centre.saturating_sub(frames / 2).min(n - frames);
+    let lo = t.skeletons[start].header.stamp.to_nanos();
+    let hi = t.skeletons[start + frames - 1].header.stamp.to_nanos();
+    t.skeletons = t.skeletons[start..start + frames].to_vec();
+    t.objects
+        .retain(|o| (lo..=hi).contains(&o.header.stamp.to_nanos()));
+    t.labels.retain(|l| (lo..=hi).contains(&l.stamp.to_nanos()));
+}
+
+/// Two test takes of the test subject (with the novel `drink`), one validation and one
+/// training take of the other subject, as bags under `dir/data/<split>/`.
+fn data(dir: &Path) -> (PathBuf, Vec<(Split, PathBuf)>) {
+    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
+    cfg.subjects = 2;
+    cfg.takes_per_task = 2;
+    cfg.tasks = vec!["pouring".into()];
+    cfg.both_hands = false;
+    let root = dir.join("data");
+    let mut out = Vec::new();
+    for spec in synth::plan(&cfg).unwrap() {
+        let mut t = synth::generate_take(&cfg, &spec).unwrap();
+        cut(&mut t, 120);
+        let split = t.split.unwrap();
+        let d = root.join(split.as_str());
+        std::fs::create_dir_all(&d).unwrap();
+        let p = d.join(format!("{}.mcap", t.name));
+        bag::write_take(&p, &t).unwrap();
+        out.push((split, p));
+    }
+    (root, out)
+}
+
+fn config(dir: &Path) -> PathBuf {
+    let p = dir.join("rt.yaml");
+    std::fs::write(
+        &p,
+        "layout: bimacs\npipeline:\n  window: 32\n  hop: 16\ncluster:\n  warmup: 8\n",
+    )
+    .unwrap();
+    p
+}
+
+fn owas(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_owas"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn eval_runs_the_protocol_on_the_test_split() {
+    let dir = tempdir("protocol");
+    let (root, bags) = data(&dir);
+    let model = tiny_model(&dir);
+    let cfg = config(&dir);
+    let out = dir.join("eval");
+    let o = owas(&[
+        "eval".as_ref(),
+        "--model".as_ref(),
+        model.as_os_str(),
+        "--data".as_ref(),
+        root.as_os_str(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let rep = report::read_json(&out.join("report.json")).unwrap();
+    let tests: Vec<&PathBuf> = bags
+        .iter()
+        .filter(|(s, _)| *s == Split::Test)
+        .map(|(_, p)| p)
+        .collect();
+    assert_eq!(tests.len(), 2);
+    assert_eq!(rep.sequences.len(), tests.len(), "only the test split");
+    assert!(rep
+        .sequences
+        .iter()
+        .all(|s| s.split.as_deref() == Some("test")));
+    let m = rep.metrics.clone().expect("metrics");
+    // M = the model's novel classes (screw, drink, wipe), whatever occurs in the data.
+    assert_eq!(m.clusters, 3);
+    assert!(m.novel_frames > 0 && m.known_frames > 0, "{m:?}");
+    // The printed table is the report's row.
+    assert!(
+        stdout.contains(&format!("model | {TABLE_HEADER}")),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains(&format!("tiny_bimacs | {}", m.table_row())),
+        "{stdout}"
+    );
+    assert!(out.join("report.md").exists() && out.join("plots/confusion.png").exists());
+
+    // One implementation: a replay of the same bags gives the same metrics.
+    let rout = dir.join("replay");
+    let mut args: Vec<&std::ffi::OsStr> = vec!["replay".as_ref()];
+    args.extend(tests.iter().map(|p| p.as_os_str()));
+    args.extend([
+        "--model".as_ref(),
+        model.as_os_str(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+        "--out".as_ref(),
+        rout.as_os_str(),
+        "--no-plots".as_ref(),
+    ]);
+    let o = owas(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report::read_json(&rout.join("report.json")).unwrap();
+    assert_eq!(r.metrics, rep.metrics);
+
+    // --all takes every bag.
+    let o = owas(&[
+        "eval".as_ref(),
+        "--model".as_ref(),
+        model.as_os_str(),
+        "--data".as_ref(),
+        root.as_os_str(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+        "--out".as_ref(),
+        dir.join("all").as_os_str(),
+        "--all".as_ref(),
+        "--no-plots".as_ref(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let all = report::read_json(&dir.join("all/report.json")).unwrap();
+    assert_eq!(all.sequences.len(), bags.len());
+}
+
+#[test]
+fn eval_without_test_bags_says_so() {
+    let dir = tempdir("notest");
+    let (root, _) = data(&dir);
+    std::fs::remove_dir_all(root.join("test")).unwrap();
+    let model = tiny_model(&dir);
+    let o = owas(&[
+        "eval".as_ref(),
+        "--model".as_ref(),
+        model.as_os_str(),
+        "--data".as_ref(),
+        root.as_os_str(),
+        "--out".as_ref(),
+        dir.join("out").as_os_str(),
+    ]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("no test bags") && e.contains("--all"), "{e}");
+}
