@@ -405,32 +405,52 @@ impl<R: Read + Seek> BagReader<R> {
                 return;
             }
         }
-        for (i, rec) in mcap::read::LinearReader::sans_magic(&records).enumerate() {
-            let failure = match rec {
-                Ok(rec) => match self.handle_record(at, rec) {
-                    Ok(()) => continue,
-                    Err(err) => err,
+        // The records inside a chunk are walked here (plain MCAP framing) rather than with
+        // mcap's flattening reader, which accepts a chunk nested in a chunk and can panic on one.
+        let mut pos = 0usize;
+        let mut i = 0usize;
+        while pos < records.len() {
+            let rest = &records[pos..];
+            let step: Result<usize> = match inner_record(rest) {
+                Ok((opcode, body)) => match mcap::parse_record(opcode, body) {
+                    Ok(rec) => self.handle_record(at, rec).map(|()| 9 + body.len()),
+                    Err(e) => {
+                        let place = format!(
+                            "{what}, inner {}, after message #{}",
+                            record_name(opcode),
+                            self.messages
+                        );
+                        Err(self.damage(at, &place, e.to_string()))
+                    }
                 },
-                Err(e) => {
+                Err(reason) => {
                     let reason = if partial {
                         format!(
                             "file is truncated inside the chunk ({} of {} compressed bytes \
-                             present; {e})",
+                             present; {reason})",
                             data.len(),
                             header.compressed_size
                         )
                     } else {
-                        e.to_string()
+                        reason
                     };
                     let place = format!(
                         "{what}, inner record #{i}, after message #{}",
                         self.messages
                     );
-                    self.damage(at, &place, reason)
+                    Err(self.damage(at, &place, reason))
                 }
             };
-            self.fail(failure);
-            return;
+            match step {
+                Ok(n) => {
+                    pos += n;
+                    i += 1;
+                }
+                Err(err) => {
+                    self.fail(err);
+                    return;
+                }
+            }
         }
         // A partial chunk ends here without error when its last record happened to be complete;
         // the caller reports the truncation either way.
@@ -599,6 +619,30 @@ fn decode_payload(schema: &str, encoding: &str, data: &[u8]) -> Result<Decoded> 
             schema: schema.to_string(),
         },
     })
+}
+
+/// The opcode and body of the record at the start of `buf` (inside a chunk).
+fn inner_record(buf: &[u8]) -> Result<(u8, &[u8]), String> {
+    let head = buf
+        .get(..9)
+        .ok_or_else(|| format!("record header cut short ({} bytes left)", buf.len()))?;
+    let opcode = head[0];
+    let mut len = [0u8; 8];
+    len.copy_from_slice(&head[1..9]);
+    let len = u64::from_le_bytes(len);
+    if opcode == op::CHUNK {
+        return Err("a chunk record inside a chunk".to_string());
+    }
+    let body = usize::try_from(len)
+        .ok()
+        .and_then(|l| buf.get(9..9usize.checked_add(l)?))
+        .ok_or_else(|| {
+            format!(
+                "{} of {len} bytes runs past the end of the chunk",
+                record_name(opcode)
+            )
+        })?;
+    Ok((opcode, body))
 }
 
 /// Decompresses a chunk's records, reading at most `size` bytes of output. On failure returns

@@ -478,8 +478,9 @@ fn reads_from_any_seekable_source() {
 
 #[test]
 fn fuzz_found_inputs_are_reported_not_fatal() {
-    // A chunk whose inner record claims an absurd length: mcap's ChunkReader tried to allocate
-    // it (found by fuzz/bag_reader). It must come back as damage.
+    // Inputs found by fuzz/bag_reader that crashed the reader: a chunk whose inner record claims
+    // an absurd length (mcap's ChunkReader tried to allocate it) and a chunk nested in a chunk
+    // (mcap's flattening reader overflowed). Both must come back as damage.
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags");
     let mut n = 0;
     for entry in std::fs::read_dir(&dir).expect("fixture dir") {
@@ -500,5 +501,5 @@ fn fuzz_found_inputs_are_reported_not_fatal() {
             p.display()
         );
     }
-    assert!(n >= 1, "no fuzz fixtures found");
+    assert!(n >= 2, "fuzz fixtures missing: {n}");
 }
