@@ -1,1 +1,1062 @@
-//! train
+//! Training EPGCN (and the ablation rows) on bags, through the same frame assembly as the node.
+//!
+//! Recipe (EPGCN-SPEC §5): SGD with Nesterov momentum and weight decay, exponential learning
+//! rate decay per epoch, windows of `window` frames cut every `stride` frames from training
+//! takes (windows touching a novel-class frame are dropped), random rotation / scale / shift,
+//! Mixup with λ ~ Beta(α, α), cross-entropy ignoring unlabelled frames plus β·(L_intra + L_inter)
+//! on the decoder features. Validation each epoch keeps the best checkpoint (accuracy, ties by
+//! loss); the novelty threshold is calibrated on validation ID frames at the end.
+//!
+//! Every random choice of epoch `e` comes from a generator seeded with `(seed, e)`, so a run
+//! resumed after epoch `e` continues exactly as the uninterrupted run would have.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{backprop::GradStore, Device, Tensor, Var};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Beta, Distribution};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{self, ModelMeta};
+use crate::error::{Error, Result};
+use crate::layout::Layout;
+use crate::loss::{self, TcConfig, TemporalClustering, IGNORE};
+use crate::model::{
+    runner::batch_input, ClassifierKind, Config as ModelConfig, DecoderKind, Mode, Model,
+};
+use crate::openworld::{score_frame, NoveltyDetector, ScoreKind};
+use crate::stream::{assemble_take, SyncConfig};
+
+/// Where training data comes from and how it is cut.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Bags or folders of bags (`*.mcap`, searched recursively) for training.
+    pub train: Vec<PathBuf>,
+    /// Bags or folders of bags for validation.
+    pub val: Vec<PathBuf>,
+    /// Window length in frames.
+    #[serde(default = "d_window")]
+    pub window: usize,
+    /// Frames between window starts.
+    #[serde(default = "d_stride")]
+    pub stride: usize,
+    /// Novel classes (names) held out of training; default: the layout's.
+    #[serde(default)]
+    pub novel_classes: Option<Vec<String>>,
+    /// Frame assembly from messages (the node's settings).
+    #[serde(default)]
+    pub sync: SyncConfig,
+}
+fn d_window() -> usize {
+    120
+}
+fn d_stride() -> usize {
+    10
+}
+
+/// The architecture to train (the classes come from the layout's known classes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArchConfig {
+    pub decoder: DecoderKind,
+    #[serde(default)]
+    pub classifier: Option<ClassifierKind>,
+    pub encoder_widths: [usize; 3],
+    #[serde(default = "d_jpu")]
+    pub jpu_width: usize,
+    #[serde(default = "d_teu")]
+    pub teu_width: usize,
+}
+fn d_jpu() -> usize {
+    64
+}
+fn d_teu() -> usize {
+    134
+}
+
+/// Which features the temporal clustering loss acts on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TcOn {
+    /// The decoder map averaged over nodes (`feat`; EPGCN).
+    Decoder,
+    /// Encoder tap G4 averaged over nodes (an ablation row).
+    G4,
+}
+
+/// Loss terms.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossConfig {
+    /// Mixup on inputs.
+    pub mixup: bool,
+    /// α of λ ~ Beta(α, α).
+    #[serde(default = "d_alpha")]
+    pub mixup_alpha: f64,
+    /// The temporal clustering loss.
+    pub temporal_clustering: bool,
+    #[serde(default = "d_tc_on")]
+    pub tc_on: TcOn,
+    #[serde(default)]
+    pub tc: TcConfig,
+}
+fn d_alpha() -> f64 {
+    0.2
+}
+fn d_tc_on() -> TcOn {
+    TcOn::Decoder
+}
+
+/// Optimiser and schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    pub lr: f64,
+    pub momentum: f64,
+    pub nesterov: bool,
+    pub weight_decay: f64,
+    /// Learning rate factor per epoch.
+    pub lr_decay: f64,
+    pub batch_size: usize,
+    pub epochs: usize,
+}
+
+/// Random augmentation of each training window.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AugmentConfig {
+    /// Rotation about the vertical (y) axis, uniform in ±degrees.
+    pub rotation_deg: f64,
+    /// Scale, uniform in [lo, hi].
+    pub scale: [f64; 2],
+    /// Shift per axis, uniform in ±shift (data units: mm for bimacs, m for h2o).
+    pub shift: f64,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        Self {
+            rotation_deg: 10.0,
+            scale: [0.9, 1.1],
+            shift: 0.0,
+        }
+    }
+}
+
+/// Novelty threshold calibration after training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationConfig {
+    pub score: ScoreKind,
+    /// Fraction of validation ID frames that must stay known.
+    pub target_id_recall: f64,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        Self {
+            score: ScoreKind::MaxSoftmax,
+            target_id_recall: 0.95,
+        }
+    }
+}
+
+/// A whole training run, as read from `config/*.yaml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub layout: String,
+    pub seed: u64,
+    /// Output folder: checkpoints, metrics log, curves.
+    pub output: PathBuf,
+    pub data: DataConfig,
+    pub model: ArchConfig,
+    pub loss: LossConfig,
+    pub optim: OptimConfig,
+    #[serde(default)]
+    pub augment: AugmentConfig,
+    #[serde(default)]
+    pub calibration: CalibrationConfig,
+}
+
+impl TrainConfig {
+    /// Reads and checks a YAML config.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let cfg: TrainConfig = serde_yaml::from_str(&text)
+            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        cfg.validate()
+            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        Ok(cfg)
+    }
+
+    /// Consistency checks with messages that name the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(Error::Config(m.to_string()));
+        let layout = Layout::by_name(&self.layout)?;
+        if self.data.window == 0 || self.data.window % 4 != 0 {
+            return bad("data.window must be a positive multiple of 4");
+        }
+        if self.data.stride == 0 {
+            return bad("data.stride must be >= 1");
+        }
+        if self.optim.batch_size == 0 || self.optim.epochs == 0 {
+            return bad("optim.batch_size and optim.epochs must be >= 1");
+        }
+        if !(self.optim.lr > 0.0) || !(0.0..1.0).contains(&self.optim.momentum) {
+            return bad("optim.lr must be > 0 and optim.momentum in [0, 1)");
+        }
+        if !(self.loss.mixup_alpha > 0.0) {
+            return bad("loss.mixup_alpha must be > 0");
+        }
+        if self.augment.scale[0] <= 0.0 || self.augment.scale[0] > self.augment.scale[1] {
+            return bad("augment.scale must be [lo, hi] with 0 < lo <= hi");
+        }
+        if let Some(n) = &self.data.novel_classes {
+            for c in n {
+                if layout.class_id(c).is_none() {
+                    return Err(Error::Config(format!(
+                        "data.novel_classes: `{c}` is not a {} class",
+                        layout.name
+                    )));
+                }
+            }
+        }
+        self.model_config()?.validate()?;
+        if self.loss.temporal_clustering {
+            let d = match self.loss.tc_on {
+                TcOn::Decoder => self.model_config()?.feat_dim(),
+                TcOn::G4 => self.model.encoder_widths[0],
+            };
+            let k = self.known_classes()?.len();
+            if d < k {
+                return Err(Error::Config(format!(
+                    "the clustering loss needs a feature width >= {k} classes, the model gives {d}"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Names of the novel classes.
+    pub fn novel_classes(&self) -> Result<Vec<String>> {
+        let layout = Layout::by_name(&self.layout)?;
+        Ok(match &self.data.novel_classes {
+            Some(n) => n.clone(),
+            None => layout
+                .novel_classes
+                .iter()
+                .map(|&i| layout.class_names[i].clone())
+                .collect(),
+        })
+    }
+
+    /// Layout ids of the known classes, in layout order (= model class order).
+    pub fn known_classes(&self) -> Result<Vec<usize>> {
+        let layout = Layout::by_name(&self.layout)?;
+        let novel = self.novel_classes()?;
+        Ok((0..layout.num_classes())
+            .filter(|&c| !novel.contains(&layout.class_names[c]))
+            .collect())
+    }
+
+    /// The model configuration this run trains.
+    pub fn model_config(&self) -> Result<ModelConfig> {
+        let layout = Layout::by_name(&self.layout)?;
+        let classes = self
+            .known_classes()?
+            .iter()
+            .map(|&c| layout.class_names[c].clone())
+            .collect();
+        Ok(ModelConfig {
+            layout: self.layout.clone(),
+            classes,
+            decoder: self.model.decoder,
+            classifier: self.model.classifier,
+            encoder_widths: self.model.encoder_widths,
+            jpu_width: self.model.jpu_width,
+            teu_width: self.model.teu_width,
+            in_channels: 3,
+        })
+    }
+}
+
+/// One take ready for training: coordinates `[T, V, 3]` and model-class labels (−1 = none).
+#[derive(Debug, Clone)]
+pub struct Sequence {
+    pub name: String,
+    pub coords: Vec<f32>,
+    /// Model class per frame; −1 unlabelled; [`NOVEL`] for a novel-class frame.
+    pub labels: Vec<i64>,
+}
+
+/// Label marking a frame of a novel class in a [`Sequence`].
+pub const NOVEL: i64 = -2;
+
+impl Sequence {
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+    /// True without frames.
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+}
+
+/// All `*.mcap` files under `paths` (files as given, folders recursively), sorted.
+pub fn find_bags(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    fn walk(p: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+        if p.is_dir() {
+            let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| Error::io(p, e))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .collect();
+            entries.sort();
+            for e in entries {
+                walk(&e, out)?;
+            }
+        } else if p.extension().is_some_and(|e| e == "mcap") {
+            out.push(p.to_path_buf());
+        } else if !p.exists() {
+            return Err(Error::Input(format!("{} does not exist", p.display())));
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    for p in paths {
+        walk(p, &mut out)?;
+    }
+    out.sort();
+    out.dedup();
+    Ok(out)
+}
+
+/// Reads bags into sequences, mapping layout class ids to model classes.
+pub fn load_sequences(
+    bags: &[PathBuf],
+    layout: &Layout,
+    known: &[usize],
+    sync: &SyncConfig,
+) -> Result<Vec<Sequence>> {
+    let mut map = vec![NOVEL; layout.num_classes()];
+    for (i, &c) in known.iter().enumerate() {
+        map[c] = i as i64;
+    }
+    let mut out = Vec::with_capacity(bags.len());
+    for path in bags {
+        let take = crate::bag::read_take(path)?;
+        if take.layout != layout.name {
+            return Err(Error::Input(format!(
+                "{} holds `{}` data, the run is for `{}`",
+                path.display(),
+                take.layout,
+                layout.name
+            )));
+        }
+        let a = assemble_take(layout, &take, sync)?;
+        let labels = a
+            .labels
+            .iter()
+            .map(|&y| {
+                if y < 0 || y as usize >= map.len() {
+                    IGNORE
+                } else {
+                    map[y as usize]
+                }
+            })
+            .collect();
+        out.push(Sequence {
+            name: take.name.clone(),
+            coords: a.coords,
+            labels,
+        });
+    }
+    Ok(out)
+}
+
+/// A training window: `(sequence, start)`; frames past the end are zero-padded, unlabelled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WindowRef {
+    pub seq: usize,
+    pub start: usize,
+}
+
+/// Cuts windows of `window` frames every `stride` frames. Windows with a novel-class frame are
+/// dropped (returned count); a take shorter than a window yields one padded window.
+pub fn cut_windows(seqs: &[Sequence], window: usize, stride: usize) -> (Vec<WindowRef>, usize) {
+    let mut out = Vec::new();
+    let mut dropped = 0;
+    for (si, s) in seqs.iter().enumerate() {
+        let t = s.len();
+        if t == 0 {
+            continue;
+        }
+        let last = t.saturating_sub(window);
+        let mut starts: Vec<usize> = (0..=last).step_by(stride).collect();
+        if last > 0 && starts.last() != Some(&last) {
+            // Keep the tail of the take too.
+            starts.push(last);
+        }
+        for start in starts {
+            let end = (start + window).min(t);
+            if s.labels[start..end].contains(&NOVEL) {
+                dropped += 1;
+            } else {
+                out.push(WindowRef { seq: si, start });
+            }
+        }
+    }
+    (out, dropped)
+}
+
+/// Copies a window's coordinates and labels (zero-padded to `window`).
+fn window_data(s: &Sequence, start: usize, window: usize, v: usize) -> (Vec<f32>, Vec<i64>) {
+    let end = (start + window).min(s.len());
+    let mut coords = vec![0f32; window * v * 3];
+    coords[..(end - start) * v * 3].copy_from_slice(&s.coords[start * v * 3..end * v * 3]);
+    let mut labels = vec![IGNORE; window];
+    labels[..end - start].copy_from_slice(&s.labels[start..end]);
+    (coords, labels)
+}
+
+/// Rotates about y, scales and shifts every present (non-zero) node of a window in place.
+pub fn augment(coords: &mut [f32], cfg: &AugmentConfig, rng: &mut impl Rng) {
+    let th = rng.random_range(-1.0..=1.0) * cfg.rotation_deg.to_radians();
+    let s = rng.random_range(cfg.scale[0]..=cfg.scale[1]);
+    let sh: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..=1.0) * cfg.shift);
+    let rot = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::y_axis(), th);
+    for p in coords.chunks_exact_mut(3) {
+        if p.iter().all(|&c| c == 0.0) {
+            // A missing node stays missing.
+            continue;
+        }
+        let q = rot * nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) * s;
+        p[0] = (q.x + sh[0]) as f32;
+        p[1] = (q.y + sh[1]) as f32;
+        p[2] = (q.z + sh[2]) as f32;
+    }
+}
+
+/// SGD with (Nesterov) momentum and L2 weight decay, with PyTorch's update rule:
+/// `d = g + wd·p; b = μ·b + d; p −= lr·(d + μ·b)` (Nesterov) or `lr·b`.
+/// Written here because candle-nn's SGD has no momentum.
+pub struct Sgd {
+    vars: Vec<(String, Var)>,
+    bufs: Vec<Option<Tensor>>,
+    momentum: f64,
+    weight_decay: f64,
+    nesterov: bool,
+}
+
+impl Sgd {
+    /// Optimises `vars`.
+    pub fn new(vars: Vec<(String, Var)>, momentum: f64, weight_decay: f64, nesterov: bool) -> Self {
+        let bufs = vec![None; vars.len()];
+        Self {
+            vars,
+            bufs,
+            momentum,
+            weight_decay,
+            nesterov,
+        }
+    }
+
+    /// One update with learning rate `lr`.
+    pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<()> {
+        for (i, (_, var)) in self.vars.iter().enumerate() {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let p = var.as_tensor();
+            let mut d = if self.weight_decay != 0.0 {
+                (g + (p * self.weight_decay)?)?
+            } else {
+                g.clone()
+            };
+            if self.momentum != 0.0 {
+                let b = match &self.bufs[i] {
+                    Some(b) => ((b * self.momentum)? + &d)?,
+                    None => d.clone(),
+                };
+                d = if self.nesterov {
+                    (&d + (&b * self.momentum)?)?
+                } else {
+                    b.clone()
+                };
+                self.bufs[i] = Some(b.detach());
+            }
+            var.set(&(p - (d * lr)?)?.detach())?;
+        }
+        Ok(())
+    }
+
+    /// Momentum buffers by variable name (for checkpoints).
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        self.vars
+            .iter()
+            .zip(&self.bufs)
+            .filter_map(|((n, _), b)| {
+                b.as_ref()
+                    .map(|b| (format!("train.momentum.{n}"), b.clone()))
+            })
+            .collect()
+    }
+
+    /// Restores momentum buffers saved by [`Sgd::state`].
+    pub fn load_state(&mut self, extra: &std::collections::HashMap<String, Tensor>) {
+        for (i, (n, _)) in self.vars.iter().enumerate() {
+            self.bufs[i] = extra.get(&format!("train.momentum.{n}")).cloned();
+        }
+    }
+}
+
+/// One epoch's figures (a line of `metrics.jsonl`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    pub epoch: usize,
+    pub lr: f64,
+    pub train_loss: f64,
+    pub train_ce: f64,
+    pub train_tc: f64,
+    pub train_acc: f64,
+    pub val_loss: f64,
+    pub val_acc: f64,
+    pub seconds: f64,
+}
+
+/// Validation figures.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ValResult {
+    /// Frame accuracy over labelled frames.
+    pub acc: f64,
+    /// Mean CE over labelled frames.
+    pub loss: f64,
+}
+
+/// Evaluates a model on whole sequences (eval mode, one sequence at a time). Also returns
+/// the logits `[K]` of every labelled frame, for threshold calibration.
+pub fn validate(model: &Model, seqs: &[Sequence], v: usize) -> Result<(ValResult, Vec<Vec<f32>>)> {
+    let (mut right, mut total, mut loss_sum) = (0usize, 0usize, 0f64);
+    let mut id_logits = Vec::new();
+    for s in seqs {
+        if s.is_empty() {
+            continue;
+        }
+        let labels: Vec<i64> = s
+            .labels
+            .iter()
+            .map(|&y| if y < 0 { IGNORE } else { y })
+            .collect();
+        let n_valid = labels.iter().filter(|&&y| y >= 0).count();
+        if n_valid == 0 {
+            continue;
+        }
+        let x = batch_input(&[&s.coords], s.len(), v, &model.device)?;
+        let out = model.net.forward_t(&x, Mode::Eval)?;
+        let ce = loss::cross_entropy(&out.logits, &labels)?.to_scalar::<f32>()? as f64;
+        loss_sum += ce * n_valid as f64;
+        let rows = out.logits.squeeze(0)?.t()?.contiguous()?.to_vec2::<f32>()?; // [T, K]
+        for (row, &y) in rows.into_iter().zip(&labels) {
+            if y < 0 {
+                continue;
+            }
+            total += 1;
+            if score_frame(&row, ScoreKind::MaxSoftmax).class as i64 == y {
+                right += 1;
+            }
+            id_logits.push(row);
+        }
+    }
+    let res = ValResult {
+        acc: if total > 0 {
+            right as f64 / total as f64
+        } else {
+            0.0
+        },
+        loss: if total > 0 {
+            loss_sum / total as f64
+        } else {
+            f64::INFINITY
+        },
+    };
+    Ok((res, id_logits))
+}
+
+/// What a finished run produced.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    pub best: PathBuf,
+    pub last: PathBuf,
+    pub best_epoch: usize,
+    pub best_val: ValResult,
+    pub history: Vec<EpochRecord>,
+    pub windows: usize,
+    pub windows_dropped_novel: usize,
+    pub threshold: Option<NoveltyDetector>,
+}
+
+/// How a run is driven from the CLI.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Continue from `output/last.safetensors`.
+    pub resume: bool,
+    /// Stop after this many epochs in total (for tests and interrupted runs).
+    pub stop_after: Option<usize>,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
+    // Distinct, fixed stream per (seed, epoch).
+    ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (epoch as u64 + 1))
+}
+
+/// A new model whose initial weights follow from the run seed.
+fn init_model(cfg: &TrainConfig, device: &Device) -> Result<Model> {
+    Model::init_seeded(&cfg.model_config()?, device, cfg.seed)
+}
+
+/// Trains as configured. See the module docs for the recipe.
+pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<TrainSummary> {
+    cfg.validate()?;
+    let layout = Layout::by_name(&cfg.layout)?;
+    let v = layout.num_nodes();
+    let known = cfg.known_classes()?;
+    let k = known.len();
+    let train_bags = find_bags(&cfg.data.train)?;
+    let val_bags = find_bags(&cfg.data.val)?;
+    if train_bags.is_empty() {
+        return Err(Error::Input(format!(
+            "no training bags under {:?}",
+            cfg.data.train
+        )));
+    }
+    if val_bags.is_empty() {
+        return Err(Error::Input(format!(
+            "no validation bags under {:?}",
+            cfg.data.val
+        )));
+    }
+    let train = load_sequences(&train_bags, &layout, &known, &cfg.data.sync)?;
+    let mut val = load_sequences(&val_bags, &layout, &known, &cfg.data.sync)?;
+    // Validation measures the known classes only.
+    for s in &mut val {
+        for y in &mut s.labels {
+            if *y == NOVEL {
+                *y = IGNORE;
+            }
+        }
+    }
+    let (windows, dropped) = cut_windows(&train, cfg.data.window, cfg.data.stride);
+    if windows.is_empty() {
+        return Err(Error::Input(
+            "no training window without novel-class frames".into(),
+        ));
+    }
+    tracing::info!(
+        train_takes = train.len(),
+        val_takes = val.len(),
+        windows = windows.len(),
+        dropped_novel = dropped,
+        "training data"
+    );
+
+    std::fs::create_dir_all(&cfg.output).map_err(|e| Error::io(&cfg.output, e))?;
+    let last_path = cfg.output.join("last.safetensors");
+    let best_path = cfg.output.join("best.safetensors");
+    let log_path = cfg.output.join("metrics.jsonl");
+    let mcfg = cfg.model_config()?;
+    let feat_dim = match cfg.loss.tc_on {
+        TcOn::Decoder => mcfg.feat_dim(),
+        TcOn::G4 => cfg.model.encoder_widths[0],
+    };
+
+    let (model, mut tc, mut sgd, mut history, mut best, start_epoch);
+    if opts.resume && last_path.exists() {
+        let loaded = checkpoint::load(&last_path, device)?;
+        if loaded.meta.model != mcfg {
+            return Err(Error::Config(format!(
+                "{} was trained with another model configuration than this config",
+                last_path.display()
+            )));
+        }
+        let state: TrainState = loaded
+            .meta
+            .training
+            .as_ref()
+            .and_then(|t| serde_json::from_value(t["state"].clone()).ok())
+            .ok_or_else(|| {
+                Error::Input(format!(
+                    "{} has no training state to resume",
+                    last_path.display()
+                ))
+            })?;
+        model = loaded.model;
+        tc = TemporalClustering::new(k, feat_dim, cfg.loss.tc, device)?;
+        if let Some(mu) = loaded.extra.get("train.tc_mu") {
+            tc.set_means(mu.clone())?;
+        }
+        sgd = Sgd::new(
+            model.trainable(),
+            cfg.optim.momentum,
+            cfg.optim.weight_decay,
+            cfg.optim.nesterov,
+        );
+        sgd.load_state(&loaded.extra);
+        history = state.history;
+        best = state.best;
+        start_epoch = state.epochs_done;
+        tracing::info!(epoch = start_epoch, "resuming");
+    } else {
+        model = init_model(cfg, device)?;
+        tc = TemporalClustering::new(k, feat_dim, cfg.loss.tc, device)?;
+        sgd = Sgd::new(
+            model.trainable(),
+            cfg.optim.momentum,
+            cfg.optim.weight_decay,
+            cfg.optim.nesterov,
+        );
+        history = Vec::new();
+        best = None;
+        start_epoch = 0;
+        // A fresh run starts a fresh log.
+        let _ = std::fs::remove_file(&log_path);
+    }
+    let end_epoch = opts
+        .stop_after
+        .map_or(cfg.optim.epochs, |s| s.min(cfg.optim.epochs));
+    let beta = Beta::new(cfg.loss.mixup_alpha, cfg.loss.mixup_alpha)
+        .map_err(|e| Error::Config(format!("loss.mixup_alpha: {e}")))?;
+
+    for epoch in start_epoch..end_epoch {
+        let t0 = Instant::now();
+        let mut rng = epoch_rng(cfg.seed, epoch);
+        let lr = cfg.optim.lr * cfg.optim.lr_decay.powi(epoch as i32);
+        let mut order = windows.clone();
+        order.shuffle(&mut rng);
+        let nb = order.len().div_ceil(cfg.optim.batch_size);
+        let bar = progress_bar(opts.progress, nb as u64, epoch, end_epoch);
+        let (mut sum_loss, mut sum_ce, mut sum_tc, mut right, mut counted) =
+            (0f64, 0f64, 0f64, 0usize, 0usize);
+        for batch in order.chunks(cfg.optim.batch_size) {
+            let step = train_step(
+                cfg, &model, &mut tc, &mut sgd, batch, &train, v, lr, &beta, &mut rng,
+            )?;
+            sum_loss += step.loss * batch.len() as f64;
+            sum_ce += step.ce * batch.len() as f64;
+            sum_tc += step.tc * batch.len() as f64;
+            right += step.right;
+            counted += step.counted;
+            if let Some(b) = &bar {
+                b.inc(1);
+                b.set_message(format!(
+                    "loss {:.3} acc {:.1}%",
+                    step.loss,
+                    100.0 * step.right as f64 / step.counted.max(1) as f64
+                ));
+            }
+        }
+        if let Some(b) = bar {
+            b.finish_and_clear();
+        }
+        let (val_res, _) = validate(&model, &val, v)?;
+        let n = order.len() as f64;
+        let rec = EpochRecord {
+            epoch: epoch + 1,
+            lr,
+            train_loss: sum_loss / n,
+            train_ce: sum_ce / n,
+            train_tc: sum_tc / n,
+            train_acc: right as f64 / counted.max(1) as f64,
+            val_loss: val_res.loss,
+            val_acc: val_res.acc,
+            seconds: t0.elapsed().as_secs_f64(),
+        };
+        tracing::info!(
+            "epoch {}/{}: loss {:.4} (ce {:.4}, tc {:.4}) train acc {:.2}% | val loss {:.4} acc {:.2}% | {:.1}s",
+            rec.epoch,
+            end_epoch,
+            rec.train_loss,
+            rec.train_ce,
+            rec.train_tc,
+            100.0 * rec.train_acc,
+            rec.val_loss,
+            100.0 * rec.val_acc,
+            rec.seconds
+        );
+        append_jsonl(&log_path, &rec)?;
+        history.push(rec.clone());
+        let improved = match &best {
+            None => true,
+            Some(b) => {
+                rec.val_acc > b.val_acc || (rec.val_acc == b.val_acc && rec.val_loss < b.val_loss)
+            }
+        };
+        let meta_for = |state: Option<&TrainState>| -> Result<ModelMeta> {
+            let mut meta = ModelMeta::new(mcfg.clone());
+            meta.novel_classes = cfg.novel_classes()?;
+            let mut training = serde_json::json!({
+                "config": cfg,
+                "epoch": rec.epoch,
+                "val_acc": rec.val_acc,
+                "val_loss": rec.val_loss,
+            });
+            if let Some(s) = state {
+                training["state"] =
+                    serde_json::to_value(s).map_err(|e| Error::Other(e.to_string()))?;
+            }
+            meta.training = Some(training);
+            Ok(meta)
+        };
+        if improved {
+            best = Some(BestRecord {
+                epoch: rec.epoch,
+                val_acc: rec.val_acc,
+                val_loss: rec.val_loss,
+            });
+            checkpoint::save(&best_path, &model, &meta_for(None)?, &[])?;
+        }
+        let state = TrainState {
+            epochs_done: epoch + 1,
+            history: history.clone(),
+            best: best.clone(),
+        };
+        let mut extra = sgd.state();
+        extra.push(("train.tc_mu".into(), tc.means().clone()));
+        checkpoint::save(&last_path, &model, &meta_for(Some(&state))?, &extra)?;
+        if let Err(e) = plot_curves(&cfg.output.join("curves.png"), &history) {
+            tracing::warn!("could not draw the training curves: {e}");
+        }
+    }
+
+    let best_rec = best
+        .clone()
+        .ok_or_else(|| Error::Other("no epoch was run".into()))?;
+    // Calibrate the novelty threshold on validation ID frames with the best model.
+    let mut threshold = None;
+    if end_epoch == cfg.optim.epochs {
+        let loaded = checkpoint::load(&best_path, device)?;
+        let (_, id_logits) = validate(&loaded.model, &val, v)?;
+        let scores: Vec<f32> = id_logits
+            .iter()
+            .map(|r| score_frame(r, cfg.calibration.score).novelty)
+            .collect();
+        let det = NoveltyDetector::calibrate(
+            cfg.calibration.score,
+            &scores,
+            cfg.calibration.target_id_recall,
+        )?;
+        let mut meta = loaded.meta.clone();
+        meta.novelty = Some(det.clone());
+        meta.calibration_recall = Some(cfg.calibration.target_id_recall);
+        checkpoint::save(&best_path, &loaded.model, &meta, &[])?;
+        tracing::info!(threshold = det.threshold, kind = ?det.kind, frames = scores.len(), "calibrated novelty threshold");
+        threshold = Some(det);
+    }
+    Ok(TrainSummary {
+        best: best_path,
+        last: last_path,
+        best_epoch: best_rec.epoch,
+        best_val: ValResult {
+            acc: best_rec.val_acc,
+            loss: best_rec.val_loss,
+        },
+        history,
+        windows: windows.len(),
+        windows_dropped_novel: dropped,
+        threshold,
+    })
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct BestRecord {
+    epoch: usize,
+    val_acc: f64,
+    val_loss: f64,
+}
+
+/// Resumable state stored in `last.safetensors`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    epochs_done: usize,
+    history: Vec<EpochRecord>,
+    best: Option<BestRecord>,
+}
+
+struct StepResult {
+    loss: f64,
+    ce: f64,
+    tc: f64,
+    right: usize,
+    counted: usize,
+}
+
+/// Builds the (augmented, mixed) batch, runs forward and backward, and updates the weights.
+#[allow(clippy::too_many_arguments)]
+fn train_step(
+    cfg: &TrainConfig,
+    model: &Model,
+    tc: &mut TemporalClustering,
+    sgd: &mut Sgd,
+    batch: &[WindowRef],
+    seqs: &[Sequence],
+    v: usize,
+    lr: f64,
+    beta: &Beta<f64>,
+    rng: &mut ChaCha8Rng,
+) -> Result<StepResult> {
+    let w = cfg.data.window;
+    let mut coords = Vec::with_capacity(batch.len());
+    let mut labels = Vec::with_capacity(batch.len() * w);
+    for wr in batch {
+        let (mut c, l) = window_data(&seqs[wr.seq], wr.start, w, v);
+        augment(&mut c, &cfg.augment, rng);
+        coords.push(c);
+        labels.extend(l);
+    }
+    let refs: Vec<&[f32]> = coords.iter().map(|c| c.as_slice()).collect();
+    let mut x = batch_input(&refs, w, v, &model.device)?;
+    let n = batch.len();
+    let (y_b, lam) = if cfg.loss.mixup && n > 1 {
+        let lam = beta.sample(rng);
+        let mut perm: Vec<usize> = (0..n).collect();
+        perm.shuffle(rng);
+        let idx = Tensor::from_vec(
+            perm.iter().map(|&p| p as u32).collect::<Vec<_>>(),
+            n,
+            &model.device,
+        )?;
+        x = ((&x * lam)? + (x.index_select(&idx, 0)? * (1.0 - lam))?)?;
+        (loss::permute_labels(&labels, &perm, w), lam)
+    } else {
+        (labels.clone(), 1.0)
+    };
+    let out = model.net.forward_t(&x, Mode::Train)?;
+    let ce = loss::mixup_cross_entropy(&out.logits, &labels, &y_b, lam)?;
+    let mut total = ce.clone();
+    let mut tc_val = 0.0;
+    if cfg.loss.temporal_clustering {
+        let feat = match cfg.loss.tc_on {
+            TcOn::Decoder => out.feat.clone(),
+            TcOn::G4 => out.taps.g4.narrow(2, 0, w)?.mean(3)?,
+        };
+        let y_tc = loss::dominant_labels(&labels, &y_b, lam);
+        let terms = tc.forward(&feat, y_tc, true)?;
+        let t = ((&terms.intra + &terms.inter)? * cfg.loss.tc.beta)?;
+        tc_val = t.to_scalar::<f32>()? as f64;
+        total = (total + t)?;
+    }
+    let loss_val = total.to_scalar::<f32>()? as f64;
+    if !loss_val.is_finite() {
+        return Err(Error::Other(format!(
+            "training diverged: loss is {loss_val} (try a lower optim.lr)"
+        )));
+    }
+    let grads = total.backward()?;
+    sgd.step(&grads, lr)?;
+    // Training accuracy against the dominant label set.
+    let pred = out.logits.argmax(1)?.flatten_all()?.to_vec1::<u32>()?;
+    let y = loss::dominant_labels(&labels, &y_b, lam);
+    let (mut right, mut counted) = (0, 0);
+    for (p, &t) in pred.iter().zip(y) {
+        if t >= 0 {
+            counted += 1;
+            if *p as i64 == t {
+                right += 1;
+            }
+        }
+    }
+    Ok(StepResult {
+        loss: loss_val,
+        ce: ce.to_scalar::<f32>()? as f64,
+        tc: tc_val,
+        right,
+        counted,
+    })
+}
+
+fn progress_bar(show: bool, n: u64, epoch: usize, epochs: usize) -> Option<indicatif::ProgressBar> {
+    if !show {
+        return None;
+    }
+    let b = indicatif::ProgressBar::new(n);
+    let style = indicatif::ProgressStyle::with_template(
+        "epoch {prefix} [{bar:30}] {pos}/{len} batches {elapsed_precise} eta {eta} {msg}",
+    )
+    .map(|s| s.progress_chars("=> "))
+    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    b.set_style(style);
+    b.set_prefix(format!("{}/{}", epoch + 1, epochs));
+    Some(b)
+}
+
+fn append_jsonl(path: &Path, rec: &EpochRecord) -> Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| Error::io(path, e))?;
+    let line = serde_json::to_string(rec).map_err(|e| Error::Other(e.to_string()))?;
+    writeln!(f, "{line}").map_err(|e| Error::io(path, e))
+}
+
+/// Loss and accuracy curves of a run as a PNG.
+pub fn plot_curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
+    use crate::plot::{line_panels, Panel, Series};
+    let s = |name: &str, f: &dyn Fn(&EpochRecord) -> f64| Series {
+        name: name.into(),
+        points: history.iter().map(|r| (r.epoch as f64, f(r))).collect(),
+    };
+    line_panels(
+        path,
+        &[
+            Panel {
+                title: "loss".into(),
+                x_label: "epoch".into(),
+                y_label: "loss".into(),
+                series: vec![
+                    s("train (total)", &|r| r.train_loss),
+                    s("train CE", &|r| r.train_ce),
+                    s("val CE", &|r| r.val_loss),
+                ],
+            },
+            Panel {
+                title: "frame accuracy".into(),
+                x_label: "epoch".into(),
+                y_label: "%".into(),
+                series: vec![
+                    s("train", &|r| 100.0 * r.train_acc),
+                    s("val", &|r| 100.0 * r.val_acc),
+                ],
+            },
+        ],
+    )
+}
+
+/// Selects the compute device by name (`cpu`, `cuda`, `cuda:N`).
+pub fn device_by_name(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        n if n == "cuda" || n.starts_with("cuda:") => {
+            let idx: usize = n
+                .strip_prefix("cuda:")
+                .map_or(Ok(0), |i| i.parse())
+                .map_err(|_| Error::Config(format!("bad device `{n}`")))?;
+            if !candle_core::utils::cuda_is_available() {
+                return Err(Error::Config(
+                    "this owas was built without CUDA (build with --features cuda)".into(),
+                ));
+            }
+            Ok(Device::new_cuda(idx)?)
+        }
+        other => Err(Error::Config(format!(
+            "unknown device `{other}` (cpu, cuda, cuda:N)"
+        ))),
+    }
+}

@@ -1,10 +1,88 @@
 //! `owas train`.
 
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use owas_train::{device_by_name, RunOptions, TrainConfig};
+
+use crate::train as owas_train;
+
 /// Arguments of `owas train`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Training config (YAML), e.g. config/train_bimacs_small.yaml.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Continue from the output folder's last.safetensors.
+    #[arg(long)]
+    pub resume: bool,
+    /// Compute device: cpu, cuda or cuda:N (cuda needs a build with --features cuda).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Override the config's output folder.
+    #[arg(long)]
+    pub output: Option<PathBuf>,
+    /// Override the number of epochs.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Override the seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Stop after this many epochs in total (resume later with --resume).
+    #[arg(long)]
+    pub stop_after: Option<usize>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
 
 /// Runs `owas train`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`owas train` is not available in this build")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let mut cfg = TrainConfig::from_file(&args.config)?;
+    if let Some(o) = args.output {
+        cfg.output = o;
+    }
+    if let Some(e) = args.epochs {
+        cfg.optim.epochs = e;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    cfg.validate()?;
+    let device = device_by_name(&args.device)?;
+    let opts = RunOptions {
+        resume: args.resume,
+        stop_after: args.stop_after,
+        progress: !args.quiet,
+    };
+    let s = owas_train::run(&cfg, &device, &opts)
+        .with_context(|| format!("training with {}", args.config.display()))?;
+    println!(
+        "trained {} epochs on {} windows ({} dropped for novel-class frames)",
+        s.history.len(),
+        s.windows,
+        s.windows_dropped_novel
+    );
+    println!(
+        "best epoch {}: validation accuracy {:.2}%, loss {:.4}",
+        s.best_epoch,
+        100.0 * s.best_val.acc,
+        s.best_val.loss
+    );
+    if let Some(t) = &s.threshold {
+        println!(
+            "novelty threshold ({:?}) = {:.4} for {:.0}% ID recall",
+            t.kind,
+            t.threshold,
+            100.0 * cfg.calibration.target_id_recall
+        );
+    }
+    println!(
+        "model: {}\nlast:  {}\nlog:   {}",
+        s.best.display(),
+        s.last.display(),
+        cfg.output.join("metrics.jsonl").display()
+    );
+    Ok(())
 }

@@ -264,6 +264,90 @@ impl Module for Epgcn {
     }
 }
 
+/// Creates every variable of a new model inside a [`VarMap`], drawing initial values from a
+/// generator seeded by `(seed, variable name)`. candle's CPU generator cannot be seeded, and
+/// reproducible runs need reproducible initial weights; keying on the name also makes the
+/// values independent of construction order.
+struct SeededInit {
+    varmap: VarMap,
+    seed: u64,
+}
+
+impl SeededInit {
+    fn draw(
+        &self,
+        shape: &candle_core::Shape,
+        name: &str,
+        init: candle_nn::Init,
+    ) -> Result<Vec<f32>> {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::{Distribution, Normal};
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ self.seed;
+        for b in name.bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(h);
+        let n = shape.elem_count();
+        Ok(match init {
+            candle_nn::Init::Const(c) => vec![c as f32; n],
+            candle_nn::Init::Randn { mean, stdev } => {
+                let d = Normal::new(mean, stdev.max(0.0))
+                    .map_err(|e| candle_core::Error::Msg(format!("init of {name}: {e}")))?;
+                (0..n).map(|_| d.sample(&mut rng) as f32).collect()
+            }
+            candle_nn::Init::Uniform { lo, up } => {
+                (0..n).map(|_| rng.random_range(lo..=up) as f32).collect()
+            }
+            candle_nn::Init::Kaiming { .. } => {
+                candle_core::bail!("variable {name}: Kaiming hints are not used by this model")
+            }
+        })
+    }
+}
+
+impl candle_nn::var_builder::SimpleBackend for SeededInit {
+    fn get(
+        &self,
+        s: candle_core::Shape,
+        name: &str,
+        h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> Result<Tensor> {
+        let mut data = self.varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(v) = data.get(name) {
+            if v.shape() != &s {
+                candle_core::bail!(
+                    "variable {name} requested as {s:?}, exists as {:?}",
+                    v.shape()
+                )
+            }
+            return Ok(v.as_tensor().clone());
+        }
+        let t = Tensor::from_vec(self.draw(&s, name, h)?, s, dev)?.to_dtype(dtype)?;
+        let var = Var::from_tensor(&t)?;
+        let out = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(out)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> Result<Tensor> {
+        let data = self.varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+        match data.get(name) {
+            Some(v) => Ok(v.as_tensor().clone()),
+            None => candle_core::bail!("no variable {name}"),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap
+            .data()
+            .lock()
+            .map(|d| d.contains_key(name))
+            .unwrap_or(false)
+    }
+}
+
 /// True for variables that are statistics, not trained parameters.
 pub fn is_buffer(name: &str) -> bool {
     name.ends_with(".running_mean") || name.ends_with(".running_var")
@@ -277,10 +361,19 @@ pub struct Model {
 }
 
 impl Model {
-    /// A freshly initialised model.
+    /// A freshly initialised model (seed 0).
     pub fn init(cfg: &Config, device: &Device) -> crate::Result<Self> {
+        Self::init_seeded(cfg, device, 0)
+    }
+
+    /// A freshly initialised model whose weights are a function of `seed` alone.
+    pub fn init_seeded(cfg: &Config, device: &Device, seed: u64) -> crate::Result<Self> {
         let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let backend = SeededInit {
+            varmap: varmap.clone(),
+            seed,
+        };
+        let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone());
         let net = Epgcn::new(cfg, vb)?;
         Ok(Self { net, varmap, device: device.clone() })
     }

@@ -304,9 +304,9 @@ pub fn resize_t(x: &Tensor, t_out: usize) -> Result<Tensor> {
     x.index_select(&idx, 2)
 }
 
-/// Logistic sigmoid from primitive ops, so that autograd covers it.
+/// Logistic sigmoid (candle-nn's op, whose backward uses the result and so stays finite).
 pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
-    (x.neg()?.exp()? + 1.0)?.recip()
+    candle_nn::ops::sigmoid(x)
 }
 
 /// Softmax along `dim`.

@@ -1,0 +1,77 @@
+# The small CPU model that owas ships (models/epgcn_bimacs_small.safetensors), trained on the
+# synthetic Bimacs benchmark made by:
+#   owas synth --layout bimacs --out data/synth_bimacs
+# Same recipe as the paper (config/train_bimacs_epgcn.yaml) at reduced widths and epochs, so
+# that it trains on a 2-core CPU in well under an hour.
+
+# Graph layout: bimacs (26 nodes) or h2o (50 nodes).
+layout: bimacs
+# Seed of the weight initialisation and of every random choice in training.
+seed: 1
+# Output folder: best.safetensors (the model), last.safetensors (for --resume),
+# metrics.jsonl (one line per epoch) and curves.png.
+output: runs/bimacs_small
+
+data:
+  # Bags or folders of bags (searched recursively for *.mcap).
+  train: [data/synth_bimacs/train]
+  val: [data/synth_bimacs/val]
+  # Training windows: `window` frames cut every `stride` frames (the paper: 120 / 10).
+  window: 120
+  stride: 40
+  # Novel classes held out of training; omitted = the layout's (screw, drink, wipe).
+  # novel_classes: [screw, drink, wipe]
+  # Frame assembly from the skeleton and objects topics (the node's settings).
+  sync:
+    slop_ns: 20000000
+    max_wait_ns: 250000000
+    max_pending: 64
+    max_objects_buffer: 256
+
+model:
+  # teu = EPGCN (TEU decoder + TPP + node-mean 1x1 classifier); pgcn = the JPU baseline.
+  decoder: teu
+  # Classifier: omitted = the decoder's own (mean1x1 for teu, joint for pgcn).
+  # classifier: mean1x1
+  # Encoder stage widths (full size: 64, 128, 256).
+  encoder_widths: [8, 16, 32]
+  # JPU width (pgcn only; full size 64).
+  jpu_width: 8
+  # TEU width c (full size 134); feat has 2c channels.
+  teu_width: 16
+
+loss:
+  # Mixup on inputs, lambda ~ Beta(alpha, alpha).
+  mixup: true
+  mixup_alpha: 0.2
+  # Temporal clustering loss on the decoder features (L_intra + L_inter).
+  temporal_clustering: true
+  # Which features it acts on: decoder (EPGCN) or g4 (an ablation row).
+  tc_on: decoder
+  tc:
+    gamma: 0.9     # EMA factor of the class means
+    delta: 1.0     # delta in 1 / (||mu_i - mu_j||^2 + delta)
+    anchor: 20.0   # class means start at anchor * e_i
+    beta: 0.1      # weight of the clustering term
+
+optim:
+  lr: 0.05
+  momentum: 0.9
+  nesterov: true
+  weight_decay: 0.0005
+  # Learning rate multiplier per epoch.
+  lr_decay: 0.95
+  batch_size: 16
+  epochs: 6
+
+augment:
+  # Rotation about the vertical axis (degrees), scale range and shift (mm for bimacs).
+  rotation_deg: 10.0
+  scale: [0.9, 1.1]
+  shift: 50.0
+
+calibration:
+  # Novelty score: max_softmax (1 - max probability), max_logit or energy.
+  score: max_softmax
+  # Share of validation in-distribution frames that must stay "known".
+  target_id_recall: 0.95

@@ -1,0 +1,138 @@
+//! Training through the library on a tiny synthetic set: the loss falls, a stated accuracy is
+//! reached, novel frames never reach training, and a resumed run equals an uninterrupted one.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::Device;
+use owas::checkpoint;
+use owas::data::synth::{self, SynthConfig};
+use owas::train::{self, ArchConfig, AugmentConfig, CalibrationConfig, DataConfig, LossConfig, OptimConfig, RunOptions, TcOn, TrainConfig};
+use owas::model::DecoderKind;
+use owas::loss::TcConfig;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("owas-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A few short synthetic Bimacs takes written as bags under `dir/<split>/`.
+fn make_data(dir: &Path) {
+    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
+    cfg.seed = 3;
+    cfg.subjects = 3;
+    cfg.test_subject = 1;
+    cfg.takes_per_task = 2;
+    cfg.tasks = vec!["cooking".into(), "pouring".into()];
+    cfg.both_hands = false;
+    for take in synth::generate(&cfg).unwrap() {
+        let split = take.split.unwrap().as_str();
+        let d = dir.join(split);
+        std::fs::create_dir_all(&d).unwrap();
+        owas::bag::write_take(&d.join(format!("{}.mcap", take.name)), &take).unwrap();
+    }
+}
+
+fn config(data: &Path, out: &Path, epochs: usize) -> TrainConfig {
+    TrainConfig {
+        layout: "bimacs".into(),
+        seed: 11,
+        output: out.to_path_buf(),
+        data: DataConfig {
+            train: vec![data.join("train"), data.join("test")],
+            val: vec![data.join("val")],
+            window: 32,
+            stride: 32,
+            novel_classes: None,
+            sync: Default::default(),
+        },
+        model: ArchConfig {
+            decoder: DecoderKind::Teu,
+            classifier: None,
+            encoder_widths: [8, 8, 16],
+            jpu_width: 8,
+            teu_width: 8,
+        },
+        loss: LossConfig {
+            mixup: true,
+            mixup_alpha: 0.2,
+            temporal_clustering: true,
+            tc_on: TcOn::Decoder,
+            tc: TcConfig { beta: 0.1, ..Default::default() },
+        },
+        optim: OptimConfig {
+            lr: 0.05,
+            momentum: 0.9,
+            nesterov: true,
+            weight_decay: 1e-4,
+            lr_decay: 0.95,
+            batch_size: 8,
+            epochs,
+        },
+        augment: AugmentConfig { rotation_deg: 5.0, scale: [0.95, 1.05], shift: 10.0 },
+        calibration: CalibrationConfig::default(),
+    }
+}
+
+#[test]
+fn tiny_run_learns_drops_novel_windows_and_calibrates() {
+    let dir = tmp("learn");
+    make_data(&dir.join("data"));
+    let cfg = config(&dir.join("data"), &dir.join("run"), 5);
+    let s = train::run(&cfg, &Device::Cpu, &RunOptions::default()).unwrap();
+    let h = &s.history;
+    assert_eq!(h.len(), 5);
+    eprintln!("{:#?}", h);
+    // The test split (with novel-class takes) was given as training data on purpose: every
+    // window touching a novel frame must have been dropped.
+    assert!(s.windows_dropped_novel > 0, "novel windows were not dropped");
+    assert!(h.last().unwrap().train_ce < 0.8 * h[0].train_ce, "training CE did not fall: {h:?}");
+    // The stated bar for this tiny set: 11 known classes, chance ≈ 9 %.
+    assert!(s.best_val.acc >= 0.40, "validation accuracy {:.3} below 0.40", s.best_val.acc);
+    let meta = checkpoint::read_meta(&s.best).unwrap();
+    assert_eq!(meta.model.classes.len(), 11);
+    assert_eq!(meta.novel_classes, vec!["screw", "drink", "wipe"]);
+    let det = meta.novelty.expect("threshold calibrated");
+    assert!(det.threshold > 0.0 && det.threshold < 1.0);
+    assert!(dir.join("run/curves.png").exists() && dir.join("run/metrics.jsonl").exists());
+    let lines = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 5);
+}
+
+#[test]
+fn resumed_run_equals_uninterrupted_run() {
+    let dir = tmp("resume");
+    make_data(&dir.join("data"));
+    let full = config(&dir.join("data"), &dir.join("full"), 2);
+    train::run(&full, &Device::Cpu, &RunOptions::default()).unwrap();
+
+    let part = config(&dir.join("data"), &dir.join("part"), 2);
+    train::run(&part, &Device::Cpu, &RunOptions { stop_after: Some(1), ..Default::default() }).unwrap();
+    train::run(&part, &Device::Cpu, &RunOptions { resume: true, ..Default::default() }).unwrap();
+
+    let a = checkpoint::load(&dir.join("full/last.safetensors"), &Device::Cpu).unwrap();
+    let b = checkpoint::load(&dir.join("part/last.safetensors"), &Device::Cpu).unwrap();
+    let (va, vb) = (a.model.named_vars(), b.model.named_vars());
+    assert_eq!(va.len(), vb.len());
+    for ((na, ta), (nb, tb)) in va.iter().zip(&vb) {
+        assert_eq!(na, nb);
+        let d = (ta.as_tensor() - tb.as_tensor()).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(d, 0.0, "{na} differs after resume by {d}");
+    }
+}
+
+#[test]
+fn bad_configs_are_rejected_with_the_field_named() {
+    let dir = tmp("bad");
+    let mut c = config(&dir, &dir.join("o"), 1);
+    c.data.window = 30;
+    assert!(c.validate().unwrap_err().to_string().contains("data.window"));
+    let mut c = config(&dir, &dir.join("o"), 1);
+    c.model.teu_width = 4; // feat 8 < 11 classes
+    assert!(c.validate().unwrap_err().to_string().contains("clustering loss"));
+    let p = dir.join("bad.yaml");
+    std::fs::write(&p, "layout: bimacs\nseed: 1\nunknown_key: 3\n").unwrap();
+    let e = TrainConfig::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("bad.yaml"), "{e}");
+}
