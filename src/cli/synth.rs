@@ -234,15 +234,22 @@ fn run_baseline(dir: &Path, layout_arg: &str) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(&report)? + "\n";
     std::fs::write(dir.join("baseline.json"), &text)
         .with_context(|| format!("writing {}", dir.join("baseline.json").display()))?;
+    let pct = |c: &baseline::Count| {
+        if c.total == 0 {
+            "n/a".to_string()
+        } else {
+            format!("{:.1} %", 100.0 * c.rate())
+        }
+    };
     println!(
-        "nearest-centroid baseline ({}): test ID frame accuracy {:.1} % ({} frames), all test frames {:.1} % ({} frames); train {:.1} %, val {:.1} %",
+        "nearest-centroid baseline ({}): test ID frame accuracy {} ({} frames), all test frames {} ({} frames); train {}, val {}",
         layout.name,
-        100.0 * report.test_id_accuracy,
+        pct(&report.test.id),
         report.test.id.total,
-        100.0 * report.test_all_accuracy,
+        pct(&report.test.all),
         report.test.all.total,
-        100.0 * report.train.id.rate(),
-        100.0 * report.val.id.rate(),
+        pct(&report.train.id),
+        pct(&report.val.id),
     );
     Ok(())
 }
