@@ -1,10 +1,58 @@
-//! `owas info`.
+//! `owas info`: what a model file or a training config describes.
+
+use std::path::PathBuf;
+
+use candle_core::Device;
+
+use crate::checkpoint;
+use crate::model::{Config, Model};
+use crate::train::TrainConfig;
 
 /// Arguments of `owas info`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// A model file (`*.safetensors`) or a training config (`*.yaml`).
+    pub path: PathBuf,
+}
+
+fn summary(cfg: &Config) -> anyhow::Result<()> {
+    let m = Model::init(cfg, &Device::Cpu)?;
+    println!("layout:        {} ({} nodes)", cfg.layout, m.net.num_nodes());
+    println!("decoder:       {:?} (classifier {:?})", cfg.decoder, cfg.classifier_kind());
+    println!("widths:        encoder {:?}, jpu {}, teu {}", cfg.encoder_widths, cfg.jpu_width, cfg.teu_width);
+    println!("features:      feat {} channels, feat_head {}", cfg.feat_dim(), cfg.feat_dim() / 4);
+    println!("classes ({}):  {}", cfg.num_classes(), cfg.classes.join(", "));
+    println!("parameters:    {}", m.num_params());
+    Ok(())
+}
 
 /// Runs `owas info`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`owas info` is not available in this build")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let ext = args.path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if ext == "yaml" || ext == "yml" {
+        let cfg = TrainConfig::from_file(&args.path)?;
+        println!("training config {}", args.path.display());
+        summary(&cfg.model_config()?)?;
+        println!("novel classes: {}", cfg.novel_classes()?.join(", "));
+        return Ok(());
+    }
+    let meta = checkpoint::read_meta(&args.path)?;
+    println!("model file {}", args.path.display());
+    summary(&meta.model)?;
+    println!("novel classes: {}", meta.novel_classes.join(", "));
+    match &meta.novelty {
+        Some(d) => println!(
+            "novelty:       {:?} > {:.4} is novel{}",
+            d.kind,
+            d.threshold,
+            meta.calibration_recall.map(|r| format!(" (calibrated for {:.0}% ID recall)", 100.0 * r)).unwrap_or_default()
+        ),
+        None => println!("novelty:       not calibrated"),
+    }
+    if let Some(t) = &meta.training {
+        if let (Some(e), Some(a)) = (t.get("epoch"), t.get("val_acc")) {
+            println!("training:      epoch {e}, validation accuracy {:.2}%", 100.0 * a.as_f64().unwrap_or(f64::NAN));
+        }
+    }
+    Ok(())
 }
