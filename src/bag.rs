@@ -320,6 +320,9 @@ impl<R: Read + Seek> BagReader<R> {
                 LinearReadEvent::Record { data, opcode } => {
                     let at = self.offset;
                     self.offset += 9 + data.len() as u64;
+                    if !needed(opcode) {
+                        return;
+                    }
                     // The chunk is copied out because the reader's buffer is reused.
                     let rec = match mcap::parse_record(opcode, data) {
                         Ok(rec) => rec.into_owned(),
@@ -412,6 +415,7 @@ impl<R: Read + Seek> BagReader<R> {
         while pos < records.len() {
             let rest = &records[pos..];
             let step: Result<usize> = match inner_record(rest) {
+                Ok((opcode, body)) if !needed(opcode) => Ok(9 + body.len()),
                 Ok((opcode, body)) => match mcap::parse_record(opcode, body) {
                     Ok(rec) => self.handle_record(at, rec).map(|()| 9 + body.len()),
                     Err(e) => {
@@ -619,6 +623,16 @@ fn decode_payload(schema: &str, encoding: &str, data: &[u8]) -> Result<Decoded> 
             schema: schema.to_string(),
         },
     })
+}
+
+/// Whether the reader needs to parse records of this kind. Indexes, statistics, attachments and
+/// the like are skipped unparsed: the stream does not use them, and mcap's parser panics on some
+/// malformed ones (a short attachment record, found by fuzz/bag_reader).
+fn needed(opcode: u8) -> bool {
+    matches!(
+        opcode,
+        op::SCHEMA | op::CHANNEL | op::MESSAGE | op::CHUNK | op::METADATA
+    )
 }
 
 /// The opcode and body of the record at the start of `buf` (inside a chunk).

@@ -480,7 +480,8 @@ fn reads_from_any_seekable_source() {
 fn fuzz_found_inputs_are_reported_not_fatal() {
     // Inputs found by fuzz/bag_reader that crashed the reader: a chunk whose inner record claims
     // an absurd length (mcap's ChunkReader tried to allocate it) and a chunk nested in a chunk
-    // (mcap's flattening reader overflowed). Both must come back as damage.
+    // (mcap's flattening reader overflowed); and a short attachment record (mcap's parser
+    // sliced out of bounds; the reader now skips attachments). All must come back as damage.
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags");
     let mut n = 0;
     for entry in std::fs::read_dir(&dir).expect("fixture dir") {
@@ -501,5 +502,5 @@ fn fuzz_found_inputs_are_reported_not_fatal() {
             p.display()
         );
     }
-    assert!(n >= 2, "fuzz fixtures missing: {n}");
+    assert!(n >= 3, "fuzz fixtures missing: {n}");
 }
