@@ -535,3 +535,31 @@ fn yaml_config_overlays_layout_defaults_and_rejects_unknown_keys() {
         );
     }
 }
+
+#[test]
+fn written_data_set_reads_back_and_gives_the_same_baseline() {
+    let mut c = cfg("bimacs");
+    c.subjects = 2;
+    c.tasks = vec!["hammering".into()];
+    let dir = tempfile::tempdir().unwrap();
+    owas::cli::synth::generate_to(&c, dir.path(), false).unwrap();
+    // A second run into the same folder must not silently overwrite it.
+    assert!(owas::cli::synth::generate_to(&c, dir.path(), false).is_err());
+    let takes = synth::generate(&c).unwrap();
+    for t in &takes {
+        let split = t.split.unwrap().as_str();
+        let back =
+            owas::bag::read_take(&dir.path().join(split).join(format!("{}.mcap", t.name))).unwrap();
+        assert_eq!(&back, t);
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap())
+            .unwrap();
+    assert_eq!(manifest["takes"].as_array().unwrap().len(), takes.len());
+    assert_eq!(manifest["layout"], "bimacs");
+    let l = Layout::bimacs();
+    assert_eq!(
+        baseline::evaluate_dir(&l, dir.path()).unwrap(),
+        baseline::evaluate_takes(&l, &takes).unwrap()
+    );
+}
