@@ -224,12 +224,10 @@ pub fn run_node(
             }
         }
         // Edge-triggered readiness: drain both subscriptions every round, whatever fired.
-        drain(&skel_sub, &queue, |m| Input::Skeleton(m, Instant::now()));
-        drain(&obj_sub, &queue, |m| Input::Objects(m, Instant::now()));
+        take_round(&skel_sub, &obj_sub, &queue);
     }
     tracing::info!("owas node stopping: flushing the pipeline");
-    drain(&skel_sub, &queue, |m| Input::Skeleton(m, Instant::now()));
-    drain(&obj_sub, &queue, |m| Input::Objects(m, Instant::now()));
+    take_round(&skel_sub, &obj_sub, &queue);
     queue.close();
     let report = worker
         .join()
@@ -247,16 +245,43 @@ pub fn run_node(
     Ok(report)
 }
 
+/// Takes everything both subscriptions hold and queues it merged by header stamp (each
+/// topic's own order kept, skeleton first on equal stamps: the order of a bag's log time, as
+/// the replay feeds it). Draining one topic wholly before the other would let a burst of
+/// skeletons run ahead of their objects and change how frames pair.
+fn take_round(skel: &Subscription<Skeleton>, objs: &Subscription<Objects>, queue: &InputQueue) {
+    let now = Instant::now();
+    let s = drain(skel, queue);
+    let o = drain(objs, queue);
+    let (mut s, mut o) = (s.into_iter().peekable(), o.into_iter().peekable());
+    loop {
+        let skeleton_first = match (s.peek(), o.peek()) {
+            (Some(a), Some(b)) => a.header.stamp <= b.header.stamp,
+            (Some(_), None) => true,
+            (None, Some(_)) => false,
+            (None, None) => break,
+        };
+        let input = if skeleton_first {
+            s.next().map(|m| Input::Skeleton(m, now))
+        } else {
+            o.next().map(|m| Input::Objects(m, now))
+        };
+        if let Some(i) = input {
+            queue.push(i);
+        }
+    }
+}
+
+/// Takes every sample a subscription holds (at most a few rounds' worth: the DDS history is
+/// keep-last); undecodable samples are counted and skipped.
 fn drain<M: 'static + serde::de::DeserializeOwned>(
     sub: &Subscription<M>,
     queue: &InputQueue,
-    wrap: impl Fn(M) -> Input,
-) {
+) -> Vec<M> {
+    let mut out = Vec::new();
     loop {
         match sub.take() {
-            Ok(Some((m, _info))) => {
-                queue.push(wrap(m));
-            }
+            Ok(Some((m, _info))) => out.push(m),
             Ok(None) => break,
             Err(e) => {
                 queue.count_decode_error();
@@ -264,13 +289,15 @@ fn drain<M: 'static + serde::de::DeserializeOwned>(
                 if n <= 3 {
                     tracing::warn!("sample dropped: {e:?}");
                 }
-                // A sample that cannot be decoded is consumed; go on with the next one.
+                // A sample that cannot be decoded is consumed; go on with the next one, but
+                // return now and then so a flood of garbage cannot starve the loop.
                 if n % 1024 == 0 {
                     break;
                 }
             }
         }
     }
+    out
 }
 
 fn inference_loop(

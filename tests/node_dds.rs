@@ -1,0 +1,351 @@
+//! The node over DDS (ros2-client on both sides): bad input on the wire never stops it, a
+//! publisher that disappears and comes back is handled, back-pressure skips and counts
+//! frames instead of queueing them, and diagnostics report it all.
+//!
+//! Speaks DDS, so it runs only inside a loopback-only network namespace
+//! (`scripts/ci_ros.sh`); outside one it refuses, failing when `OWAS_REQUIRE_DDS=1` and
+//! otherwise reporting the skip.
+
+use std::time::{Duration, Instant};
+
+use owas::layout::Layout;
+use owas::msg::{ActionSegmentation, FrameAction, Header, Object, Objects, Point, Skeleton, Time};
+use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
+use owas::ros::std_msgs::DiagnosticArray;
+use owas::ros::{self, NodeConfig, NodeHandle, NodeReport, Overload, QosConfig, Reliability};
+use owas::stream::{Pipeline, PipelineConfig, WindowModel, WindowOutput};
+
+fn dds_allowed() -> bool {
+    if ros::in_loopback_namespace() {
+        return true;
+    }
+    let why = "not inside a loopback-only network namespace";
+    if std::env::var("OWAS_REQUIRE_DDS").is_ok_and(|v| v == "1") {
+        panic!("{why}");
+    }
+    eprintln!("skipped: {why} (run scripts/ci_ros.sh)");
+    false
+}
+
+/// Class scores follow the frame's mean x; `delay` makes inference slow on purpose.
+struct Fake {
+    delay: Duration,
+}
+
+impl WindowModel for Fake {
+    fn infer(&mut self, coords: &[f32], t: usize) -> owas::Result<WindowOutput> {
+        std::thread::sleep(self.delay);
+        let v = coords.len() / (3 * t);
+        let mut logits = vec![0.0; 3 * t];
+        let mut feat = vec![0.0; 2 * t];
+        for f in 0..t {
+            let frame = &coords[f * v * 3..(f + 1) * v * 3];
+            let mx = frame.chunks(3).map(|p| p[0]).sum::<f32>() / v as f32;
+            for c in 0..3 {
+                logits[c * t + f] = -((mx - 10.0 * c as f32).powi(2)) / 20.0;
+            }
+            feat[f] = mx;
+            feat[t + f] = 1.0;
+        }
+        Ok(WindowOutput { logits, feat })
+    }
+    fn num_classes(&self) -> usize {
+        3
+    }
+    fn feat_dim(&self) -> usize {
+        2
+    }
+}
+
+fn pipeline(layout: &Layout, hop: usize, delay: Duration) -> Pipeline {
+    Pipeline::new(
+        layout,
+        Box::new(Fake { delay }),
+        vec!["a".into(), "b".into(), "c".into()],
+        NoveltyDetector {
+            kind: ScoreKind::MaxSoftmax,
+            threshold: 0.4,
+        },
+        &ClusterConfig {
+            m: 2,
+            warmup: 4,
+            ..Default::default()
+        },
+        &PipelineConfig {
+            window: 16,
+            hop,
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+fn domain() -> u16 {
+    std::env::var("ROS_DOMAIN_ID")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&d| d != 0)
+        .unwrap_or(71)
+}
+
+fn node_config(name: &str, ns: &str) -> NodeConfig {
+    NodeConfig {
+        name: name.into(),
+        namespace: ns.into(),
+        domain_id: Some(domain()),
+        input_qos: QosConfig {
+            reliability: Reliability::Reliable,
+            depth: 200,
+        },
+        output_qos: QosConfig {
+            reliability: Reliability::Reliable,
+            depth: 200,
+        },
+        // Relative names resolve in the node's namespace: /<ns>/owas/...
+        topics: owas::ros::TopicsConfig {
+            skeleton: "owas/skeleton".into(),
+            objects: "owas/objects".into(),
+            actions: "owas/actions".into(),
+            segments: "owas/segments".into(),
+            markers: "owas/markers".into(),
+            ..Default::default()
+        },
+        frame_id: "camera".into(),
+        stream_gap_s: 0.5,
+        diagnostics_period_s: 0.2,
+        ..Default::default()
+    }
+}
+
+fn stamp(i: i64) -> Time {
+    Time::from_nanos(1_000_000_000 + i * 66_666_667)
+}
+
+fn skeleton(layout: &Layout, i: i64) -> Skeleton {
+    Skeleton {
+        header: Header {
+            stamp: stamp(i),
+            frame_id: "cam".into(),
+        },
+        joint_names: vec![],
+        positions: (0..layout.num_joints)
+            .map(|j| Point {
+                x: (i % 30) as f64,
+                y: j as f64,
+                z: 1.0,
+            })
+            .collect(),
+        confidence: vec![],
+    }
+}
+
+fn objects(layout: &Layout, i: i64) -> Objects {
+    Objects {
+        header: Header {
+            stamp: stamp(i),
+            frame_id: "cam".into(),
+        },
+        objects: vec![Object {
+            label: layout.objects.classes()[1].clone(),
+            center: Point {
+                x: 1.0,
+                y: 2.0,
+                z: 3.0,
+            },
+            confidence: 0.8,
+            ..Default::default()
+        }],
+    }
+}
+
+/// The far side of the node: publishes inputs and collects outputs.
+struct Peer {
+    node: ros2_client::Node,
+    skel: ros2_client::Publisher<Skeleton>,
+    objs: ros2_client::Publisher<Objects>,
+    actions: ros2_client::Subscription<ActionSegmentation>,
+    diags: ros2_client::Subscription<DiagnosticArray>,
+    _spinner: std::thread::JoinHandle<()>,
+    _ctx: ros2_client::Context,
+}
+
+impl Peer {
+    fn new(ns: &str, tag: &str) -> Peer {
+        let ctx = ros::context(domain()).unwrap();
+        let mut node = ros::new_node(&ctx, "/", &format!("peer_{tag}")).unwrap();
+        let spinner = ros::spawn_spinner(&mut node).unwrap();
+        let q = QosConfig {
+            reliability: Reliability::Reliable,
+            depth: 200,
+        };
+        let t = |name: &str| format!("{ns}/owas/{name}");
+        let skel = ros::publisher(&mut node, &t("skeleton"), &q).unwrap();
+        let objs = ros::publisher(&mut node, &t("objects"), &q).unwrap();
+        let actions = ros::subscription(&mut node, &t("actions"), &q).unwrap();
+        let diags = ros::subscription(&mut node, "/diagnostics", &q).unwrap();
+        let p = Peer {
+            node,
+            skel,
+            objs,
+            actions,
+            diags,
+            _spinner: spinner,
+            _ctx: ctx,
+        };
+        let matched = ros::wait_until(Duration::from_secs(20), || {
+            p.skel.get_subscription_count(&p.node) > 0
+                && p.objs.get_subscription_count(&p.node) > 0
+                && p.actions.get_publisher_count(&p.node) > 0
+        });
+        assert!(matched, "peer did not match the node");
+        p
+    }
+
+    fn send(&self, s: Skeleton, o: Option<Objects>) {
+        self.skel.publish(s).unwrap();
+        if let Some(o) = o {
+            self.objs.publish(o).unwrap();
+        }
+    }
+
+    /// Collects actions until `n` frames arrived or `timeout` passed.
+    fn frames(&self, n: usize, timeout: Duration) -> Vec<FrameAction> {
+        let end = Instant::now() + timeout;
+        let mut out = Vec::new();
+        while out.len() < n && Instant::now() < end {
+            match self.actions.take() {
+                Ok(Some((m, _))) => out.extend(m.frames),
+                _ => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+        out
+    }
+
+    fn last_diagnostics(&self, timeout: Duration) -> Option<DiagnosticArray> {
+        let end = Instant::now() + timeout;
+        let mut last = None;
+        while Instant::now() < end {
+            match self.diags.take() {
+                Ok(Some((m, _))) => last = Some(m),
+                _ => {
+                    if last.is_some() {
+                        return last;
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+        }
+        last
+    }
+}
+
+fn value(d: &DiagnosticArray, key: &str) -> String {
+    d.status[0]
+        .values
+        .iter()
+        .find(|kv| kv.key == key)
+        .map(|kv| kv.value.clone())
+        .unwrap_or_else(|| panic!("no key {key}"))
+}
+
+#[test]
+fn bad_input_and_a_returning_publisher_do_not_stop_the_node() {
+    if !dds_allowed() {
+        return;
+    }
+    let layout = Layout::bimacs();
+    let node = NodeHandle::spawn(
+        node_config("owas_bad", "/bad"),
+        layout.clone(),
+        pipeline(&layout, 4, Duration::ZERO),
+    )
+    .unwrap();
+
+    let peer = Peer::new("/bad", "a");
+    for i in 0..10 {
+        peer.send(skeleton(&layout, i), Some(objects(&layout, i)));
+    }
+    // Wrong joint count, NaN, Inf, an unknown object label, a step back in time.
+    let mut s = skeleton(&layout, 10);
+    s.positions.truncate(5);
+    peer.send(s, None);
+    let mut s = skeleton(&layout, 11);
+    s.positions[1].y = f64::NAN;
+    peer.send(s, None);
+    let mut s = skeleton(&layout, 12);
+    s.positions[3].x = f64::NEG_INFINITY;
+    peer.send(s, None);
+    let mut o = objects(&layout, 13);
+    o.objects[0].label = "no-such-object".into();
+    peer.send(skeleton(&layout, 13), Some(o));
+    peer.send(skeleton(&layout, 9), None);
+    for i in 14..20 {
+        peer.send(skeleton(&layout, i), Some(objects(&layout, i)));
+    }
+    // 10 + frame 13 + 6 = 17 frames; the last ones come with the stream gap.
+    let first = peer.frames(17, Duration::from_secs(10));
+    assert_eq!(first.len(), 17);
+
+    // The publisher disappears; after the gap, a new one replays from the start.
+    drop(peer);
+    std::thread::sleep(Duration::from_millis(800));
+    let peer = Peer::new("/bad", "b");
+    for i in 0..12 {
+        peer.send(skeleton(&layout, i), Some(objects(&layout, i)));
+    }
+    let second = peer.frames(12, Duration::from_secs(10));
+    assert_eq!(second.len(), 12);
+    assert_eq!(second[0].stamp, stamp(0));
+
+    let d = peer.last_diagnostics(Duration::from_secs(3)).unwrap();
+    assert_eq!(value(&d, "input.wrong_joint_count"), "1");
+    assert_eq!(value(&d, "input.non_finite_skeleton"), "2");
+    assert_eq!(value(&d, "input.unknown_object_labels"), "1");
+    assert_eq!(value(&d, "input.skeleton_stamp_backwards"), "1");
+
+    let r: NodeReport = node.join().unwrap();
+    assert_eq!(r.rejects.wrong_joint_count, 1);
+    assert_eq!(r.rejects.non_finite_skeleton, 2);
+    assert_eq!(r.rejects.unknown_object_labels, 1);
+    assert_eq!(r.rejects.skeleton_stamp_backwards, 1);
+    assert_eq!(r.node.frames_published, 29);
+    assert_eq!(r.node.inference_errors, 0);
+    assert!(r.node.streams_ended >= 2);
+}
+
+#[test]
+fn a_slow_model_skips_and_counts_frames_instead_of_queueing() {
+    if !dds_allowed() {
+        return;
+    }
+    let layout = Layout::bimacs();
+    let mut cfg = node_config("owas_slow", "/slow");
+    cfg.backpressure.policy = Overload::SkipHops;
+    cfg.backpressure.max_queued_frames = 8;
+    cfg.backpressure.max_queued_objects = 16;
+    // 20 ms per inference at hop 1: at most ~50 frames/s get through.
+    let node = NodeHandle::spawn(
+        cfg,
+        layout.clone(),
+        pipeline(&layout, 1, Duration::from_millis(20)),
+    )
+    .unwrap();
+    let peer = Peer::new("/slow", "c");
+    let n = 300;
+    let t0 = Instant::now();
+    for i in 0..n {
+        peer.send(skeleton(&layout, i), Some(objects(&layout, i)));
+        // ~500 frames/s offered.
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let sent_for = t0.elapsed();
+    let got = peer.frames(n as usize, Duration::from_secs(4));
+    let r = node.join().unwrap();
+    let skipped = r.queue.frames_skipped_backpressure;
+    assert!(skipped > 0, "nothing skipped in {sent_for:?}");
+    assert!(r.queue.max_frames_waiting <= 8);
+    // Every frame either reached the pipeline or was counted as skipped.
+    assert_eq!(r.rejects.skeletons_in + skipped, n as u64);
+    assert_eq!(r.pipeline.frames_decided as usize, got.len());
+    assert!(got.windows(2).all(|w| w[0].stamp < w[1].stamp));
+}

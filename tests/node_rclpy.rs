@@ -1,0 +1,371 @@
+//! The owas node against real ROS 2 Jazzy (rclpy, Fast DDS): an rclpy publisher sends a
+//! synthetic bag's skeleton and objects messages, rclpy echoes `/owas/actions`,
+//! `/owas/segments`, `/owas/markers` and `/diagnostics`, and the decisions must be identical,
+//! frame by frame, to `owas replay` on the same bag (node-versus-replay parity). The node is
+//! stopped with SIGTERM and must exit cleanly.
+//!
+//! Speaks DDS, so it runs only inside a loopback-only network namespace
+//! (`scripts/ci_ros.sh`); outside one it refuses, failing when `OWAS_REQUIRE_DDS=1` and
+//! otherwise reporting the skip. It needs the rclpy venv of `scripts/ros_venv.sh`
+//! (`OWAS_ROS_VENV`, default `/work/venvs/ros`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use candle_core::Device;
+use owas::bag::{self, BagReader, Decoded};
+use owas::checkpoint::{self, ModelMeta};
+use owas::data::synth::{self, SynthConfig};
+use owas::layout::Layout;
+use owas::model::{Config, Model};
+use owas::msg::FrameAction;
+
+const OWAS: &str = env!("CARGO_BIN_EXE_owas");
+
+/// `None` (with the reason printed) when the test must not run here.
+fn dds_allowed() -> Option<PathBuf> {
+    let required = std::env::var("OWAS_REQUIRE_DDS").is_ok_and(|v| v == "1");
+    let refuse = |why: &str| {
+        if required {
+            panic!("{why}");
+        }
+        eprintln!("skipped: {why} (run scripts/ci_ros.sh)");
+        None
+    };
+    if !owas::ros::in_loopback_namespace() {
+        return refuse("not inside a loopback-only network namespace");
+    }
+    let venv =
+        PathBuf::from(std::env::var("OWAS_ROS_VENV").unwrap_or_else(|_| "/work/venvs/ros".into()));
+    if !venv.join("bin/python").exists() {
+        return refuse("no rclpy venv (scripts/ros_venv.sh)");
+    }
+    Some(venv)
+}
+
+fn tempdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("owas-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A small random-weight Bimacs model (the parity does not need a trained one).
+fn tiny_model(dir: &Path) -> PathBuf {
+    let l = Layout::bimacs();
+    let names = l
+        .known_classes()
+        .iter()
+        .map(|&i| l.class_names[i].clone())
+        .collect();
+    let mut c = Config::epgcn("bimacs", names);
+    c.encoder_widths = [8, 8, 16];
+    c.teu_width = 8;
+    let m = Model::init(&c, &Device::Cpu).unwrap();
+    let mut meta = ModelMeta::new(c);
+    meta.novel_classes = l
+        .novel_classes
+        .iter()
+        .map(|&i| l.class_names[i].clone())
+        .collect();
+    let p = dir.join("model.safetensors");
+    checkpoint::save(&p, &m, &meta, &[]).unwrap();
+    p
+}
+
+/// One synthetic take cut to `frames` frames, as a bag.
+fn synth_bag(dir: &Path, frames: usize) -> PathBuf {
+    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
+    cfg.subjects = 2;
+    cfg.takes_per_task = 1;
+    cfg.tasks = vec!["pouring".into()];
+    cfg.both_hands = false;
+    let spec = &synth::plan(&cfg).unwrap()[0];
+    let mut t = synth::generate_take(&cfg, spec).unwrap();
+    t.skeletons.truncate(frames);
+    let last = t.skeletons.last().unwrap().header.stamp;
+    t.objects.retain(|o| o.header.stamp <= last);
+    t.labels.retain(|l| l.stamp <= last);
+    let p = dir.join("take.mcap");
+    bag::write_take(&p, &t).unwrap();
+    p
+}
+
+fn write_config(dir: &Path, threshold: f32, domain: u16) -> PathBuf {
+    let p = dir.join("node.yaml");
+    std::fs::write(
+        &p,
+        format!(
+            "frame_id: camera\n\
+             pipeline: {{window: 32, hop: 4}}\n\
+             novelty: {{threshold: {threshold}}}\n\
+             node:\n  \
+               name: owas_test\n  \
+               domain_id: {domain}\n  \
+               input_qos: {{reliability: reliable, depth: 100}}\n  \
+               stream_gap_s: 1.0\n  \
+               diagnostics_period_s: 0.5\n"
+        ),
+    )
+    .unwrap();
+    p
+}
+
+/// `owas replay` on the bag; returns its decisions and the number of closed segments.
+fn replay(dir: &Path, cfg: &Path, model: &Path, bag_path: &Path) -> (Vec<FrameAction>, usize) {
+    let out = dir.join(format!(
+        "replay-{}",
+        cfg.file_stem().unwrap().to_string_lossy()
+    ));
+    let st = Command::new(OWAS)
+        .args(["replay", "--no-plots", "-c"])
+        .arg(cfg)
+        .arg("-m")
+        .arg(model)
+        .arg("-o")
+        .arg(&out)
+        .arg(bag_path)
+        .status()
+        .unwrap();
+    assert!(st.success(), "owas replay failed");
+    let mut frames = Vec::new();
+    let mut segments = 0;
+    for m in BagReader::open(&out.join("take.mcap")).unwrap() {
+        match m.unwrap().msg {
+            Decoded::Actions(a) => frames.extend(a.frames),
+            Decoded::Segment(_) => segments += 1,
+            _ => {}
+        }
+    }
+    (frames, segments)
+}
+
+struct Kill(Child);
+impl Drop for Kill {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn echo(venv: &Path, dir: &Path, topic: &str, ty: &str, extra: &[&str], domain: u16) -> Kill {
+    let tag = topic.trim_start_matches('/').replace('/', "_");
+    let child = Command::new(venv.join("bin/python"))
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros/echo.py"))
+        .arg(topic)
+        .args(["--type", ty, "--timeout", "90", "--jsonl"])
+        .arg(dir.join(format!("{tag}.jsonl")))
+        .args(extra)
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .stdout(std::fs::File::create(dir.join(format!("{tag}.yaml"))).unwrap())
+        .spawn()
+        .unwrap();
+    Kill(child)
+}
+
+fn wait_exit(c: &mut Kill, timeout: Duration) -> Option<std::process::ExitStatus> {
+    let end = Instant::now() + timeout;
+    while Instant::now() < end {
+        if let Some(s) = c.0.try_wait().unwrap() {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    None
+}
+
+fn jsonl(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn frame_of(v: &serde_json::Value) -> FrameAction {
+    FrameAction {
+        stamp: owas::msg::Time {
+            sec: v["stamp"]["sec"].as_i64().unwrap() as i32,
+            nanosec: v["stamp"]["nanosec"].as_u64().unwrap() as u32,
+        },
+        label_id: v["label_id"].as_i64().unwrap() as i32,
+        label_name: v["label_name"].as_str().unwrap().to_string(),
+        novel: v["novel"].as_bool().unwrap(),
+        // rclpy widens float32 to a double holding the same value: the cast is exact.
+        novelty_score: v["novelty_score"].as_f64().unwrap() as f32,
+        known_confidence: v["known_confidence"].as_f64().unwrap() as f32,
+        pseudo_class: v["pseudo_class"].as_i64().unwrap() as i32,
+    }
+}
+
+#[test]
+fn rclpy_publisher_to_node_matches_replay() {
+    let Some(venv) = dds_allowed() else { return };
+    let domain: u16 = std::env::var("ROS_DOMAIN_ID")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&d| d != 0)
+        .unwrap_or(77);
+    let dir = tempdir("node-rclpy");
+    let model = tiny_model(&dir);
+    let bag_path = synth_bag(&dir, 90);
+
+    // A threshold at the median novelty of this model on this bag, so that both known and
+    // novel decisions are compared.
+    let probe = write_config(&dir, 0.5, domain);
+    let (probe_frames, _) = replay(&dir, &probe, &model, &bag_path);
+    let mut scores: Vec<f32> = probe_frames.iter().map(|f| f.novelty_score).collect();
+    scores.sort_by(f32::total_cmp);
+    let median = scores[scores.len() / 2];
+    let cfg = write_config(&dir, median, domain);
+    let (expected, expected_segments) = replay(&dir, &cfg, &model, &bag_path);
+    assert!(expected.len() >= 80, "{} frames replayed", expected.len());
+    assert!(expected.iter().any(|f| f.novel) && expected.iter().any(|f| !f.novel));
+
+    let n = expected.len().to_string();
+    let mut actions = echo(
+        &venv,
+        &dir,
+        "/owas/actions",
+        "owas_msgs/msg/ActionSegmentation",
+        &["--frames", &n],
+        domain,
+    );
+    let mut markers = echo(
+        &venv,
+        &dir,
+        "/owas/markers",
+        "visualization_msgs/msg/MarkerArray",
+        &["--count", "1", "--quiet"],
+        domain,
+    );
+    let _segments = echo(
+        &venv,
+        &dir,
+        "/owas/segments",
+        "owas_msgs/msg/ActionSegment",
+        &["--quiet"],
+        domain,
+    );
+    let _diagnostics = echo(
+        &venv,
+        &dir,
+        "/diagnostics",
+        "diagnostic_msgs/msg/DiagnosticArray",
+        &["--quiet"],
+        domain,
+    );
+    let node_log = std::fs::File::create(dir.join("node.log")).unwrap();
+    let mut node = Kill(
+        Command::new(OWAS)
+            .args(["node", "--config"])
+            .arg(&cfg)
+            .arg("--model")
+            .arg(&model)
+            .env("OWAS_LOG", "info")
+            .stderr(node_log)
+            .spawn()
+            .unwrap(),
+    );
+    let st = Command::new(venv.join("bin/python"))
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/ros/publish_bag.py"
+        ))
+        .arg(&bag_path)
+        .args(["--fps", "60", "--wait", "30"])
+        .args([
+            "--wait-topic",
+            "/owas/actions",
+            "--wait-topic",
+            "/owas/markers",
+        ])
+        .args([
+            "--wait-topic",
+            "/owas/segments",
+            "--wait-topic",
+            "/diagnostics",
+        ])
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .status()
+        .unwrap();
+    assert!(st.success(), "publisher failed");
+
+    // The last frames are decided when the stream ends: no input for stream_gap_s.
+    let st =
+        wait_exit(&mut actions, Duration::from_secs(60)).expect("echo of /owas/actions timed out");
+    let node_log_text = || std::fs::read_to_string(dir.join("node.log")).unwrap_or_default();
+    assert!(
+        st.success(),
+        "echo did not get all frames; node log:\n{}",
+        node_log_text()
+    );
+    assert!(wait_exit(&mut markers, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    // Let a diagnostics period pass, then stop the node as a service manager would.
+    std::thread::sleep(Duration::from_millis(800));
+    let pid = node.0.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let st = wait_exit(&mut node, Duration::from_secs(20)).expect("node did not stop on SIGTERM");
+    assert!(
+        st.success(),
+        "node exit status {st:?}:\n{}",
+        node_log_text()
+    );
+    std::thread::sleep(Duration::from_millis(500));
+
+    let got: Vec<FrameAction> = jsonl(&dir.join("owas_actions.jsonl"))
+        .iter()
+        .flat_map(|m| {
+            m["frames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(frame_of)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(got.len(), expected.len());
+    for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
+        assert_eq!(g, e, "frame {i} differs");
+    }
+    let msgs = jsonl(&dir.join("owas_actions.jsonl"));
+    assert!(msgs.iter().all(|m| m["header"]["frame_id"] == "camera"));
+    let yaml = std::fs::read_to_string(dir.join("owas_actions.yaml")).unwrap();
+    assert!(yaml.contains("frames:\n- stamp:\n    sec: ") && yaml.contains("\n---\n"));
+
+    // Segments: as many as the replay closed.
+    let segs = jsonl(&dir.join("owas_segments.jsonl"));
+    assert_eq!(segs.len(), expected_segments);
+    // Markers: joint spheres over the skeleton and a text label.
+    let mk = jsonl(&dir.join("owas_markers.jsonl"));
+    let m = &mk[0]["markers"];
+    assert_eq!(m[0]["type"], 7);
+    assert_eq!(m[0]["points"].as_array().unwrap().len(), 12);
+    assert_eq!(m[1]["type"], 9);
+    assert!(m[1]["text"].as_str().unwrap().contains("novelty"));
+    // Diagnostics: decoded by rclpy, with the counters of the run.
+    let diags = jsonl(&dir.join("diagnostics.jsonl"));
+    let last = diags.last().expect("no diagnostics received");
+    let values: std::collections::BTreeMap<String, String> = last["status"][0]["values"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|kv| {
+            (
+                kv["key"].as_str().unwrap().to_string(),
+                kv["value"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    assert_eq!(values["frames_decided"], n);
+    assert_eq!(values["frames_skipped_backpressure"], "0");
+    assert!(values["input_rate_hz"].parse::<f64>().unwrap() > 0.0);
+    assert!(values.contains_key("input.wrong_joint_count"));
+    let log = node_log_text();
+    assert!(log.contains("owas node stopped"), "{log}");
+}
