@@ -15,6 +15,11 @@ layout: bimacs
 # frame_id of the headers of /owas/actions and /owas/segments.
 frame_id: camera
 
+# Forward pass: fast (the GEMM path with BatchNorm folded into the convs, several times
+# faster on a CPU) or candle (the model as trained; the reference the fast path is tested
+# against).
+engine: fast
+
 pipeline:
   # Window T: the model sees the last `window` frames (8 s at 15 fps; the training windows
   # have the same length).

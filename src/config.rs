@@ -30,6 +30,18 @@ pub struct NoveltyConfig {
     pub threshold: Option<f32>,
 }
 
+/// Which implementation runs the model's forward pass.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Engine {
+    /// `model::fast`: the eval-mode GEMM path (BatchNorm folded), several times faster on
+    /// the CPU.
+    #[default]
+    Fast,
+    /// The candle model as trained (reference; slower).
+    Candle,
+}
+
 /// The runtime configuration (see the module docs).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -42,6 +54,8 @@ pub struct RuntimeConfig {
     pub model: Option<PathBuf>,
     /// `frame_id` of the published headers.
     pub frame_id: String,
+    /// Forward-pass implementation.
+    pub engine: Engine,
     /// Window, hop, lookahead and frame assembly.
     pub pipeline: PipelineConfig,
     /// Novelty score and threshold.
@@ -60,6 +74,7 @@ impl Default for RuntimeConfig {
             layout: None,
             model: None,
             frame_id: "camera".to_string(),
+            engine: Engine::default(),
             pipeline: PipelineConfig::default(),
             novelty: NoveltyConfig::default(),
             cluster: ClusterConfig {
@@ -268,8 +283,8 @@ mod tests {
     fn shipped_configs_parse_and_state_the_defaults() {
         // Each file promises that a missing key takes the value it shows: apart from the
         // layout-specific lines, it must equal the built-in defaults.
-        let b = RuntimeConfig::from_yaml(include_str!("../config/bimacs.yaml"), "bimacs.yaml")
-            .unwrap();
+        let b =
+            RuntimeConfig::from_yaml(include_str!("../config/bimacs.yaml"), "bimacs.yaml").unwrap();
         assert_eq!(b.layout.as_deref(), Some("bimacs"));
         let d = RuntimeConfig {
             layout: b.layout.clone(),

@@ -27,6 +27,7 @@
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
@@ -36,17 +37,20 @@ use crate::bag::{
     OWAS_METADATA, SEGMENTS_TOPIC, SKELETON_TOPIC,
 };
 use crate::checkpoint::{self, ModelMeta};
+use crate::config::Engine;
 use crate::config::{class_sets, RuntimeConfig};
 use crate::data::Split;
 use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::metrics::{ClassSets, FrameRecord, SequenceRecords};
-use crate::model::runner::Runner;
+use crate::model::fast::FastEpgcn;
+use crate::model::runner::{batch_input, Runner};
 use crate::model::Epgcn;
 use crate::msg::{FrameLabel, Time};
 use crate::openworld::{ClusterConfig, NoveltyDetector};
 use crate::stream::{
     actions_message, DecidedFrame, Pipeline, RejectCounts, SegmentBuilder, StreamInput,
+    WindowModel, WindowOutput,
 };
 
 /// Messages held back to restore log-time order when a bag's file order differs from it.
@@ -71,7 +75,36 @@ pub struct Runtime {
     /// Clusterer settings in effect (`m` resolved).
     pub cluster: ClusterConfig,
     net: Epgcn,
+    fast: Option<Arc<FastEpgcn>>,
     device: Device,
+}
+
+/// [`FastEpgcn`] (the GEMM eval path, same function as the candle model) as a
+/// [`WindowModel`]; pipelines of one [`Runtime`] share its weights.
+struct FastRunner {
+    net: Arc<FastEpgcn>,
+    v: usize,
+    k: usize,
+    cd: usize,
+}
+
+impl WindowModel for FastRunner {
+    fn infer(&mut self, coords: &[f32], t: usize) -> Result<WindowOutput> {
+        let x = batch_input(&[coords], t, self.v, &Device::Cpu)?;
+        let out = self.net.forward(&x)?;
+        Ok(WindowOutput {
+            logits: out.logits.squeeze(0)?.flatten_all()?.to_vec1::<f32>()?,
+            feat: out.feat.squeeze(0)?.flatten_all()?.to_vec1::<f32>()?,
+        })
+    }
+
+    fn num_classes(&self) -> usize {
+        self.k
+    }
+
+    fn feat_dim(&self) -> usize {
+        self.cd
+    }
 }
 
 impl Runtime {
@@ -93,6 +126,10 @@ impl Runtime {
         let classes = class_sets(&layout, &meta)?;
         let detector = config.detector(&meta, &path)?;
         let cluster = config.cluster_for(&classes);
+        let fast = match config.engine {
+            Engine::Fast => Some(Arc::new(FastEpgcn::from_model(&loaded.model)?)),
+            Engine::Candle => None,
+        };
         let mut config = config.clone();
         config.model = Some(path.clone());
         tracing::info!(
@@ -113,16 +150,30 @@ impl Runtime {
             detector,
             cluster,
             net: loaded.model.net,
+            fast,
             device,
             meta,
         })
+    }
+
+    /// The model as a [`WindowModel`] for the configured engine (weights shared, not copied).
+    pub fn window_model(&self) -> Box<dyn WindowModel + Send> {
+        match &self.fast {
+            Some(net) => Box::new(FastRunner {
+                net: net.clone(),
+                v: self.layout.num_nodes(),
+                k: self.class_names.len(),
+                cd: self.meta.model.feat_dim(),
+            }),
+            None => Box::new(Runner::new(self.net.clone(), self.device.clone())),
+        }
     }
 
     /// A fresh pipeline around this model (weights are shared, not copied).
     pub fn pipeline(&self) -> Result<Pipeline> {
         Pipeline::new(
             &self.layout,
-            Box::new(Runner::new(self.net.clone(), self.device.clone())),
+            self.window_model(),
             self.class_names.clone(),
             self.detector.clone(),
             &self.cluster,

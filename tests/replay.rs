@@ -353,6 +353,35 @@ fn labels_match_assemble_take() {
     }
 }
 
+#[test]
+fn fast_and_candle_engines_decide_alike() {
+    let dir = tempdir("engines");
+    let take = takes(96).remove(0);
+    let model = tiny_model(&dir, "bimacs", Some(0.5));
+    let mut cfg = RuntimeConfig::default();
+    cfg.pipeline.window = 32;
+    cfg.pipeline.hop = 8;
+    let mut decide = |engine| {
+        cfg.engine = engine;
+        let rt = Runtime::load(&cfg, Some(&model)).unwrap();
+        let mut p = rt.pipeline().unwrap();
+        decide_messages(&mut p, take_inputs(&take)).unwrap()
+    };
+    let fast = decide(owas::config::Engine::Fast);
+    let candle = decide(owas::config::Engine::Candle);
+    assert_eq!(fast.len(), candle.len());
+    for (a, b) in fast.iter().zip(&candle) {
+        let gap = a
+            .logits
+            .iter()
+            .zip(&b.logits)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(gap < 1e-3, "frame {}: logits differ by {gap}", a.index);
+        assert_eq!(a.action.label_id, b.action.label_id, "frame {}", a.index);
+    }
+}
+
 fn replay_err(args: &[&std::ffi::OsStr]) -> String {
     let o = owas().arg("replay").args(args).output().unwrap();
     assert!(!o.status.success(), "replay should fail");
@@ -549,4 +578,56 @@ fn bad_messages_are_counted_and_replay_finishes() {
     assert!(!out.join("plots").exists(), "no plots without ground truth");
     let split = rep.sequences[0].split.clone();
     assert_eq!(split.as_deref(), t.split.map(Split::as_str));
+}
+
+/// Timing of a whole synthetic take through a full-size (untrained) EPGCN with the shipped
+/// Bimacs config, report and plots included. Run with `--ignored --nocapture`.
+#[test]
+#[ignore]
+fn replay_speed_full_size() {
+    let dir = tempdir("speed");
+    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
+    cfg.subjects = 2;
+    cfg.takes_per_task = 1;
+    cfg.tasks = vec!["pouring".into()];
+    cfg.both_hands = false;
+    let spec = synth::plan(&cfg).unwrap().remove(0);
+    let take = synth::generate_take(&cfg, &spec).unwrap();
+    let bag = dir.join("take.mcap");
+    bag::write_take(&bag, &take).unwrap();
+    let l = Layout::bimacs();
+    let names = l
+        .known_classes()
+        .iter()
+        .map(|&i| l.class_names[i].clone())
+        .collect();
+    let c = Config::epgcn("bimacs", names);
+    let m = Model::init(&c, &Device::Cpu).unwrap();
+    let mut meta = ModelMeta::new(c);
+    meta.novelty = Some(NoveltyDetector {
+        kind: ScoreKind::MaxSoftmax,
+        threshold: 0.5,
+    });
+    let model = dir.join("full.safetensors");
+    checkpoint::save(&model, &m, &meta, &[]).unwrap();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/bimacs.yaml");
+    let t0 = std::time::Instant::now();
+    let o = owas()
+        .arg("replay")
+        .arg(&bag)
+        .arg("--model")
+        .arg(&model)
+        .arg("--config")
+        .arg(&shipped)
+        .arg("--out")
+        .arg(dir.join("out"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    println!(
+        "{} frames in {:.1} s\n{}",
+        take.skeletons.len(),
+        t0.elapsed().as_secs_f64(),
+        String::from_utf8_lossy(&o.stdout)
+    );
 }
