@@ -17,6 +17,7 @@ cargo build --release
 # Build the DDS tests outside the namespace (cargo may need the network for nothing, but
 # compiling inside would hold the namespace for minutes).
 cargo test --release --test node_rclpy --test node_dds --no-run
+cargo build --release --example node_bench
 
 UNSHARE=(unshare -n)
 [[ "$(id -u)" == 0 ]] || UNSHARE=(unshare -r -n)
@@ -32,6 +33,5 @@ export ROS_DISTRO=jazzy
 run_in_netns cargo test --release --test node_dds --test node_rclpy -- --test-threads=1
 
 if [[ "${1:-}" == "--bench" ]]; then
-  run_in_netns ./target/release/examples/node_bench 2>/dev/null || \
-    run_in_netns cargo run --release --example node_bench
+  run_in_netns ./target/release/examples/node_bench
 fi

@@ -59,7 +59,7 @@ impl Default for BenchOptions {
             fps: vec![15.0, 30.0],
             hops: vec![1, 4],
             seconds: 8.0,
-            sustained_fps: vec![15.0, 30.0, 45.0, 60.0, 90.0, 120.0, 180.0, 240.0],
+            sustained_fps: vec![5.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 90.0, 120.0],
             sustained_seconds: 4.0,
             domain_id: 74,
         }
@@ -87,9 +87,21 @@ pub struct LatencyRun {
     /// Frame latency p50 / p99.
     pub frame_p50_ms: f64,
     pub frame_p99_ms: f64,
+    /// Inference step alone (pipeline push that ran the model), p50 / p99, ms.
+    pub inference_p50_ms: f64,
+    pub inference_p99_ms: f64,
 }
 
-/// Sustained rate without drops, per hop.
+impl LatencyRun {
+    /// Whether the node kept up: nothing skipped, and all but the frames still waiting for
+    /// their hop or their sync partner were decided during the run.
+    pub fn kept_up(&self) -> bool {
+        self.frames_skipped == 0 && self.frames_received + self.hop as u64 + 2 >= self.frames_sent
+    }
+}
+
+/// Sustained rate without drops, per hop: the highest offered rate at which the node kept up
+/// ([`LatencyRun::kept_up`]).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Sustained {
     /// Pipeline hop.
@@ -330,6 +342,8 @@ fn one_run(
         trigger_p99_ms: percentile(&mut trig, 99.0),
         frame_p50_ms: percentile(&mut frame, 50.0),
         frame_p99_ms: percentile(&mut frame, 99.0),
+        inference_p50_ms: report.inference_ms.map_or(f64::NAN, |x| x.0),
+        inference_p99_ms: report.inference_ms.map_or(f64::NAN, |x| x.1),
     })
 }
 
@@ -370,7 +384,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
                 tag,
             )?;
             tracing::info!(fps, hop, skipped = r.frames_skipped, "sustained step");
-            if r.frames_skipped == 0 {
+            if r.kept_up() {
                 s.fps_without_drops = fps;
             } else {
                 s.first_dropping_fps = Some(fps);
@@ -386,13 +400,13 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
 pub fn markdown(r: &BenchReport) -> String {
     let mut s = format!(
         "Full-size EPGCN ({} parameters), window {}, CPU.\n\n\
-         | fps | hop | frames sent | decided | skipped | trigger p50 ms | trigger p99 ms | frame p50 ms | frame p99 ms |\n\
-         |---|---|---|---|---|---|---|---|---|\n",
+         | fps | hop | frames sent | decided in run | skipped | trigger p50 ms | trigger p99 ms | frame p50 ms | frame p99 ms | inference p50 ms |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n",
         r.model_params, r.window
     );
     for x in &r.runs {
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
+            "| {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
             x.fps,
             x.hop,
             x.frames_sent,
@@ -401,7 +415,8 @@ pub fn markdown(r: &BenchReport) -> String {
             x.trigger_p50_ms,
             x.trigger_p99_ms,
             x.frame_p50_ms,
-            x.frame_p99_ms
+            x.frame_p99_ms,
+            x.inference_p50_ms
         ));
     }
     s.push_str("\n| hop | sustained fps without drops | first rate with drops |\n|---|---|---|\n");

@@ -386,6 +386,15 @@ impl NodeCore {
         })
     }
 
+    /// Inference time (one pipeline step that decided frames), p50 and p99 in ms, over the
+    /// recent steps; `None` before the first.
+    pub fn inference_ms(&self) -> Option<(f64, f64)> {
+        Some((
+            self.infer_ms.percentile(50.0)?,
+            self.infer_ms.percentile(99.0)?,
+        ))
+    }
+
     /// Records an end-to-end latency (input received → output published), in ms.
     pub fn record_publish_latency(&mut self, ms: f64) {
         self.latency_ms.push(ms);

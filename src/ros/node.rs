@@ -44,6 +44,8 @@ pub struct NodeReport {
     pub queue: QueueStats,
     /// Publish calls that failed.
     pub publish_errors: u64,
+    /// Inference step time over the recent steps, p50 and p99, ms.
+    pub inference_ms: Option<(f64, f64)>,
 }
 
 /// A node running on its own thread (for tests, the replay and the benchmark).
@@ -339,5 +341,6 @@ fn inference_loop(
         rejects: core.pipeline().total_rejects(),
         queue: queue.stats(),
         publish_errors: outs.errors,
+        inference_ms: core.inference_ms(),
     }
 }

@@ -77,7 +77,10 @@ pub fn publish_bag(bag: &Path, cfg: &NodeConfig, opts: &PublishOptions) -> Resul
             || (opts.inputs && skel.get_subscription_count(&node) > 0)
     });
     if !matched {
-        tracing::warn!("no subscriber after {:.1} s; publishing anyway", wait.as_secs_f64());
+        tracing::warn!(
+            "no subscriber after {:.1} s; publishing anyway",
+            wait.as_secs_f64()
+        );
     }
 
     let mut st = PublishStats::default();
