@@ -139,7 +139,11 @@ pub fn class_colour(i: usize) -> RGBColor {
         return colour(i);
     }
     let h = ((i - 10) as f64 * 0.618_033_988_75 + 0.07).fract();
-    let l = if (i / 3) % 2 == 0 { 0.45 } else { 0.62 };
+    let l = if (i / 3).is_multiple_of(2) {
+        0.45
+    } else {
+        0.62
+    };
     let (r, g, b) = HSLColor(h, 0.65, l).to_backend_color().rgb;
     RGBColor(r, g, b)
 }

@@ -46,7 +46,7 @@ use crate::metrics::{ClassSets, FrameRecord, SequenceRecords};
 use crate::model::fast::FastEpgcn;
 use crate::model::runner::{batch_input, Runner};
 use crate::model::Epgcn;
-use crate::msg::{FrameLabel, Time};
+use crate::msg::FrameLabel;
 use crate::openworld::{ClusterConfig, NoveltyDetector};
 use crate::stream::{
     actions_message, DecidedFrame, Pipeline, RejectCounts, SegmentBuilder, StreamInput,
@@ -745,18 +745,11 @@ pub fn test_bags(bags: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut test = Vec::new();
     for b in bags {
         let r = BagReader::open(b)?;
-        match r
-            .owas_metadata()
-            .and_then(|m| m.get("split"))
-            .map(String::as_str)
-        {
-            Some(s) => {
-                with_split += 1;
-                if Split::parse(s) == Some(Split::Test) {
-                    test.push(b.clone());
-                }
+        if let Some(s) = r.owas_metadata().and_then(|m| m.get("split")) {
+            with_split += 1;
+            if Split::parse(s) == Some(Split::Test) {
+                test.push(b.clone());
             }
-            None => {}
         }
     }
     if with_split == 0 {
@@ -767,9 +760,4 @@ pub fn test_bags(bags: &[PathBuf]) -> Result<Vec<PathBuf>> {
         return Ok(bags.to_vec());
     }
     Ok(test)
-}
-
-/// A frame's stamp as ROS time.
-pub fn stamp_of(row: &FrameRow) -> Time {
-    Time::from_nanos(row.stamp_ns)
 }
