@@ -15,6 +15,17 @@ use owas::model::{Config, Model};
 use owas::openworld::{NoveltyDetector, ScoreKind};
 use owas::report;
 
+/// Removes a test folder when the test passes (a failing test keeps it for inspection).
+struct Cleanup(PathBuf);
+
+impl Drop for Cleanup {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
 fn tempdir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("owas-eval-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -113,6 +124,7 @@ fn owas(args: &[&std::ffi::OsStr]) -> std::process::Output {
 #[test]
 fn eval_runs_the_protocol_on_the_test_split() {
     let dir = tempdir("protocol");
+    let _cleanup = Cleanup(dir.clone());
     let (root, bags) = data(&dir);
     let model = tiny_model(&dir);
     let cfg = config(&dir);
@@ -198,6 +210,7 @@ fn eval_runs_the_protocol_on_the_test_split() {
 #[test]
 fn eval_without_test_bags_says_so() {
     let dir = tempdir("notest");
+    let _cleanup = Cleanup(dir.clone());
     let (root, _) = data(&dir);
     std::fs::remove_dir_all(root.join("test")).unwrap();
     let model = tiny_model(&dir);

@@ -19,6 +19,17 @@ use owas::replay::{decide_messages, replay_bags, ReplayOptions, Runtime};
 use owas::report;
 use owas::stream::{assemble_take, take_inputs};
 
+/// Removes a test folder when the test passes (a failing test keeps it for inspection).
+struct Cleanup(PathBuf);
+
+impl Drop for Cleanup {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
 fn tempdir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("owas-replay-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -179,6 +190,7 @@ fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
 #[test]
 fn replay_end_to_end() {
     let f = fixture("e2e");
+    let _cleanup = Cleanup(f.dir.clone());
     let (a, b) = (f.dir.join("out_a"), f.dir.join("out_b"));
     let stdout = run_replay(&f, &a, &f.dir.join("a.csv"));
     run_replay(&f, &b, &f.dir.join("b.csv"));
@@ -329,6 +341,7 @@ fn replay_end_to_end() {
 #[test]
 fn labels_match_assemble_take() {
     let dir = tempdir("labels");
+    let _cleanup = Cleanup(dir.clone());
     let takes = takes(120);
     let model = tiny_model(&dir, "bimacs", Some(0.5));
     let mut cfg = RuntimeConfig::default();
@@ -356,6 +369,7 @@ fn labels_match_assemble_take() {
 #[test]
 fn fast_and_candle_engines_decide_alike() {
     let dir = tempdir("engines");
+    let _cleanup = Cleanup(dir.clone());
     let take = takes(96).remove(0);
     let model = tiny_model(&dir, "bimacs", Some(0.5));
     let mut cfg = RuntimeConfig::default();
@@ -391,6 +405,7 @@ fn replay_err(args: &[&std::ffi::OsStr]) -> String {
 #[test]
 fn clear_errors() {
     let dir = tempdir("errors");
+    let _cleanup = Cleanup(dir.clone());
     let t = &takes(40)[0];
     let bag = dir.join("take.mcap");
     bag::write_take(&bag, t).unwrap();
@@ -529,6 +544,7 @@ fn bag_with_garbage(path: &Path, take: &Take) {
 #[test]
 fn bad_messages_are_counted_and_replay_finishes() {
     let dir = tempdir("bad");
+    let _cleanup = Cleanup(dir.clone());
     let mut t = takes(60).remove(0);
     // Wrong joint count, a NaN joint, a repeated stamp.
     t.skeletons[10].positions.pop();
@@ -586,6 +602,7 @@ fn bad_messages_are_counted_and_replay_finishes() {
 #[ignore]
 fn replay_speed_full_size() {
     let dir = tempdir("speed");
+    let _cleanup = Cleanup(dir.clone());
     let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
     cfg.subjects = 2;
     cfg.takes_per_task = 1;
