@@ -349,3 +349,66 @@ fn a_slow_model_skips_and_counts_frames_instead_of_queueing() {
     assert_eq!(r.pipeline.frames_decided as usize, got.len());
     assert!(got.windows(2).all(|w| w[0].stamp < w[1].stamp));
 }
+
+#[test]
+fn publish_bag_sends_the_outputs_of_a_bag() {
+    if !dds_allowed() {
+        return;
+    }
+    let layout = Layout::bimacs();
+    let dir = std::env::temp_dir().join(format!("owas-publish-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bag_path = dir.join("out.mcap");
+    let mut w = owas::bag::BagWriter::create(&bag_path).unwrap();
+    for i in 0..5i64 {
+        let t = stamp(i).to_nanos() as u64;
+        w.write(owas::bag::SKELETON_TOPIC, t, &skeleton(&layout, i))
+            .unwrap();
+        let a = ActionSegmentation {
+            header: Header {
+                stamp: stamp(i),
+                frame_id: "camera".into(),
+            },
+            frames: vec![FrameAction {
+                stamp: stamp(i),
+                label_id: i as i32,
+                label_name: format!("c{i}"),
+                pseudo_class: -1,
+                ..Default::default()
+            }],
+        };
+        w.write(owas::bag::ACTIONS_TOPIC, t, &a).unwrap();
+    }
+    w.finish().unwrap();
+
+    let mut cfg = node_config("owas_pub", "/pub");
+    cfg.output_qos.depth = 100;
+    // A subscriber for the published outputs.
+    let ctx = ros::context(domain()).unwrap();
+    let mut sub_node = ros::new_node(&ctx, "/", "pub_listener").unwrap();
+    let _spin = ros::spawn_spinner(&mut sub_node).unwrap();
+    let q = QosConfig {
+        reliability: Reliability::Reliable,
+        depth: 100,
+    };
+    let sub: ros2_client::Subscription<ActionSegmentation> =
+        ros::subscription(&mut sub_node, "/pub/owas/actions", &q).unwrap();
+    let opts = owas::ros::publish::PublishOptions {
+        speed: 10.0,
+        wait_for_subscriber_s: 20.0,
+        inputs: true,
+    };
+    let st = owas::ros::publish::publish_bag(&bag_path, &cfg, &opts).unwrap();
+    assert_eq!((st.actions, st.skeletons, st.errors), (5, 5, 0));
+    let end = Instant::now() + Duration::from_secs(5);
+    let mut got = Vec::new();
+    while got.len() < 5 && Instant::now() < end {
+        match sub.take() {
+            Ok(Some((m, _))) => got.push(m),
+            _ => std::thread::sleep(Duration::from_millis(5)),
+        }
+    }
+    let ids: Vec<i32> = got.iter().map(|m| m.frames[0].label_id).collect();
+    assert_eq!(ids, vec![0, 1, 2, 3, 4]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -368,4 +368,5 @@ fn rclpy_publisher_to_node_matches_replay() {
     assert!(values.contains_key("input.wrong_joint_count"));
     let log = node_log_text();
     assert!(log.contains("owas node stopped"), "{log}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
