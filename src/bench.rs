@@ -291,33 +291,44 @@ impl ForwardCase {
         self.flops.iter().map(|s| s.flops).sum()
     }
 
-    /// One round: `runs` timed calls of each path after `warmup`.
-    pub fn round(&self, warmup: usize, runs: usize) -> crate::Result<ForwardRound> {
+    /// One round: `runs` timed calls of each path after `warmup` (the candle model only when
+    /// `with_candle`; its figures are NaN otherwise).
+    pub fn round(
+        &self,
+        warmup: usize,
+        runs: usize,
+        with_candle: bool,
+    ) -> crate::Result<ForwardRound> {
         let net = &self.model.net;
-        let candle = time_ms(warmup, runs, || {
-            net.forward_t(&self.x, Mode::Eval).map(|_| ())
-        })?;
-        let mut enc_t = Vec::new();
-        let mut tpp_t = Vec::new();
         let out = net.forward_t(&self.x, Mode::Eval)?;
-        for _ in 0..runs.div_ceil(2).max(1) {
-            let t0 = Instant::now();
-            net.encoder.forward_t(&self.x, Mode::Eval)?;
-            enc_t.push(t0.elapsed().as_secs_f64() * 1e3);
-            let t0 = Instant::now();
-            net.tpp.forward_t(&out.dec, Mode::Eval)?;
-            tpp_t.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-        let candle = Stats::of(&candle);
-        let (enc, tpp) = (Stats::of(&enc_t).median, Stats::of(&tpp_t).median);
-        let candle_stages = vec![
-            ("encoder".to_string(), enc),
-            (
-                "decoder+head".to_string(),
-                (candle.median - enc - tpp).max(0.0),
-            ),
-            ("tpp".to_string(), tpp),
-        ];
+        let (candle, candle_stages) = if with_candle {
+            let candle = time_ms(warmup, runs, || {
+                net.forward_t(&self.x, Mode::Eval).map(|_| ())
+            })?;
+            let mut enc_t = Vec::new();
+            let mut tpp_t = Vec::new();
+            for _ in 0..runs.div_ceil(2).max(1) {
+                let t0 = Instant::now();
+                net.encoder.forward_t(&self.x, Mode::Eval)?;
+                enc_t.push(t0.elapsed().as_secs_f64() * 1e3);
+                let t0 = Instant::now();
+                net.tpp.forward_t(&out.dec, Mode::Eval)?;
+                tpp_t.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+            let candle = Stats::of(&candle);
+            let (enc, tpp) = (Stats::of(&enc_t).median, Stats::of(&tpp_t).median);
+            let stages = vec![
+                ("encoder".to_string(), enc),
+                (
+                    "decoder+head".to_string(),
+                    (candle.median - enc - tpp).max(0.0),
+                ),
+                ("tpp".to_string(), tpp),
+            ];
+            (candle, stages)
+        } else {
+            (Stats::of(&[]), Vec::new())
+        };
         for _ in 0..warmup {
             self.fast.forward(&self.x)?;
         }

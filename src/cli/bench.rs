@@ -1,10 +1,571 @@
-//! `owas bench`.
+//! `owas bench`: forward latency (candle model and fast eval path), training step, SGEMM,
+//! optionally side by side with the PyTorch reference in the same run.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+
+use anyhow::{bail, Context};
+use clap::Subcommand;
+use serde_json::{json, Value};
+
+use crate::bench::{
+    self as owas_bench, sgemm_gflops, ForwardCase, ForwardRound, Stats, TrainCase, TRAIN_N,
+};
+use crate::model::DecoderKind;
+
+/// The PyTorch side, embedded so that the binary needs only the reference sources and a venv.
+const TORCH_SCRIPT: &str = include_str!("../../scripts/torch_bench.py");
 
 /// Arguments of `owas bench`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    #[command(subcommand)]
+    pub what: Option<What>,
+    /// Run everything: forward (EPGCN at V=26 and V=50, PGCN at V=26), training step, SGEMM.
+    #[arg(long, global = true)]
+    pub all: bool,
+    /// Time the PyTorch reference in the same run, interleaved, and print owas/PyTorch ratios.
+    #[arg(long, global = true)]
+    pub with_pytorch: bool,
+    /// Interleaved rounds per forward configuration.
+    #[arg(long, global = true, default_value_t = 3)]
+    pub rounds: usize,
+    /// Threads for owas (and PyTorch always uses 2).
+    #[arg(long, global = true, default_value_t = 2)]
+    pub threads: usize,
+    /// Python of the reference venv (default: $OWAS_REF_PYTHON, else /work/venvs/ref/bin/python,
+    /// as made by scripts/ref_venv.sh).
+    #[arg(long, global = true)]
+    pub python: Option<PathBuf>,
+    /// Directory of the PyTorch reference (epgcn.py, losses.py); default: $OWAS_REFERENCE_DIR,
+    /// else ../shared/reference next to the working directory or the source tree.
+    #[arg(long, global = true)]
+    pub reference_dir: Option<PathBuf>,
+    /// Also write all figures as JSON here.
+    #[arg(long, global = true)]
+    pub json: Option<PathBuf>,
+}
+
+/// What to benchmark.
+#[derive(Debug, Subcommand)]
+pub enum What {
+    /// Forward latency at N=1, T=120 (full size).
+    Forward(ForwardArgs),
+    /// One training step at N=16, T=120, V=26 (full-size EPGCN).
+    Train(TrainArgs),
+    /// A 2048³ SGEMM through the same GEMM kernels.
+    Sgemm,
+}
+
+/// Arguments of `owas bench forward`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ForwardArgs {
+    /// Decoder: teu (EPGCN) or pgcn.
+    #[arg(long, default_value = "teu", value_parser = ["teu", "pgcn"])]
+    pub decoder: String,
+    /// Nodes (26: Bimacs, 50: H2O); both when not given.
+    #[arg(long, value_parser = ["26", "50"])]
+    pub nodes: Option<String>,
+    /// Timed runs per path and round (after warm-up).
+    #[arg(long, default_value_t = 20)]
+    pub runs: usize,
+    /// Warm-up runs per path and round.
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// Time only the fast path (not the candle model).
+    #[arg(long)]
+    pub fast_only: bool,
+}
+
+/// Arguments of `owas bench train`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// Timed steps (after one warm-up step).
+    #[arg(long, default_value_t = 3)]
+    pub runs: usize,
+}
+
+/// The reference model in a Python process, answering one JSON request per line.
+struct Torch {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+    version: String,
+    _script: tempfile_path::TempScript,
+}
+
+mod tempfile_path {
+    /// A file that is removed when dropped.
+    pub struct TempScript(pub std::path::PathBuf);
+    impl Drop for TempScript {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+}
+
+impl Torch {
+    fn start(python: &Path, reference: &Path) -> anyhow::Result<Self> {
+        let script =
+            std::env::temp_dir().join(format!("owas-torch-bench-{}.py", std::process::id()));
+        std::fs::write(&script, TORCH_SCRIPT)
+            .with_context(|| format!("writing {}", script.display()))?;
+        let guard = tempfile_path::TempScript(script.clone());
+        let mut child = Command::new(python)
+            .arg(&script)
+            .arg(reference)
+            .env("OMP_NUM_THREADS", "2")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("starting {}", python.display()))?;
+        let stdin = child
+            .stdin
+            .take()
+            .context("no stdin on the Python process")?;
+        let stdout = BufReader::new(
+            child
+                .stdout
+                .take()
+                .context("no stdout on the Python process")?,
+        );
+        let mut t = Self {
+            child,
+            stdin,
+            stdout,
+            version: String::new(),
+            _script: guard,
+        };
+        let hello = t.read()?;
+        t.version = hello["torch"].as_str().unwrap_or("?").to_string();
+        tracing::info!("PyTorch {} with {} threads", t.version, hello["threads"]);
+        Ok(t)
+    }
+
+    fn read(&mut self) -> anyhow::Result<Value> {
+        let mut line = String::new();
+        if self.stdout.read_line(&mut line)? == 0 {
+            bail!("the PyTorch process ended early (see its messages above)");
+        }
+        let v: Value = serde_json::from_str(&line)
+            .with_context(|| format!("bad reply from PyTorch: {line}"))?;
+        if let Some(e) = v.get("error") {
+            bail!("PyTorch: {e}");
+        }
+        Ok(v)
+    }
+
+    fn ask(&mut self, req: Value) -> anyhow::Result<Value> {
+        writeln!(self.stdin, "{req}")?;
+        self.stdin.flush()?;
+        self.read()
+    }
+
+    fn times(&mut self, req: Value) -> anyhow::Result<Vec<f64>> {
+        let v = self.ask(req)?;
+        let ts = v["times_ms"].as_array().context("reply without times")?;
+        Ok(ts.iter().filter_map(|x| x.as_f64()).collect())
+    }
+}
+
+impl Drop for Torch {
+    fn drop(&mut self) {
+        let _ = writeln!(self.stdin, "{}", json!({"cmd": "quit"}));
+        let _ = self.stdin.flush();
+        let _ = self.child.wait();
+    }
+}
+
+fn find_python(args: &Args) -> anyhow::Result<PathBuf> {
+    let cand = args
+        .python
+        .clone()
+        .or_else(|| std::env::var_os("OWAS_REF_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("/work/venvs/ref/bin/python"));
+    if !cand.exists() {
+        bail!(
+            "no reference Python at {} (create it with scripts/ref_venv.sh, or pass --python)",
+            cand.display()
+        );
+    }
+    Ok(cand)
+}
+
+fn find_reference(args: &Args) -> anyhow::Result<PathBuf> {
+    let mut cands: Vec<PathBuf> = Vec::new();
+    if let Some(d) = args
+        .reference_dir
+        .clone()
+        .or_else(|| std::env::var_os("OWAS_REFERENCE_DIR").map(PathBuf::from))
+    {
+        cands.push(d);
+    } else {
+        cands.push(PathBuf::from("../shared/reference"));
+        cands.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/reference"));
+    }
+    cands
+        .into_iter()
+        .find(|d| d.join("epgcn.py").exists())
+        .context("PyTorch reference (epgcn.py) not found: pass --reference-dir")
+}
+
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "?".into())
+}
+
+fn dec_name(d: DecoderKind) -> &'static str {
+    match d {
+        DecoderKind::Teu => "EPGCN (teu)",
+        DecoderKind::Pgcn => "PGCN (pgcn)",
+    }
+}
+
+fn dec_key(d: DecoderKind) -> &'static str {
+    match d {
+        DecoderKind::Teu => "teu",
+        DecoderKind::Pgcn => "pgcn",
+    }
+}
+
+/// Median over rounds of the round medians, with the spread across rounds.
+fn across(xs: &[f64]) -> String {
+    let s = Stats::of(xs);
+    if xs.len() > 1 {
+        format!("{:8.1} [{:.1}..{:.1}]", s.median, s.min, s.max)
+    } else {
+        format!("{:8.1}", s.median)
+    }
+}
+
+fn forward_bench(
+    cases: &[(DecoderKind, usize)],
+    fa: &ForwardArgs,
+    args: &Args,
+    torch: &mut Option<Torch>,
+    gemm_best: f64,
+    report: &mut Vec<Value>,
+) -> anyhow::Result<()> {
+    let built: Vec<ForwardCase> = cases
+        .iter()
+        .map(|&(d, v)| ForwardCase::new(d, v, args.threads))
+        .collect::<Result<_, _>>()?;
+    let rounds = args.rounds.max(1);
+    let mut ours: Vec<Vec<ForwardRound>> = vec![Vec::new(); built.len()];
+    let mut theirs: Vec<Vec<f64>> = vec![Vec::new(); built.len()];
+    for r in 0..rounds {
+        for (i, c) in built.iter().enumerate() {
+            eprintln!(
+                "round {}/{rounds}: {} V={}",
+                r + 1,
+                dec_name(c.decoder),
+                c.nodes
+            );
+            ours[i].push(c.round(fa.warmup, fa.runs, !fa.fast_only)?);
+            if let Some(t) = torch.as_mut() {
+                let ts = t.times(
+                    json!({"cmd": "forward", "decoder": dec_key(c.decoder), "V": c.nodes,
+                                        "runs": fa.runs, "warmup": fa.warmup}),
+                )?;
+                theirs[i].push(Stats::of(&ts).median);
+            }
+        }
+    }
+    for (i, c) in built.iter().enumerate() {
+        let gf = c.total_flops() / 1e9;
+        let rs = &ours[i];
+        let cand: Vec<f64> = rs.iter().map(|r| r.candle.median).collect();
+        let fast: Vec<f64> = rs.iter().map(|r| r.fast.median).collect();
+        let cm = Stats::of(&cand).median;
+        let fm = Stats::of(&fast).median;
+        println!();
+        println!(
+            "forward {} V={} N=1 T={}: {gf:.2} GFLOP; median of {} runs per round, {rounds} round(s): median [min..max] over rounds",
+            dec_name(c.decoder),
+            c.nodes,
+            owas_bench::T,
+            fa.runs
+        );
+        println!(
+            "  {:<16}{:>26}{:>10}{:>14}",
+            "path", "ms", "GFLOP/s", "% of SGEMM"
+        );
+        let line = |name: &str, xs: &[f64]| {
+            let m = Stats::of(xs).median;
+            let g = gf / (m / 1e3);
+            println!(
+                "  {name:<16}{:>26}{g:>10.0}{:>13.0}%",
+                across(xs),
+                100.0 * g / gemm_best
+            );
+        };
+        line("candle", &cand);
+        line("fast", &fast);
+        let mut row = json!({"decoder": dec_key(c.decoder), "V": c.nodes, "gflop": gf,
+            "candle_ms_rounds": cand, "fast_ms_rounds": fast,
+            "fast_max_rel_diff": rs.iter().map(|r| r.max_rel_diff).fold(0.0, f64::max)});
+        println!("  candle / fast    {:>8.2}×", cm / fm);
+        if !theirs[i].is_empty() {
+            line("pytorch", &theirs[i]);
+            let rf: Vec<f64> = fast.iter().zip(&theirs[i]).map(|(a, b)| a / b).collect();
+            let rc: Vec<f64> = cand.iter().zip(&theirs[i]).map(|(a, b)| a / b).collect();
+            println!(
+                "  fast / pytorch   {:>8.2} (per-round ratios {:?})",
+                Stats::of(&rf).median,
+                round2(&rf)
+            );
+            println!(
+                "  candle / pytorch {:>8.2} (per-round ratios {:?})",
+                Stats::of(&rc).median,
+                round2(&rc)
+            );
+            row["pytorch_ms_rounds"] = json!(theirs[i]);
+            row["fast_over_pytorch"] = json!(Stats::of(&rf).median);
+            row["candle_over_pytorch"] = json!(Stats::of(&rc).median);
+        }
+        println!(
+            "  fast logits vs candle: max relative difference {:.1e}",
+            rs.iter().map(|r| r.max_rel_diff).fold(0.0, f64::max)
+        );
+        // Per-stage breakdown of the fast path (median over rounds of per-stage medians).
+        println!("  fast path by stage:      ms    GFLOP  GFLOP/s");
+        let fl = &c.flops;
+        let stage_ms = |name: &str| -> f64 {
+            let xs: Vec<f64> = rs
+                .iter()
+                .filter_map(|r| {
+                    r.fast_stages
+                        .iter()
+                        .find(|(k, _)| k == name)
+                        .map(|(_, v)| *v)
+                })
+                .collect();
+            Stats::of(&xs).median
+        };
+        let mut stages = json!({});
+        let names: Vec<String> = rs[0].fast_stages.iter().map(|(k, _)| k.clone()).collect();
+        for name in &names {
+            let ms = stage_ms(name);
+            let g = fl
+                .iter()
+                .find(|s| &s.stage == name)
+                .map(|s| s.flops / 1e9)
+                .unwrap_or(0.0);
+            let rate = if g > 0.0 {
+                format!("{:8.0}", g / (ms / 1e3))
+            } else {
+                "       -".into()
+            };
+            println!("    {name:<16}{ms:>8.2}{g:>9.3}{rate}");
+            stages[name] = json!({"ms": ms, "gflop": g});
+        }
+        row["fast_stages"] = stages;
+        let enc_g: f64 = fl
+            .iter()
+            .filter(|s| s.stage.starts_with("block"))
+            .map(|s| s.flops)
+            .sum::<f64>()
+            / 1e9;
+        let mut cst = json!({});
+        print!("  candle by stage:");
+        for (k, _) in &rs[0].candle_stages {
+            let xs: Vec<f64> = rs
+                .iter()
+                .filter_map(|r| {
+                    r.candle_stages
+                        .iter()
+                        .find(|(n, _)| n == k)
+                        .map(|(_, v)| *v)
+                })
+                .collect();
+            let ms = Stats::of(&xs).median;
+            print!(" {k} {ms:.1} ms;");
+            cst[k] = json!(ms);
+        }
+        println!(" (encoder {enc_g:.2} GFLOP)");
+        row["candle_stages"] = cst;
+        report.push(row);
+    }
+    Ok(())
+}
+
+fn round2(xs: &[f64]) -> Vec<f64> {
+    xs.iter().map(|x| (x * 100.0).round() / 100.0).collect()
+}
+
+fn train_bench(
+    ta: &TrainArgs,
+    torch: &mut Option<Torch>,
+    report: &mut Vec<Value>,
+) -> anyhow::Result<()> {
+    let mut case = TrainCase::new(TRAIN_N)?;
+    let gf = case.flops()? / 1e9;
+    eprintln!("training step: warm-up");
+    case.step()?;
+    if let Some(t) = torch.as_mut() {
+        t.times(json!({"cmd": "train", "runs": 0, "warmup": 1}))?;
+    }
+    let mut ours = Vec::new();
+    let mut theirs = Vec::new();
+    let mut losses = Vec::new();
+    for i in 0..ta.runs.max(1) {
+        eprintln!("training step {}/{}", i + 1, ta.runs.max(1));
+        let t0 = std::time::Instant::now();
+        losses.push(case.step()?);
+        ours.push(t0.elapsed().as_secs_f64() * 1e3);
+        if let Some(t) = torch.as_mut() {
+            theirs.extend(t.times(json!({"cmd": "train", "runs": 1, "warmup": 0}))?);
+        }
+    }
+    let o = Stats::of(&ours);
+    println!();
+    println!(
+        "training step EPGCN V=26 N={TRAIN_N} T={} (mixup + CE + TC, backward, Nesterov SGD), ≈{gf:.0} GFLOP (3 × forward):",
+        owas_bench::T
+    );
+    println!(
+        "  owas (candle)    median {:8.0} ms  [{:.0}..{:.0}]  {:5.0} GFLOP/s  losses {:?}",
+        o.median,
+        o.min,
+        o.max,
+        gf / (o.median / 1e3),
+        losses
+    );
+    let mut row = json!({"kind": "train", "N": TRAIN_N, "gflop": gf, "owas_ms": ours});
+    if !theirs.is_empty() {
+        let p = Stats::of(&theirs);
+        println!(
+            "  pytorch          median {:8.0} ms  [{:.0}..{:.0}]  {:5.0} GFLOP/s",
+            p.median,
+            p.min,
+            p.max,
+            gf / (p.median / 1e3)
+        );
+        println!("  owas / pytorch   {:8.2}", o.median / p.median);
+        row["pytorch_ms"] = json!(theirs);
+        row["owas_over_pytorch"] = json!(o.median / p.median);
+    }
+    report.push(row);
+    Ok(())
+}
 
 /// Runs `owas bench`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`owas bench` is not available in this build")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    // Both candle and the fast path size their GEMM parallelism from this.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
+    }
+    let mut torch = if args.with_pytorch {
+        let py = find_python(&args)?;
+        let refdir = find_reference(&args)?;
+        Some(Torch::start(&py, &refdir)?)
+    } else {
+        None
+    };
+    println!(
+        "machine: {} — {} logical CPUs; owas threads {}; load average {}",
+        cpu_name(),
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(0),
+        args.threads,
+        loadavg()
+    );
+    let (gb, gm) = sgemm_gflops(2048, args.threads, 5);
+    println!(
+        "SGEMM 2048³ (gemm crate, {} threads): best {gb:.0} GFLOP/s, median {gm:.0}",
+        args.threads
+    );
+    let mut report = Vec::new();
+    let mut head = json!({"cpu": cpu_name(), "threads": args.threads, "loadavg_start": loadavg(),
+                           "sgemm_best_gflops": gb, "sgemm_median_gflops": gm});
+    if let Some(t) = torch.as_mut() {
+        let s = t.ask(json!({"cmd": "sgemm", "n": 2048, "runs": 5}))?;
+        println!(
+            "SGEMM 2048³ (PyTorch {}, 2 threads): best {:.0} GFLOP/s, median {:.0}",
+            t.version,
+            s["gflops_best"].as_f64().unwrap_or(0.0),
+            s["gflops_median"].as_f64().unwrap_or(0.0)
+        );
+        head["pytorch"] = json!(t.version);
+        head["pytorch_sgemm"] = s;
+    }
+    let default_fwd = ForwardArgs {
+        decoder: "teu".into(),
+        nodes: None,
+        runs: 20,
+        warmup: 3,
+        fast_only: false,
+    };
+    let what = if args.all { None } else { args.what.as_ref() };
+    match what {
+        None if args.all => {
+            forward_bench(
+                &[
+                    (DecoderKind::Teu, 26),
+                    (DecoderKind::Teu, 50),
+                    (DecoderKind::Pgcn, 26),
+                ],
+                &default_fwd,
+                &args,
+                &mut torch,
+                gb,
+                &mut report,
+            )?;
+            train_bench(&TrainArgs { runs: 3 }, &mut torch, &mut report)?;
+        }
+        None => forward_bench(
+            &[(DecoderKind::Teu, 26), (DecoderKind::Teu, 50)],
+            &default_fwd,
+            &args,
+            &mut torch,
+            gb,
+            &mut report,
+        )?,
+        Some(What::Forward(fa)) => {
+            let dec = if fa.decoder == "pgcn" {
+                DecoderKind::Pgcn
+            } else {
+                DecoderKind::Teu
+            };
+            let nodes: Vec<usize> = match fa.nodes.as_deref() {
+                Some(n) => vec![n.parse()?],
+                None => vec![26, 50],
+            };
+            let cases: Vec<_> = nodes.into_iter().map(|v| (dec, v)).collect();
+            forward_bench(&cases, fa, &args, &mut torch, gb, &mut report)?;
+        }
+        Some(What::Train(ta)) => train_bench(ta, &mut torch, &mut report)?,
+        Some(What::Sgemm) => {}
+    }
+    let (gb2, _) = sgemm_gflops(2048, args.threads, 3);
+    println!();
+    println!(
+        "SGEMM 2048³ at the end: best {gb2:.0} GFLOP/s; load average {}",
+        loadavg()
+    );
+    head["sgemm_end_best_gflops"] = json!(gb2);
+    head["loadavg_end"] = json!(loadavg());
+    if let Some(p) = &args.json {
+        head["rows"] = json!(report);
+        std::fs::write(p, serde_json::to_string_pretty(&head)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
 }

@@ -164,7 +164,19 @@ fn node_mean_into(src: &[f32], c: usize, t: usize, v: usize, dst: &mut [f32], ld
     }
 }
 
-/// In-place softmax of a contiguous row.
+/// Sets subnormal values to zero. Softmax weights of far-off frames underflow into the
+/// subnormal range, and subnormal GEMM operands make the kernels several times slower (a
+/// microcode assist per operation); the change to any output is below 1e-38 in absolute terms.
+fn flush_denormals(x: &mut [f32]) {
+    for v in x.iter_mut() {
+        if v.abs() < f32::MIN_POSITIVE {
+            *v = 0.0;
+        }
+    }
+}
+
+/// In-place softmax of a contiguous row, subnormal results flushed to zero (see
+/// [`flush_denormals`]).
 fn softmax_row(x: &mut [f32]) {
     let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut s = 0.0;
@@ -175,6 +187,9 @@ fn softmax_row(x: &mut [f32]) {
     let inv = 1.0 / s;
     for v in x.iter_mut() {
         *v *= inv;
+        if *v < f32::MIN_POSITIVE {
+            *v = 0.0;
+        }
     }
 }
 
@@ -801,7 +816,13 @@ impl FastTeu {
                 }
                 softmax_row(&mut col);
                 for d in 0..tq {
-                    cmap[e * qv + d * v + n] = col[d] * ab[(c + e) * qv + d * v + n];
+                    let val = col[d] * ab[(c + e) * qv + d * v + n];
+                    // Subnormal products would slow the attention GEMMs (see `flush_denormals`).
+                    cmap[e * qv + d * v + n] = if val.abs() < f32::MIN_POSITIVE {
+                        0.0
+                    } else {
+                        val
+                    };
                 }
             }
         }
@@ -1115,6 +1136,7 @@ impl FastTpp {
     fn forward(&self, par: Parallelism, t: usize, v: usize, ws: &mut DecWs) {
         let (c, co) = (self.c_in, self.c_out);
         let tv = t * v;
+        flush_denormals(&mut ws.e[..c * tv]);
         let e = &ws.e[..c * tv];
         // Pooled maps laid out [C·V, b] so that the node conv is one GEMM.
         let nb: usize = self.bins.iter().sum();
@@ -1123,14 +1145,21 @@ impl FastTpp {
         let pb = take(&mut ws.pb, co * 6);
         let mut row0 = 0;
         for (bi, (&b, br)) in self.bins.iter().zip(&self.branches).enumerate() {
+            let mut acc = vec![0f32; v];
             for ch in 0..c {
+                let ech = &e[ch * tv..(ch + 1) * tv];
                 for i in 0..b {
                     let start = i * t / b;
                     let end = ((i + 1) * t).div_ceil(b);
+                    acc.fill(0.0);
+                    for row in ech[start * v..end * v].chunks_exact(v) {
+                        for (a, x) in acc.iter_mut().zip(row) {
+                            *a += x;
+                        }
+                    }
                     let inv = 1.0 / (end - start) as f32;
-                    for n in 0..v {
-                        let s: f32 = (start..end).map(|tt| e[ch * tv + tt * v + n]).sum();
-                        pooled[(ch * v + n) * b + i] = s * inv;
+                    for (n, a) in acc.iter().enumerate() {
+                        pooled[(ch * v + n) * b + i] = a * inv;
                     }
                 }
             }
@@ -1156,6 +1185,7 @@ impl FastTpp {
             row0 += b;
         }
         debug_assert_eq!(row0, nb);
+
         // Fusion conv: full 3-tap conv on E, and on P over time only (constant over nodes).
         let q = take(&mut ws.q, co * t);
         q.fill(0.0);
@@ -1167,6 +1197,7 @@ impl FastTpp {
                 h[o * tv + tt * v..o * tv + (tt + 1) * v].fill(q[o * t + tt] + self.fuse.b[o]);
             }
         }
+
         self.fuse.accumulate(par, 0, c, &[(e, t)], v, t, h);
         relu(h);
     }
