@@ -10,7 +10,8 @@ layout: bimacs
 
 # Model file (self-describing safetensors: layout, classes, novel classes, calibrated
 # threshold). Relative paths are relative to the working directory. `--model` overrides it.
-# model: models/epgcn_bimacs.safetensors
+# The shipped model (see README):
+model: models/epgcn_bimacs_small.safetensors
 
 # frame_id of the headers of /owas/actions and /owas/segments.
 frame_id: camera
@@ -74,3 +75,49 @@ cluster:
   n_init: 3
   # Cap on a centroid's sample count in the online update (keeps following slow drift).
   max_weight: 1000
+
+# The ROS 2 node (`owas node --config ...`). Command-line flags override these.
+node:
+  # Node name and namespace.
+  name: owas
+  namespace: /
+  # DDS domain; null = the ROS_DOMAIN_ID environment variable (0 when unset).
+  domain_id: null
+  # Topic names (before remapping).
+  topics:
+    skeleton: /owas/skeleton      # owas_msgs/Skeleton in
+    objects: /owas/objects        # owas_msgs/Objects in
+    actions: /owas/actions        # owas_msgs/ActionSegmentation out
+    segments: /owas/segments      # owas_msgs/ActionSegment out, when a segment closes
+    markers: /owas/markers        # visualization_msgs/MarkerArray out (RViz, Foxglove)
+    diagnostics: /diagnostics     # diagnostic_msgs/DiagnosticArray out
+  # Remaps "from: to", as with --remap from:=to.
+  remap: {}
+  # Inputs: sensor-data style (best effort, keep last `depth`).
+  input_qos:
+    reliability: best_effort      # best_effort or reliable
+    depth: 10
+  # Outputs: reliable, keep last `depth`.
+  output_qos:
+    reliability: reliable
+    depth: 10
+  # frame_id of the markers; empty = the frame_id above.
+  frame_id: ""
+  # When inference falls behind: skip_hops (drop the oldest whole hop of queued frames) or
+  # drop_oldest (drop single frames). Every dropped frame is counted in /diagnostics.
+  backpressure:
+    policy: skip_hops
+    max_queued_frames: 30         # skeleton messages waiting for inference, at most
+    max_queued_objects: 60        # objects messages waiting, at most
+  # No input for this long (s) ends the stream: pending frames are decided and published.
+  stream_gap_s: 2.0
+  # A skeleton stamp this much (s) earlier than the last starts a new stream (bag restarted);
+  # smaller steps back are rejected and counted.
+  stamp_reset_s: 2.0
+  # Period of /diagnostics (s).
+  diagnostics_period_s: 1.0
+  markers:
+    enabled: true
+    scale: null                   # layout units to metres; null = from the layout (mm: 0.001)
+    joint_size: 0.04              # joint sphere diameter, m
+    text_size: 0.08               # label text height, m

@@ -38,6 +38,13 @@ pub struct Args {
     /// Most points in the t-SNE plot.
     #[arg(long, default_value_t = report::DEFAULT_TSNE_POINTS)]
     pub tsne_points: usize,
+    /// Afterwards, publish each bag's inputs and owas's outputs on DDS (topics and QoS from the
+    /// config's `node:` section), so `/owas/actions` can be echoed without a robot.
+    #[arg(long)]
+    pub publish: bool,
+    /// Playback speed for --publish: 1 = the bag's timing, 0 = as fast as possible.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
 }
 
 /// Runs `owas replay`.
@@ -77,5 +84,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     print!("{}", report::summary(&rep));
     println!("outputs in {}", args.out.display());
+    if args.publish {
+        let opts = crate::ros::publish::PublishOptions { speed: args.speed, ..Default::default() };
+        for bag in results.iter().filter_map(|r| r.output_bag.as_ref()) {
+            let st = crate::ros::publish::publish_bag(bag, &cfg.node, &opts)
+                .with_context(|| format!("publishing {}", bag.display()))?;
+            println!(
+                "published {}: {} skeleton, {} objects, {} actions, {} segments messages",
+                bag.display(),
+                st.skeletons,
+                st.objects,
+                st.actions,
+                st.segments
+            );
+        }
+    }
     Ok(())
 }
