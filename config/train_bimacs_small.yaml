@@ -62,7 +62,7 @@ optim:
   # Learning rate multiplier per epoch.
   lr_decay: 0.95
   batch_size: 16
-  epochs: 6
+  epochs: 5
 
 augment:
   # Rotation about the vertical axis (degrees), scale range and shift (mm for bimacs).
