@@ -116,6 +116,13 @@ impl Torch {
             .arg(&script)
             .arg(reference)
             .env("OMP_NUM_THREADS", "2")
+            // Spinning OpenMP workers lose badly on a shared, oversubscribed machine (measured
+            // 420 ms vs 163 ms for the EPGCN forward at load 4 on 2 cores); passive waiting
+            // gives PyTorch its better figure there. A value set by the caller wins.
+            .env(
+                "OMP_WAIT_POLICY",
+                std::env::var("OMP_WAIT_POLICY").unwrap_or_else(|_| "PASSIVE".into()),
+            )
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -314,12 +321,16 @@ fn forward_bench(
                 100.0 * g / gemm_best
             );
         };
-        line("candle", &cand);
+        if !fa.fast_only {
+            line("candle", &cand);
+        }
         line("fast", &fast);
         let mut row = json!({"decoder": dec_key(c.decoder), "V": c.nodes, "gflop": gf,
             "candle_ms_rounds": cand, "fast_ms_rounds": fast,
             "fast_max_rel_diff": rs.iter().map(|r| r.max_rel_diff).fold(0.0, f64::max)});
-        println!("  candle / fast    {:>8.2}×", cm / fm);
+        if !fa.fast_only {
+            println!("  candle / fast    {:>8.2}×", cm / fm);
+        }
         if !theirs[i].is_empty() {
             line("pytorch", &theirs[i]);
             let rf: Vec<f64> = fast.iter().zip(&theirs[i]).map(|(a, b)| a / b).collect();
@@ -329,11 +340,13 @@ fn forward_bench(
                 Stats::of(&rf).median,
                 round2(&rf)
             );
-            println!(
-                "  candle / pytorch {:>8.2} (per-round ratios {:?})",
-                Stats::of(&rc).median,
-                round2(&rc)
-            );
+            if !fa.fast_only {
+                println!(
+                    "  candle / pytorch {:>8.2} (per-round ratios {:?})",
+                    Stats::of(&rc).median,
+                    round2(&rc)
+                );
+            }
             row["pytorch_ms_rounds"] = json!(theirs[i]);
             row["fast_over_pytorch"] = json!(Stats::of(&rf).median);
             row["candle_over_pytorch"] = json!(Stats::of(&rc).median);
@@ -382,6 +395,10 @@ fn forward_bench(
             .sum::<f64>()
             / 1e9;
         let mut cst = json!({});
+        if fa.fast_only {
+            report.push(row);
+            continue;
+        }
         print!("  candle by stage:");
         for (k, _) in &rs[0].candle_stages {
             let xs: Vec<f64> = rs
