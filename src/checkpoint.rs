@@ -45,7 +45,13 @@ pub struct ModelMeta {
 impl ModelMeta {
     /// Metadata for an untrained model.
     pub fn new(model: Config) -> Self {
-        Self { model, novel_classes: Vec::new(), novelty: None, calibration_recall: None, training: None }
+        Self {
+            model,
+            novel_classes: Vec::new(),
+            novelty: None,
+            calibration_recall: None,
+            training: None,
+        }
     }
 
     /// The layout this model is for.
@@ -57,12 +63,22 @@ impl ModelMeta {
 /// Writes `model` with `meta` (and optional extra tensors, named `train.*`) to `path`
 /// atomically: a temporary file in the same folder is renamed over the target, so a kill
 /// never leaves a half-written model.
-pub fn save(path: &Path, model: &Model, meta: &ModelMeta, extra: &[(String, Tensor)]) -> Result<()> {
-    let mut tensors: Vec<(String, Tensor)> =
-        model.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+pub fn save(
+    path: &Path,
+    model: &Model,
+    meta: &ModelMeta,
+    extra: &[(String, Tensor)],
+) -> Result<()> {
+    let mut tensors: Vec<(String, Tensor)> = model
+        .named_vars()
+        .into_iter()
+        .map(|(n, v)| (n, v.as_tensor().clone()))
+        .collect();
     for (n, t) in extra {
         if !n.starts_with("train.") {
-            return Err(Error::Other(format!("extra tensor `{n}` must be named train.*")));
+            return Err(Error::Other(format!(
+                "extra tensor `{n}` must be named train.*"
+            )));
         }
         tensors.push((n.clone(), t.clone()));
     }
@@ -73,8 +89,10 @@ pub fn save(path: &Path, model: &Model, meta: &ModelMeta, extra: &[(String, Tens
         "owas.model".to_string(),
         serde_json::to_string(meta).map_err(|e| Error::Other(format!("model metadata: {e}")))?,
     );
-    let views: Vec<(String, Tensor)> =
-        tensors.into_iter().map(|(n, t)| Ok((n, t.to_device(&Device::Cpu)?.contiguous()?))).collect::<Result<_>>()?;
+    let views: Vec<(String, Tensor)> = tensors
+        .into_iter()
+        .map(|(n, t)| Ok((n, t.to_device(&Device::Cpu)?.contiguous()?)))
+        .collect::<Result<_>>()?;
     let bytes = safetensors::serialize(views.iter().map(|(n, t)| (n.as_str(), t)), Some(md))
         .map_err(|e| Error::Other(format!("serialising {}: {e}", path.display())))?;
     write_atomic(path, &bytes)
@@ -83,9 +101,15 @@ pub fn save(path: &Path, model: &Model, meta: &ModelMeta, extra: &[(String, Tens
 /// Writes `bytes` to `path` through a temporary file and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp: PathBuf = dir.join(format!(".{name}.tmp{}", std::process::id()));
     let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
@@ -95,7 +119,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 fn not_a_model(path: &Path, reason: impl Into<String>) -> Error {
-    Error::NotAModel { path: path.to_path_buf(), reason: reason.into() }
+    Error::NotAModel {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
 }
 
 /// Reads only the metadata of a model file.
@@ -107,22 +134,40 @@ pub fn read_meta(path: &Path) -> Result<ModelMeta> {
 fn meta_of(path: &Path, bytes: &[u8]) -> Result<ModelMeta> {
     let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| not_a_model(path, format!("not a safetensors file ({e})")))?;
-    let md = header.metadata().as_ref().ok_or_else(|| not_a_model(path, "no metadata in the header"))?;
+    let md = header
+        .metadata()
+        .as_ref()
+        .ok_or_else(|| not_a_model(path, "no metadata in the header"))?;
     match md.get("format") {
         Some(f) if f == FORMAT => {}
-        Some(f) => return Err(not_a_model(path, format!("metadata format is `{f}`, expected `{FORMAT}`"))),
-        None => return Err(not_a_model(path, "safetensors file without an owas model description")),
+        Some(f) => {
+            return Err(not_a_model(
+                path,
+                format!("metadata format is `{f}`, expected `{FORMAT}`"),
+            ))
+        }
+        None => {
+            return Err(not_a_model(
+                path,
+                "safetensors file without an owas model description",
+            ))
+        }
     }
     let v: u32 = md
         .get("owas.version")
         .and_then(|v| v.parse().ok())
         .ok_or_else(|| not_a_model(path, "missing owas.version"))?;
     if v > VERSION {
-        return Err(not_a_model(path, format!("model format version {v} is newer than this owas ({VERSION})")));
+        return Err(not_a_model(
+            path,
+            format!("model format version {v} is newer than this owas ({VERSION})"),
+        ));
     }
-    let json = md.get("owas.model").ok_or_else(|| not_a_model(path, "missing owas.model"))?;
-    let meta: ModelMeta =
-        serde_json::from_str(json).map_err(|e| not_a_model(path, format!("bad owas.model metadata: {e}")))?;
+    let json = md
+        .get("owas.model")
+        .ok_or_else(|| not_a_model(path, "missing owas.model"))?;
+    let meta: ModelMeta = serde_json::from_str(json)
+        .map_err(|e| not_a_model(path, format!("bad owas.model metadata: {e}")))?;
     meta.model.validate()?;
     Ok(meta)
 }
@@ -145,9 +190,12 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
     let mut missing = Vec::new();
     for (name, _) in model.named_vars() {
         match tensors.get(&name) {
-            Some(t) => model
-                .set_var(&name, t)
-                .map_err(|e| not_a_model(path, format!("{e} (file does not match its own description)")))?,
+            Some(t) => model.set_var(&name, t).map_err(|e| {
+                not_a_model(
+                    path,
+                    format!("{e} (file does not match its own description)"),
+                )
+            })?,
             None => missing.push(name),
         }
     }
@@ -185,7 +233,13 @@ mod tests {
 
     fn tiny(layout: &str) -> Config {
         let l = Layout::by_name(layout).unwrap();
-        let mut c = Config::epgcn(layout, l.known_classes().iter().map(|&i| l.class_names[i].clone()).collect());
+        let mut c = Config::epgcn(
+            layout,
+            l.known_classes()
+                .iter()
+                .map(|&i| l.class_names[i].clone())
+                .collect(),
+        );
         c.encoder_widths = [8, 8, 16];
         c.teu_width = 8;
         c
@@ -198,15 +252,36 @@ mod tests {
         let m = Model::init(&tiny("bimacs"), &Device::Cpu).unwrap();
         let mut meta = ModelMeta::new(m.net.config().clone());
         meta.novel_classes = vec!["screw".into()];
-        meta.novelty = Some(NoveltyDetector { kind: Default::default(), threshold: 0.25 });
-        save(&p, &m, &meta, &[("train.step".into(), Tensor::new(&[3f32], &Device::Cpu).unwrap())]).unwrap();
+        meta.novelty = Some(NoveltyDetector {
+            kind: Default::default(),
+            threshold: 0.25,
+        });
+        save(
+            &p,
+            &m,
+            &meta,
+            &[(
+                "train.step".into(),
+                Tensor::new(&[3f32], &Device::Cpu).unwrap(),
+            )],
+        )
+        .unwrap();
         let l = load(&p, &Device::Cpu).unwrap();
         assert_eq!(l.meta, meta);
         assert!(l.extra.contains_key("train.step"));
         let x = Tensor::randn(0f32, 1.0, (1, 3, 8, 26), &Device::Cpu).unwrap();
         let a = m.net.forward_t(&x, Mode::Eval).unwrap().logits;
         let b = l.model.net.forward_t(&x, Mode::Eval).unwrap().logits;
-        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert_eq!(d, 0.0);
     }
 
@@ -222,7 +297,10 @@ mod tests {
 
         let junk = dir.join("junk.safetensors");
         std::fs::write(&junk, b"definitely not a model").unwrap();
-        assert!(matches!(load(&junk, &Device::Cpu).err().unwrap(), Error::NotAModel { .. }));
+        assert!(matches!(
+            load(&junk, &Device::Cpu).err().unwrap(),
+            Error::NotAModel { .. }
+        ));
 
         // A valid safetensors file without owas metadata.
         let plain = dir.join("plain.safetensors");
@@ -233,7 +311,11 @@ mod tests {
     }
 
     fn tempdir() -> PathBuf {
-        let d = std::env::temp_dir().join(format!("owas-ckpt-{}-{}", std::process::id(), rand::random::<u64>()));
+        let d = std::env::temp_dir().join(format!(
+            "owas-ckpt-{}-{}",
+            std::process::id(),
+            rand::random::<u64>()
+        ));
         std::fs::create_dir_all(&d).unwrap();
         d
     }

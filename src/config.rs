@@ -287,7 +287,12 @@ mod tests {
             RuntimeConfig::from_yaml(include_str!("../config/bimacs.yaml"), "bimacs.yaml").unwrap();
         assert_eq!(b.layout.as_deref(), Some("bimacs"));
         // The Bimacs file names the shipped model, so that `owas node --config` runs as is.
-        assert_eq!(b.model.as_deref(), Some(std::path::Path::new("models/epgcn_bimacs_small.safetensors")));
+        assert_eq!(
+            b.model.as_deref(),
+            Some(std::path::Path::new(
+                "models/epgcn_bimacs_small.safetensors"
+            ))
+        );
         let d = RuntimeConfig {
             layout: b.layout.clone(),
             model: b.model.clone(),

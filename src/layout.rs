@@ -57,21 +57,54 @@ pub struct Layout {
 
 /// The 12 Bimacs body joints, in node order.
 pub const BIMACS_JOINTS: [&str; 12] = [
-    "Nose", "Neck", "RShoulder", "RElbow", "RWrist", "MidHip", "RHip", "LHip", "REye", "LEye",
-    "REar", "LEar",
+    "Nose",
+    "Neck",
+    "RShoulder",
+    "RElbow",
+    "RWrist",
+    "MidHip",
+    "RHip",
+    "LHip",
+    "REye",
+    "LEye",
+    "REar",
+    "LEar",
 ];
 /// The 14 Bimacs object classes, in node order (nodes 12..25).
 pub const BIMACS_OBJECTS: [&str; 14] = [
-    "bowl", "knife", "screwdriver", "cuttingboard", "whisk", "hammer", "bottle", "cup", "banana",
-    "cereals", "sponge", "woodenwedge", "saw", "harddrive",
+    "bowl",
+    "knife",
+    "screwdriver",
+    "cuttingboard",
+    "whisk",
+    "hammer",
+    "bottle",
+    "cup",
+    "banana",
+    "cereals",
+    "sponge",
+    "woodenwedge",
+    "saw",
+    "harddrive",
 ];
 /// The 14 Bimacs actions.
 pub const BIMACS_ACTIONS: [&str; 14] = [
-    "idle", "approach", "retreat", "lift", "place", "hold", "pour", "cut", "hammer", "saw",
-    "stir", "screw", "drink", "wipe",
+    "idle", "approach", "retreat", "lift", "place", "hold", "pour", "cut", "hammer", "saw", "stir",
+    "screw", "drink", "wipe",
 ];
-const BIMACS_INWARD: [(usize, usize); 11] =
-    [(4, 3), (3, 2), (2, 1), (0, 1), (5, 1), (6, 5), (7, 5), (10, 8), (8, 0), (11, 9), (9, 0)];
+const BIMACS_INWARD: [(usize, usize); 11] = [
+    (4, 3),
+    (3, 2),
+    (2, 1),
+    (0, 1),
+    (5, 1),
+    (6, 5),
+    (7, 5),
+    (10, 8),
+    (8, 0),
+    (11, 9),
+    (9, 0),
+];
 
 /// The 21 hand keypoints of one H2O hand.
 pub const HAND_JOINTS: [&str; 21] = [
@@ -80,21 +113,77 @@ pub const HAND_JOINTS: [&str; 21] = [
     "Little2", "Little3", "Little4",
 ];
 /// H2O object classes (without background).
-pub const H2O_OBJECTS: [&str; 8] =
-    ["book", "espresso", "lotion", "spray", "milk", "cocoa", "chips", "cappuccino"];
+pub const H2O_OBJECTS: [&str; 8] = [
+    "book",
+    "espresso",
+    "lotion",
+    "spray",
+    "milk",
+    "cocoa",
+    "chips",
+    "cappuccino",
+];
 /// The 37 H2O actions (0 = background).
 pub const H2O_ACTIONS: [&str; 37] = [
-    "background", "grab book", "grab espresso", "grab lotion", "grab spray", "grab milk",
-    "grab cocoa", "grab chips", "grab cappuccino", "place book", "place espresso",
-    "place lotion", "place spray", "place milk", "place cocoa", "place chips",
-    "place cappuccino", "open lotion", "open milk", "open chips", "close lotion", "close milk",
-    "close chips", "pour milk", "take out espresso", "take out cocoa", "take out chips",
-    "take out cappuccino", "put in espresso", "put in cocoa", "put in cappuccino",
-    "apply lotion", "apply spray", "read book", "read espresso", "spray spray", "squeeze lotion",
+    "background",
+    "grab book",
+    "grab espresso",
+    "grab lotion",
+    "grab spray",
+    "grab milk",
+    "grab cocoa",
+    "grab chips",
+    "grab cappuccino",
+    "place book",
+    "place espresso",
+    "place lotion",
+    "place spray",
+    "place milk",
+    "place cocoa",
+    "place chips",
+    "place cappuccino",
+    "open lotion",
+    "open milk",
+    "open chips",
+    "close lotion",
+    "close milk",
+    "close chips",
+    "pour milk",
+    "take out espresso",
+    "take out cocoa",
+    "take out chips",
+    "take out cappuccino",
+    "put in espresso",
+    "put in cocoa",
+    "put in cappuccino",
+    "apply lotion",
+    "apply spray",
+    "read book",
+    "read espresso",
+    "spray spray",
+    "squeeze lotion",
 ];
 const HAND_BONES: [(usize, usize); 20] = [
-    (1, 0), (2, 1), (3, 2), (4, 3), (5, 0), (6, 5), (7, 6), (8, 7), (9, 0), (10, 9), (11, 10),
-    (12, 11), (13, 0), (14, 13), (15, 14), (16, 15), (17, 0), (18, 17), (19, 18), (20, 19),
+    (1, 0),
+    (2, 1),
+    (3, 2),
+    (4, 3),
+    (5, 0),
+    (6, 5),
+    (7, 6),
+    (8, 7),
+    (9, 0),
+    (10, 9),
+    (11, 10),
+    (12, 11),
+    (13, 0),
+    (14, 13),
+    (15, 14),
+    (16, 15),
+    (17, 0),
+    (18, 17),
+    (19, 18),
+    (20, 19),
 ];
 /// First object node of the H2O layout.
 pub const H2O_OBJ_START: usize = 42;
@@ -178,7 +267,9 @@ impl Layout {
 
     /// Classes seen in training: every class that is not novel, in id order.
     pub fn known_classes(&self) -> Vec<usize> {
-        (0..self.num_classes()).filter(|c| !self.novel_classes.contains(c)).collect()
+        (0..self.num_classes())
+            .filter(|c| !self.novel_classes.contains(c))
+            .collect()
     }
 
     /// The 3-subset spatial partition `[3, V, V]` (row-major): identity, column-normalised
@@ -239,7 +330,11 @@ mod tests {
             for k in 1..3 {
                 for c in 0..v {
                     let s: f32 = (0..v).map(|r| a[k * v * v + r * v + c]).sum();
-                    assert!(s.abs() < 1e-6 || (s - 1.0).abs() < 1e-6, "{} k={k} col={c} sum={s}", l.name);
+                    assert!(
+                        s.abs() < 1e-6 || (s - 1.0).abs() < 1e-6,
+                        "{} k={k} col={c} sum={s}",
+                        l.name
+                    );
                 }
             }
         }

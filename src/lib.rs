@@ -5,9 +5,9 @@
 //! the trainer all drive the same [`stream`] and [`model`] code.
 
 pub mod bag;
-pub mod cli;
 pub mod bench;
 pub mod checkpoint;
+pub mod cli;
 pub mod config;
 pub mod data;
 pub mod error;

@@ -37,7 +37,12 @@ pub fn cross_entropy(logits: &Tensor, labels: &[i64]) -> Result<Tensor> {
 }
 
 /// Mixup cross-entropy: `λ·CE(y_a) + (1−λ)·CE(y_b)`, each the mean over its own valid frames.
-pub fn mixup_cross_entropy(logits: &Tensor, y_a: &[i64], y_b: &[i64], lambda: f64) -> Result<Tensor> {
+pub fn mixup_cross_entropy(
+    logits: &Tensor,
+    y_a: &[i64],
+    y_b: &[i64],
+    lambda: f64,
+) -> Result<Tensor> {
     let ca = cross_entropy(logits, y_a)?;
     let cb = cross_entropy(logits, y_b)?;
     (ca * lambda)? + (cb * (1.0 - lambda))?
@@ -45,7 +50,9 @@ pub fn mixup_cross_entropy(logits: &Tensor, y_a: &[i64], y_b: &[i64], lambda: f6
 
 /// Labels of a batch permuted by `perm` (batch index → source index); rows of length `t`.
 pub fn permute_labels(labels: &[i64], perm: &[usize], t: usize) -> Vec<i64> {
-    perm.iter().flat_map(|&p| labels[p * t..(p + 1) * t].iter().copied()).collect()
+    perm.iter()
+        .flat_map(|&p| labels[p * t..(p + 1) * t].iter().copied())
+        .collect()
 }
 
 /// The label set the clustering term uses on a mixed batch: the one with the larger weight.
@@ -73,7 +80,12 @@ pub struct TcConfig {
 
 impl Default for TcConfig {
     fn default() -> Self {
-        Self { gamma: 0.9, delta: 1.0, anchor: 20.0, beta: 1.0 }
+        Self {
+            gamma: 0.9,
+            delta: 1.0,
+            anchor: 20.0,
+            beta: 1.0,
+        }
     }
 }
 
@@ -106,7 +118,12 @@ impl TemporalClustering {
         for i in 0..k {
             mu[i * d + i] = cfg.anchor as f32;
         }
-        Ok(Self { cfg, mu: Tensor::from_vec(mu, (k, d), device)?, k, d })
+        Ok(Self {
+            cfg,
+            mu: Tensor::from_vec(mu, (k, d), device)?,
+            k,
+            d,
+        })
     }
 
     /// Current class means `[K, d]`.
@@ -117,7 +134,12 @@ impl TemporalClustering {
     /// Replaces the class means (when resuming training).
     pub fn set_means(&mut self, mu: Tensor) -> Result<()> {
         if mu.dims() != [self.k, self.d] {
-            candle_core::bail!("class means must be [{}, {}], got {:?}", self.k, self.d, mu.dims())
+            candle_core::bail!(
+                "class means must be [{}, {}], got {:?}",
+                self.k,
+                self.d,
+                mu.dims()
+            )
         }
         self.mu = mu.detach();
         Ok(())
@@ -133,7 +155,12 @@ impl TemporalClustering {
     pub fn forward(&mut self, feat: &Tensor, labels: &[i64], update: bool) -> Result<TcTerms> {
         let (n, d, t) = feat.dims3()?;
         if d != self.d || labels.len() != n * t {
-            candle_core::bail!("clustering loss: feat {:?} with {} labels, means of width {}", feat.dims(), labels.len(), self.d)
+            candle_core::bail!(
+                "clustering loss: feat {:?} with {} labels, means of width {}",
+                feat.dims(),
+                labels.len(),
+                self.d
+            )
         }
         let dev = feat.device().clone();
         let k = self.k;
@@ -158,13 +185,16 @@ impl TemporalClustering {
         let n_present = present.iter().filter(|&&p| p).count();
         if m == 0 {
             let z = Tensor::zeros((), DType::F32, &dev)?;
-            return Ok(TcTerms { intra: z.clone(), inter: self.inter(&self.mu.clone())? });
+            return Ok(TcTerms {
+                intra: z.clone(),
+                inter: self.inter(&self.mu.clone())?,
+            });
         }
         let f = feat
             .transpose(1, 2)?
             .reshape((n * t, d))?
             .index_select(&Tensor::from_vec(rows, m, &dev)?, 0)?; // [M, d]
-        // Batch means through one GEMM with a row-normalised one-hot matrix.
+                                                                  // Batch means through one GEMM with a row-normalised one-hot matrix.
         let mut onehot = vec![0f32; k * m];
         for (j, &y) in ys.iter().enumerate() {
             onehot[y * m + j] = 1.0 / counts[y] as f32;
@@ -178,7 +208,10 @@ impl TemporalClustering {
         let mu_new = (ema.broadcast_mul(&pmask)? + self.mu.broadcast_mul(&(1.0 - &pmask)?)?)?;
         let yidx = Tensor::from_vec(ys.iter().map(|&y| y as u32).collect::<Vec<_>>(), m, &dev)?;
         let sq = (f - mu_new.index_select(&yidx, 0)?)?.sqr()?.sum(1)?; // [M]
-        let w: Vec<f32> = ys.iter().map(|&y| 1.0 / (counts[y] * n_present) as f32).collect();
+        let w: Vec<f32> = ys
+            .iter()
+            .map(|&y| 1.0 / (counts[y] * n_present) as f32)
+            .collect();
         let intra = (sq * Tensor::from_vec(w, m, &dev)?)?.sum_all()?;
         let inter = self.inter(&mu_new)?;
         if update {

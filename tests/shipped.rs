@@ -12,7 +12,9 @@ fn shipped_model_describes_itself_and_is_calibrated() {
     assert_eq!(meta.model.layout, "bimacs");
     assert_eq!(meta.model.classes.len(), 11);
     assert_eq!(meta.novel_classes, vec!["screw", "drink", "wipe"]);
-    let det = meta.novelty.expect("the shipped model carries a calibrated novelty threshold");
+    let det = meta
+        .novelty
+        .expect("the shipped model carries a calibrated novelty threshold");
     assert!(det.threshold > 0.0 && det.threshold < 1.0);
     assert!(std::fs::metadata(root.join(MODEL)).unwrap().len() < 10 * 1024 * 1024);
 }
@@ -21,18 +23,34 @@ fn shipped_model_describes_itself_and_is_calibrated() {
 fn readme_replay_command_runs_on_the_sample_bags() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
-    assert!(readme.contains(&format!("replay bags/bimacs/test --model {MODEL}")), "README's first command changed");
+    assert!(
+        readme.contains(&format!("replay bags/bimacs/test --model {MODEL}")),
+        "README's first command changed"
+    );
     let out = std::env::temp_dir().join(format!("owas-shipped-{}", std::process::id()));
     let o = Command::new(env!("CARGO_BIN_EXE_owas"))
         .current_dir(root)
-        .args(["replay", "bags/bimacs/test", "--model", MODEL, "--no-plots", "--out"])
+        .args([
+            "replay",
+            "bags/bimacs/test",
+            "--model",
+            MODEL,
+            "--no-plots",
+            "--out",
+        ])
         .arg(&out)
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success(), "replay failed: {}\n{}", stdout, String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "replay failed: {}\n{}",
+        stdout,
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert!(out.join("report.json").exists());
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert!(report.to_string().contains("acc_close"));
     let _ = std::fs::remove_dir_all(&out);
 }

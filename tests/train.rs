@@ -6,9 +6,12 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use owas::checkpoint;
 use owas::data::synth::{self, SynthConfig};
-use owas::train::{self, ArchConfig, AugmentConfig, CalibrationConfig, DataConfig, LossConfig, OptimConfig, RunOptions, TcOn, TrainConfig};
-use owas::model::DecoderKind;
 use owas::loss::TcConfig;
+use owas::model::DecoderKind;
+use owas::train::{
+    self, ArchConfig, AugmentConfig, CalibrationConfig, DataConfig, LossConfig, OptimConfig,
+    RunOptions, TcOn, TrainConfig,
+};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("owas-train-{name}-{}", std::process::id()));
@@ -59,7 +62,10 @@ fn config(data: &Path, out: &Path, epochs: usize) -> TrainConfig {
             mixup_alpha: 0.2,
             temporal_clustering: true,
             tc_on: TcOn::Decoder,
-            tc: TcConfig { beta: 0.1, ..Default::default() },
+            tc: TcConfig {
+                beta: 0.1,
+                ..Default::default()
+            },
         },
         optim: OptimConfig {
             lr: 0.05,
@@ -70,7 +76,11 @@ fn config(data: &Path, out: &Path, epochs: usize) -> TrainConfig {
             batch_size: 8,
             epochs,
         },
-        augment: AugmentConfig { rotation_deg: 5.0, scale: [0.95, 1.05], shift: 10.0 },
+        augment: AugmentConfig {
+            rotation_deg: 5.0,
+            scale: [0.95, 1.05],
+            shift: 10.0,
+        },
         calibration: CalibrationConfig::default(),
     }
 }
@@ -86,10 +96,20 @@ fn tiny_run_learns_drops_novel_windows_and_calibrates() {
     eprintln!("{:#?}", h);
     // The test split (with novel-class takes) was given as training data on purpose: every
     // window touching a novel frame must have been dropped.
-    assert!(s.windows_dropped_novel > 0, "novel windows were not dropped");
-    assert!(h.last().unwrap().train_ce < 0.8 * h[0].train_ce, "training CE did not fall: {h:?}");
+    assert!(
+        s.windows_dropped_novel > 0,
+        "novel windows were not dropped"
+    );
+    assert!(
+        h.last().unwrap().train_ce < 0.8 * h[0].train_ce,
+        "training CE did not fall: {h:?}"
+    );
     // The stated bar for this tiny set: 11 known classes, chance ≈ 9 %.
-    assert!(s.best_val.acc >= 0.40, "validation accuracy {:.3} below 0.40", s.best_val.acc);
+    assert!(
+        s.best_val.acc >= 0.40,
+        "validation accuracy {:.3} below 0.40",
+        s.best_val.acc
+    );
     let meta = checkpoint::read_meta(&s.best).unwrap();
     assert_eq!(meta.model.classes.len(), 11);
     assert_eq!(meta.novel_classes, vec!["screw", "drink", "wipe"]);
@@ -108,8 +128,24 @@ fn resumed_run_equals_uninterrupted_run() {
     train::run(&full, &Device::Cpu, &RunOptions::default()).unwrap();
 
     let part = config(&dir.join("data"), &dir.join("part"), 2);
-    train::run(&part, &Device::Cpu, &RunOptions { stop_after: Some(1), ..Default::default() }).unwrap();
-    train::run(&part, &Device::Cpu, &RunOptions { resume: true, ..Default::default() }).unwrap();
+    train::run(
+        &part,
+        &Device::Cpu,
+        &RunOptions {
+            stop_after: Some(1),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    train::run(
+        &part,
+        &Device::Cpu,
+        &RunOptions {
+            resume: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
 
     let a = checkpoint::load(&dir.join("full/last.safetensors"), &Device::Cpu).unwrap();
     let b = checkpoint::load(&dir.join("part/last.safetensors"), &Device::Cpu).unwrap();
@@ -117,7 +153,16 @@ fn resumed_run_equals_uninterrupted_run() {
     assert_eq!(va.len(), vb.len());
     for ((na, ta), (nb, tb)) in va.iter().zip(&vb) {
         assert_eq!(na, nb);
-        let d = (ta.as_tensor() - tb.as_tensor()).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let d = (ta.as_tensor() - tb.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert_eq!(d, 0.0, "{na} differs after resume by {d}");
     }
 }
@@ -127,10 +172,18 @@ fn bad_configs_are_rejected_with_the_field_named() {
     let dir = tmp("bad");
     let mut c = config(&dir, &dir.join("o"), 1);
     c.data.window = 30;
-    assert!(c.validate().unwrap_err().to_string().contains("data.window"));
+    assert!(c
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("data.window"));
     let mut c = config(&dir, &dir.join("o"), 1);
     c.model.teu_width = 4; // feat 8 < 11 classes
-    assert!(c.validate().unwrap_err().to_string().contains("clustering loss"));
+    assert!(c
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("clustering loss"));
     let p = dir.join("bad.yaml");
     std::fs::write(&p, "layout: bimacs\nseed: 1\nunknown_key: 3\n").unwrap();
     let e = TrainConfig::from_file(&p).unwrap_err().to_string();

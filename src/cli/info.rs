@@ -17,11 +17,30 @@ pub struct Args {
 
 fn summary(cfg: &Config) -> anyhow::Result<()> {
     let m = Model::init(cfg, &Device::Cpu)?;
-    println!("layout:        {} ({} nodes)", cfg.layout, m.net.num_nodes());
-    println!("decoder:       {:?} (classifier {:?})", cfg.decoder, cfg.classifier_kind());
-    println!("widths:        encoder {:?}, jpu {}, teu {}", cfg.encoder_widths, cfg.jpu_width, cfg.teu_width);
-    println!("features:      feat {} channels, feat_head {}", cfg.feat_dim(), cfg.feat_dim() / 4);
-    println!("classes ({}):  {}", cfg.num_classes(), cfg.classes.join(", "));
+    println!(
+        "layout:        {} ({} nodes)",
+        cfg.layout,
+        m.net.num_nodes()
+    );
+    println!(
+        "decoder:       {:?} (classifier {:?})",
+        cfg.decoder,
+        cfg.classifier_kind()
+    );
+    println!(
+        "widths:        encoder {:?}, jpu {}, teu {}",
+        cfg.encoder_widths, cfg.jpu_width, cfg.teu_width
+    );
+    println!(
+        "features:      feat {} channels, feat_head {}",
+        cfg.feat_dim(),
+        cfg.feat_dim() / 4
+    );
+    println!(
+        "classes ({}):  {}",
+        cfg.num_classes(),
+        cfg.classes.join(", ")
+    );
     println!("parameters:    {}", m.num_params());
     Ok(())
 }
@@ -45,13 +64,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "novelty:       {:?} > {:.4} is novel{}",
             d.kind,
             d.threshold,
-            meta.calibration_recall.map(|r| format!(" (calibrated for {:.0}% ID recall)", 100.0 * r)).unwrap_or_default()
+            meta.calibration_recall
+                .map(|r| format!(" (calibrated for {:.0}% ID recall)", 100.0 * r))
+                .unwrap_or_default()
         ),
         None => println!("novelty:       not calibrated"),
     }
     if let Some(t) = &meta.training {
         if let (Some(e), Some(a)) = (t.get("epoch"), t.get("val_acc")) {
-            println!("training:      epoch {e}, validation accuracy {:.2}%", 100.0 * a.as_f64().unwrap_or(f64::NAN));
+            println!(
+                "training:      epoch {e}, validation accuracy {:.2}%",
+                100.0 * a.as_f64().unwrap_or(f64::NAN)
+            );
         }
     }
     Ok(())

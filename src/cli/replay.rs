@@ -85,7 +85,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     print!("{}", report::summary(&rep));
     println!("outputs in {}", args.out.display());
     if args.publish {
-        let opts = crate::ros::publish::PublishOptions { speed: args.speed, ..Default::default() };
+        let opts = crate::ros::publish::PublishOptions {
+            speed: args.speed,
+            ..Default::default()
+        };
         for bag in results.iter().filter_map(|r| r.output_bag.as_ref()) {
             let st = crate::ros::publish::publish_bag(bag, &cfg.node, &opts)
                 .with_context(|| format!("publishing {}", bag.display()))?;

@@ -13,7 +13,9 @@ use std::collections::BTreeMap;
 use crate::msg::{FrameLabel, Objects, Skeleton};
 
 /// Which part of the evaluation protocol a take belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
     Train,

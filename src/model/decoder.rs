@@ -21,7 +21,15 @@ impl SepConv {
         Ok(Self {
             dw: TimeConv::depthwise(c_in, 3, vb.pp("dw"))?,
             dw_bn: BatchNorm::new(c_in, 1.0, vb.pp("dw_bn"))?,
-            pw: TimeConv::new(c_in, c_out, 1, 1, false, super::nn::ConvInit::Default, vb.pp("pw"))?,
+            pw: TimeConv::new(
+                c_in,
+                c_out,
+                1,
+                1,
+                false,
+                super::nn::ConvInit::Default,
+                vb.pp("pw"),
+            )?,
             bn: BatchNorm::new(c_out, 1.0, vb.pp("bn"))?,
         })
     }
@@ -69,7 +77,11 @@ impl Jpu {
             ],
             1,
         )?;
-        let outs = self.sep.iter().map(|s| s.forward_t(&f, mode)).collect::<Result<Vec<_>>>()?;
+        let outs = self
+            .sep
+            .iter()
+            .map(|s| s.forward_t(&f, mode))
+            .collect::<Result<Vec<_>>>()?;
         Tensor::cat(&outs, 1)
     }
 }
@@ -106,14 +118,30 @@ impl Teu {
     pub fn forward_t(&self, taps: &Taps, mode: Mode) -> Result<Tensor> {
         let t = taps.g4.dim(2)?;
         let tq = taps.g10.dim(2)?;
-        let i_d = Tensor::cat(&[resize_t(&taps.g4, tq)?, resize_t(&taps.g7, tq)?, taps.g10.clone()], 1)?;
+        let i_d = Tensor::cat(
+            &[
+                resize_t(&taps.g4, tq)?,
+                resize_t(&taps.g7, tq)?,
+                taps.g10.clone(),
+            ],
+            1,
+        )?;
         let a = self.conv_a.forward_t(&i_d, mode)?;
         let b = self.conv_b.forward_t(&i_d, mode)?;
         // C = softmax over the coarse time axis, per channel and node, gating B.
         let cmap = (softmax(&a, 2)? * &b)?; // [N, c, Tq, V]
-        let i_u = Tensor::cat(&[taps.g4.clone(), resize_t(&taps.g7, t)?, resize_t(&taps.g10, t)?], 1)?;
+        let i_u = Tensor::cat(
+            &[
+                taps.g4.clone(),
+                resize_t(&taps.g7, t)?,
+                resize_t(&taps.g10, t)?,
+            ],
+            1,
+        )?;
         let d = self.conv_d.forward_t(&i_u, mode)?; // [N, c, T, V]
-        let dt = self.conv_dt.forward_t(&d.broadcast_add(&b.mean_keepdim(2)?)?, mode)?;
+        let dt = self
+            .conv_dt
+            .forward_t(&d.broadcast_add(&b.mean_keepdim(2)?)?, mode)?;
         // Per-node cross-attention: queries from the fine map D~, keys = values = C.
         let q = dt.permute((0, 3, 2, 1))?.contiguous()?; // [N, V, T, c]
         let kv = cmap.permute((0, 3, 2, 1))?.contiguous()?; // [N, V, Tq, c]
@@ -141,11 +169,19 @@ impl Tpp {
         let branches = (0..bins.len())
             .map(|i| {
                 let p = vb.pp(format!("branches.{i}"));
-                Ok((NodeConv::new(c_in, c_out, v, false, p.pp("0"))?, BatchNorm::new(c_out, 1.0, p.pp("1"))?))
+                Ok((
+                    NodeConv::new(c_in, c_out, v, false, p.pp("0"))?,
+                    BatchNorm::new(c_out, 1.0, p.pp("1"))?,
+                ))
             })
             .collect::<Result<Vec<_>>>()?;
         let fuse = ConvBn::new(c_in + bins.len() * c_out, c_out, 3, true, vb.pp("fuse"))?;
-        Ok(Self { branches, fuse, bins, c_out })
+        Ok(Self {
+            branches,
+            fuse,
+            bins,
+            c_out,
+        })
     }
 
     /// Output channels.

@@ -34,20 +34,64 @@ impl AdaptiveGraphConv {
         let (k, v, _) = a.dims3()?;
         let ce = c_out / 4;
         let pa = vb.get_with_hints((k, v, v), "PA", Init::Const(1e-6))?;
-        let theta = TimeConv::new(c_in, k * ce, 1, 1, true, ConvInit::KaimingFanOut, vb.pp("theta"))?;
-        let phi = TimeConv::new(c_in, k * ce, 1, 1, true, ConvInit::KaimingFanOut, vb.pp("phi"))?;
+        let theta = TimeConv::new(
+            c_in,
+            k * ce,
+            1,
+            1,
+            true,
+            ConvInit::KaimingFanOut,
+            vb.pp("theta"),
+        )?;
+        let phi = TimeConv::new(
+            c_in,
+            k * ce,
+            1,
+            1,
+            true,
+            ConvInit::KaimingFanOut,
+            vb.pp("phi"),
+        )?;
         let s = vb.get_with_hints(k, "s", Init::Const(1.0))?;
         let wstd = (2.0 / (c_out * c_in * k) as f64).sqrt();
-        let w = vb.get_with_hints((c_out, k * c_in, 1, 1), "w", Init::Randn { mean: 0.0, stdev: wstd })?;
+        let w = vb.get_with_hints(
+            (c_out, k * c_in, 1, 1),
+            "w",
+            Init::Randn {
+                mean: 0.0,
+                stdev: wstd,
+            },
+        )?;
         let b = vb.get_with_hints((k, c_out), "b", Init::Const(0.0))?;
         let bn = BatchNorm::new(c_out, 1e-6, vb.pp("bn"))?;
         let down = if c_in != c_out {
-            let conv = TimeConv::new(c_in, c_out, 1, 1, true, ConvInit::KaimingFanOut, vb.pp("down.0"))?;
+            let conv = TimeConv::new(
+                c_in,
+                c_out,
+                1,
+                1,
+                true,
+                ConvInit::KaimingFanOut,
+                vb.pp("down.0"),
+            )?;
             Some((conv, BatchNorm::new(c_out, 1.0, vb.pp("down.1"))?))
         } else {
             None
         };
-        Ok(Self { a: a.clone(), pa, theta, phi, s, w, b, bn, down, c_in, c_out, ce })
+        Ok(Self {
+            a: a.clone(),
+            pa,
+            theta,
+            phi,
+            s,
+            w,
+            b,
+            bn,
+            down,
+            c_in,
+            c_out,
+            ce,
+        })
     }
 
     /// `[N, Cin, T, V] → [N, Cout, T, V]`.
@@ -95,7 +139,15 @@ pub struct TemporalConv {
 impl TemporalConv {
     /// A `k × 1` conv with the given time stride.
     pub fn new(c_in: usize, c_out: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
-        let conv = TimeConv::new(c_in, c_out, k, stride, true, ConvInit::KaimingFanOut, vb.pp("conv"))?;
+        let conv = TimeConv::new(
+            c_in,
+            c_out,
+            k,
+            stride,
+            true,
+            ConvInit::KaimingFanOut,
+            vb.pp("conv"),
+        )?;
         let bn = BatchNorm::new(c_out, 1.0, vb.pp("bn"))?;
         Ok(Self { conv, bn })
     }
@@ -195,7 +247,9 @@ impl Encoder {
         let blocks = block_spec(in_channels, widths)
             .into_iter()
             .enumerate()
-            .map(|(i, (ci, co, s))| GcnBlock::new(ci, co, a, s, i != 0, vb.pp(format!("blocks.{i}"))))
+            .map(|(i, (ci, co, s))| {
+                GcnBlock::new(ci, co, a, s, i != 0, vb.pp(format!("blocks.{i}")))
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { data_bn, blocks })
     }
@@ -206,7 +260,10 @@ impl Encoder {
         // The input BN runs over V·C channels with index v·C + c.
         let xb = x.permute((0, 3, 1, 2))?.reshape((n, v * c, t))?;
         let xb = self.data_bn.forward_t(&xb, mode)?;
-        let mut x = xb.reshape((n, v, c, t))?.permute((0, 2, 3, 1))?.contiguous()?;
+        let mut x = xb
+            .reshape((n, v, c, t))?
+            .permute((0, 2, 3, 1))?
+            .contiguous()?;
         let mut taps = Vec::with_capacity(3);
         for (i, blk) in self.blocks.iter().enumerate() {
             x = blk.forward_t(&x, mode)?;

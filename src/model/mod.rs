@@ -96,7 +96,10 @@ impl Config {
 
     /// Full-size PGCN on `layout`.
     pub fn pgcn(layout: &str, classes: Vec<String>) -> Self {
-        Self { decoder: DecoderKind::Pgcn, ..Self::epgcn(layout, classes) }
+        Self {
+            decoder: DecoderKind::Pgcn,
+            ..Self::epgcn(layout, classes)
+        }
     }
 
     /// The classifier in effect.
@@ -128,10 +131,16 @@ impl Config {
             return bad("model has no classes".into());
         }
         if self.encoder_widths.iter().any(|&w| w < 4 || w % 4 != 0) {
-            return bad(format!("encoder widths must be multiples of 4, got {:?}", self.encoder_widths));
+            return bad(format!(
+                "encoder widths must be multiples of 4, got {:?}",
+                self.encoder_widths
+            ));
         }
         if self.feat_dim() % 4 != 0 {
-            return bad(format!("decoder width {} must be a multiple of 4", self.feat_dim()));
+            return bad(format!(
+                "decoder width {} must be a multiple of 4",
+                self.feat_dim()
+            ));
         }
         if self.teu_width == 0 || self.jpu_width == 0 || self.in_channels == 0 {
             return bad("widths must be positive".into());
@@ -196,7 +205,9 @@ impl Epgcn {
         let ch = tpp.c_out();
         let k = cfg.num_classes();
         let cls = match cfg.classifier_kind() {
-            ClassifierKind::Joint => Classifier::Joint(nn::NodeConv::new(ch, k, v, true, vb.pp("cls"))?),
+            ClassifierKind::Joint => {
+                Classifier::Joint(nn::NodeConv::new(ch, k, v, true, vb.pp("cls"))?)
+            }
             ClassifierKind::Mean1x1 => {
                 let b = 1.0 / (ch as f64).sqrt();
                 let init = candle_nn::Init::Uniform { lo: -b, up: b };
@@ -206,7 +217,14 @@ impl Epgcn {
                 }
             }
         };
-        Ok(Self { cfg: cfg.clone(), v, encoder, decoder, tpp, cls })
+        Ok(Self {
+            cfg: cfg.clone(),
+            v,
+            encoder,
+            decoder,
+            tpp,
+            cls,
+        })
     }
 
     /// The model's configuration.
@@ -235,7 +253,11 @@ impl Epgcn {
             candle_core::bail!("empty input (T = 0)")
         }
         let tp = t.div_ceil(4) * 4;
-        let xp = if tp != t { x.pad_with_zeros(2, 0, tp - t)? } else { x.clone() };
+        let xp = if tp != t {
+            x.pad_with_zeros(2, 0, tp - t)?
+        } else {
+            x.clone()
+        };
         let taps = self.encoder.forward_t(&xp, mode)?;
         let dec = match &self.decoder {
             Dec::Jpu(j) => j.forward_t(&taps, mode)?,
@@ -247,13 +269,20 @@ impl Epgcn {
             Classifier::Mean1x1 { weight, bias } => {
                 let k = self.cfg.num_classes();
                 let w = weight.reshape((k, weight.dim(1)?))?;
-                w.broadcast_matmul(&nn::node_mean(&h)?)?.broadcast_add(&bias.reshape((1, k, 1))?)?
+                w.broadcast_matmul(&nn::node_mean(&h)?)?
+                    .broadcast_add(&bias.reshape((1, k, 1))?)?
             }
         };
         let feat = nn::node_mean(&dec)?;
         let feat_head = nn::node_mean(&h)?;
         let crop = |x: Tensor| if tp != t { x.narrow(2, 0, t) } else { Ok(x) };
-        Ok(Output { logits: crop(logits)?, feat: crop(feat)?, feat_head: crop(feat_head)?, dec: crop(dec)?, taps })
+        Ok(Output {
+            logits: crop(logits)?,
+            feat: crop(feat)?,
+            feat_head: crop(feat_head)?,
+            dec: crop(dec)?,
+            taps,
+        })
     }
 }
 
@@ -375,12 +404,19 @@ impl Model {
         };
         let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone());
         let net = Epgcn::new(cfg, vb)?;
-        Ok(Self { net, varmap, device: device.clone() })
+        Ok(Self {
+            net,
+            varmap,
+            device: device.clone(),
+        })
     }
 
     /// Trainable variables (not BN statistics), sorted by name for determinism.
     pub fn trainable(&self) -> Vec<(String, Var)> {
-        self.named_vars().into_iter().filter(|(n, _)| !is_buffer(n)).collect()
+        self.named_vars()
+            .into_iter()
+            .filter(|(n, _)| !is_buffer(n))
+            .collect()
     }
 
     /// All variables by name, sorted.

@@ -66,7 +66,8 @@ impl BatchNorm {
         let x3 = x.reshape((n, c, l))?;
         let y = match mode {
             Mode::Eval => {
-                let scale = (self.weight.as_ref() / (self.running_var.as_tensor() + BN_EPS)?.sqrt()?)?;
+                let scale =
+                    (self.weight.as_ref() / (self.running_var.as_tensor() + BN_EPS)?.sqrt()?)?;
                 let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
                 x3.broadcast_mul(&scale.reshape((1, c, 1))?)?
                     .broadcast_add(&shift.reshape((1, c, 1))?)?
@@ -82,7 +83,11 @@ impl BatchNorm {
                     .broadcast_mul(&self.weight.reshape((1, c, 1))?)?
                     .broadcast_add(&self.bias.reshape((1, c, 1))?)?;
                 // Running variance uses the unbiased estimate, as PyTorch does.
-                let unbias = if count > 1.0 { count / (count - 1.0) } else { 1.0 };
+                let unbias = if count > 1.0 {
+                    count / (count - 1.0)
+                } else {
+                    1.0
+                };
                 let m = BN_MOMENTUM;
                 let new_mean = ((self.running_mean.as_tensor() * (1.0 - m))?
                     + (mean.detach().flatten_all()? * m)?)?;
@@ -112,7 +117,10 @@ fn default_init(fan_in: usize) -> Init {
 
 /// Kaiming normal with fan_out, as the 2s-AGCN family initialises its convs.
 pub fn kaiming_fan_out(fan_out: usize) -> Init {
-    Init::Randn { mean: 0.0, stdev: (2.0 / fan_out as f64).sqrt() }
+    Init::Randn {
+        mean: 0.0,
+        stdev: (2.0 / fan_out as f64).sqrt(),
+    }
 }
 
 /// A convolution over time only (kernel `k × 1`, stride in time, zero padding `(k−1)/2`),
@@ -154,14 +162,34 @@ impl TimeConv {
             ConvInit::KaimingFanOut => (kaiming_fan_out(c_out * k), Init::Const(0.0)),
         };
         let weight = vb.get_with_hints((c_out, c_in, k, 1), "weight", winit)?;
-        let bias = if bias { Some(vb.get_with_hints(c_out, "bias", binit)?) } else { None };
-        Ok(Self { weight, bias, c_in, c_out, k, stride, depthwise: false })
+        let bias = if bias {
+            Some(vb.get_with_hints(c_out, "bias", binit)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            c_in,
+            c_out,
+            k,
+            stride,
+            depthwise: false,
+        })
     }
 
     /// A depthwise `k × 1` conv (groups = channels), no bias.
     pub fn depthwise(c: usize, k: usize, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints((c, 1, k, 1), "weight", default_init(k))?;
-        Ok(Self { weight, bias: None, c_in: c, c_out: c, k, stride: 1, depthwise: true })
+        Ok(Self {
+            weight,
+            bias: None,
+            c_in: c,
+            c_out: c,
+            k,
+            stride: 1,
+            depthwise: true,
+        })
     }
 
     /// Output channels.
@@ -210,7 +238,8 @@ impl Module for TimeConv {
         } else if self.k == 1 {
             let xs = time_slice(x, 0, t_out, self.stride)?;
             let w = self.weight.reshape((self.c_out, c))?;
-            w.broadcast_matmul(&xs.reshape((n, c, t_out * v))?)?.reshape((n, self.c_out, t_out, v))?
+            w.broadcast_matmul(&xs.reshape((n, c, t_out * v))?)?
+                .reshape((n, self.c_out, t_out, v))?
         } else {
             // Stack the k time-shifted views along channels (index j·Cin + c) and do one GEMM.
             let extra = self.stride - 1;
@@ -225,7 +254,8 @@ impl Module for TimeConv {
                 .transpose(1, 2)?
                 .contiguous()?
                 .reshape((self.c_out, self.k * c))?;
-            w.broadcast_matmul(&stacked)?.reshape((n, self.c_out, t_out, v))?
+            w.broadcast_matmul(&stacked)?
+                .reshape((n, self.c_out, t_out, v))?
         };
         match &self.bias {
             Some(b) => y.broadcast_add(&b.reshape((1, self.c_out, 1, 1))?),
@@ -248,8 +278,16 @@ impl NodeConv {
     pub fn new(c_in: usize, c_out: usize, v: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
         let init = default_init(c_in * v);
         let weight = vb.get_with_hints((c_out, c_in, 1, v), "weight", init)?;
-        let bias = if bias { Some(vb.get_with_hints(c_out, "bias", init)?) } else { None };
-        Ok(Self { weight, bias, c_out })
+        let bias = if bias {
+            Some(vb.get_with_hints(c_out, "bias", init)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            c_out,
+        })
     }
 }
 

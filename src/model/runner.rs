@@ -14,7 +14,10 @@ pub fn batch_input(windows: &[&[f32]], t: usize, v: usize, device: &Device) -> R
     let mut flat = Vec::with_capacity(n * t * v * 3);
     for w in windows {
         if w.len() != t * v * 3 {
-            return Err(Error::Input(format!("window of {} values, expected {t}×{v}×3", w.len())));
+            return Err(Error::Input(format!(
+                "window of {} values, expected {t}×{v}×3",
+                w.len()
+            )));
         }
         flat.extend_from_slice(w);
     }
