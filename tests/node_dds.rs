@@ -297,7 +297,15 @@ fn bad_input_and_a_returning_publisher_do_not_stop_the_node() {
     assert_eq!(second.len(), 12);
     assert_eq!(second[0].stamp, stamp(0));
 
-    let d = peer.last_diagnostics(Duration::from_secs(3)).unwrap();
+    // Diagnostics are periodic snapshots: wait for one taken after all of the above was
+    // processed (up to a few periods) before checking the counts.
+    let deadline = Instant::now() + Duration::from_secs(6);
+    let mut d = peer.last_diagnostics(Duration::from_secs(3)).unwrap();
+    while value(&d, "input.wrong_joint_count") != "1" && Instant::now() < deadline {
+        if let Some(newer) = peer.last_diagnostics(Duration::from_millis(1500)) {
+            d = newer;
+        }
+    }
     assert_eq!(value(&d, "input.wrong_joint_count"), "1");
     assert_eq!(value(&d, "input.non_finite_skeleton"), "2");
     assert_eq!(value(&d, "input.unknown_object_labels"), "1");
