@@ -221,6 +221,16 @@ pub fn field_types(package: &str, text: &str) -> Vec<String> {
 /// The full `ros2msg` schema of `type_name` (rosbag2 convention); `None` if the type or one of
 /// its dependencies is unknown.
 pub fn schema_text(type_name: &str) -> Option<String> {
+    schema_text_with(type_name, definition)
+}
+
+/// [`schema_text`] over another table of definitions (the ROS side adds the standard
+/// visualization and diagnostic messages): the type's own text, then each dependency once,
+/// depth-first in order of first appearance, after a line of 80 `=` and `MSG: pkg/msg/Type`.
+pub fn schema_text_with(
+    type_name: &str,
+    definition: impl Fn(&str) -> Option<&'static str>,
+) -> Option<String> {
     let root = definition(type_name)?;
     // Depth-first, each dependency once, in order of first appearance.
     let mut deps: Vec<String> = Vec::new();

@@ -198,38 +198,9 @@ fn definition(type_name: &str) -> Option<&'static str> {
     })
 }
 
-/// The rosbag2-convention schema of one of the types above: its own text, then each
-/// dependency once after a line of 80 `=` and `MSG: pkg/msg/Type`. It mirrors
-/// [`crate::msg::schema_text`], which only knows the project's own definitions.
+/// The rosbag2-convention schema of one of the types above (or of an owas message).
 pub fn schema_text(type_name: &str) -> Option<String> {
-    let root = definition(type_name)?;
-    let mut deps: Vec<String> = Vec::new();
-    let mut stack: Vec<String> = vec![type_name.to_string()];
-    let mut seen: Vec<String> = vec![type_name.to_string()];
-    while let Some(t) = stack.pop() {
-        let pkg = t.split('/').next().unwrap_or("");
-        let text = definition(&t)?;
-        if t != type_name {
-            deps.push(t.clone());
-        }
-        for dep in crate::msg::field_types(pkg, text).into_iter().rev() {
-            if !seen.contains(&dep) {
-                seen.push(dep.clone());
-                stack.push(dep);
-            }
-        }
-    }
-    let mut out = root.trim_end().to_string();
-    out.push('\n');
-    for dep in deps {
-        out.push_str(&"=".repeat(80));
-        out.push_str("\nMSG: ");
-        out.push_str(&dep);
-        out.push('\n');
-        out.push_str(definition(&dep)?.trim_end());
-        out.push('\n');
-    }
-    Some(out)
+    crate::msg::schema_text_with(type_name, definition)
 }
 
 macro_rules! std_message {
