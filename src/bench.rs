@@ -8,15 +8,17 @@
 
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
+
 use rand_distr::Distribution;
 
 use crate::layout::Layout;
-use crate::loss::{self, TcConfig, TemporalClustering};
+use crate::loss::{TcConfig, TemporalClustering};
 use crate::model::encoder::block_spec;
 use crate::model::fast::FastEpgcn;
 use crate::model::{ClassifierKind, Config, DecoderKind, Mode, Model};
+use crate::train::{self, LossConfig, Sgd, StepResult, TcOn};
 
 /// Frames per window in every benchmark.
 pub const T: usize = 120;
@@ -381,78 +383,56 @@ pub fn rel_diff(a: &Tensor, b: &Tensor) -> crate::Result<f64> {
     Ok(d / s)
 }
 
-/// SGD with momentum 0.9, Nesterov and weight decay 1e-3, as the reference benchmark's
-/// optimizer (`torch.optim.SGD(..., momentum=0.9, nesterov=True, weight_decay=1e-3)`);
-/// written here because candle-nn's SGD has no momentum.
-pub struct NesterovSgd {
-    vars: Vec<Var>,
-    bufs: Vec<Option<Tensor>>,
-    lr: f64,
-    momentum: f64,
-    weight_decay: f64,
-}
-
-impl NesterovSgd {
-    /// Over `vars`, learning rate `lr`.
-    pub fn new(vars: Vec<Var>, lr: f64) -> Self {
-        let n = vars.len();
-        Self {
-            vars,
-            bufs: vec![None; n],
-            lr,
-            momentum: 0.9,
-            weight_decay: 1e-3,
-        }
-    }
-
-    /// One update from the gradients of `loss`.
-    pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
-        for (var, buf) in self.vars.iter().zip(self.bufs.iter_mut()) {
-            let Some(g) = grads.get(var.as_tensor()) else {
-                continue;
-            };
-            let g = (g + (var.as_tensor() * self.weight_decay)?)?;
-            let b = match buf.take() {
-                Some(b) => ((b * self.momentum)? + &g)?,
-                None => g.clone(),
-            };
-            let upd = (g + (&b * self.momentum)?)?;
-            var.set(&(var.as_tensor() - (upd * self.lr)?)?)?;
-            *buf = Some(b);
-        }
-        Ok(())
-    }
-}
-
-/// The training step of the benchmark: Mixup (λ ~ Beta(0.2, 0.2), random pairing), forward in
-/// training mode, Mixup cross-entropy + temporal clustering loss, backward, SGD update.
+/// The training step of the benchmark: the trainer's own [`train::step`] (Mixup with
+/// λ ~ Beta(0.2, 0.2) and random pairing, forward in training mode, Mixup cross-entropy +
+/// temporal clustering loss, backward, and the trainer's Nesterov SGD with weight decay 1e-3,
+/// as the reference benchmark's `torch.optim.SGD(..., momentum=0.9, nesterov=True,
+/// weight_decay=1e-3)`) on a fixed random batch.
 pub struct TrainCase {
     pub model: Model,
     x: Tensor,
     y: Vec<i64>,
     tc: TemporalClustering,
-    opt: NesterovSgd,
+    opt: Sgd,
+    loss: LossConfig,
+    beta: rand_distr::Beta<f64>,
     rng: rand_chacha::ChaCha8Rng,
     n: usize,
 }
 
 impl TrainCase {
-    /// Full-size EPGCN on Bimacs, batch `n`, T = 120.
+    /// EPGCN on Bimacs at the given widths (full size: [`bench_model`]), batch `n`, T = 120.
     pub fn new(n: usize) -> crate::Result<Self> {
-        let model = bench_model(DecoderKind::Teu, 26)?;
+        Self::with_model(bench_model(DecoderKind::Teu, 26)?, n)
+    }
+
+    /// The step on `model`, batch `n`, T = 120.
+    pub fn with_model(model: Model, n: usize) -> crate::Result<Self> {
         let cfg = model.net.config().clone();
-        let x = bench_input(n, T, 26)?;
+        let v = model.net.num_nodes();
+        let x = bench_input(n, T, v)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let k = cfg.num_classes();
         let y: Vec<i64> = (0..n * T).map(|_| rng.random_range(0..k as i64)).collect();
         let tc = TemporalClustering::new(k, cfg.feat_dim(), TcConfig::default(), &Device::Cpu)?;
-        let opt = NesterovSgd::new(model.trainable().into_iter().map(|(_, v)| v).collect(), 0.1);
+        let opt = Sgd::new(model.trainable(), 0.9, 1e-3, true);
+        let loss = LossConfig {
+            mixup: true,
+            mixup_alpha: 0.2,
+            temporal_clustering: true,
+            tc_on: TcOn::Decoder,
+            tc: TcConfig::default(),
+        };
+        let beta =
+            rand_distr::Beta::new(0.2, 0.2).map_err(|e| crate::Error::Other(e.to_string()))?;
         Ok(Self {
             model,
             x,
             y,
             tc,
             opt,
+            loss,
+            beta,
             rng,
             n,
         })
@@ -467,31 +447,19 @@ impl TrainCase {
                 .sum::<f64>())
     }
 
-    /// One training step; returns the loss.
-    pub fn step(&mut self) -> crate::Result<f32> {
-        let beta =
-            rand_distr::Beta::new(0.2, 0.2).map_err(|e| crate::Error::Other(e.to_string()))?;
-        let lam: f64 = beta.sample(&mut self.rng);
-        let mut perm: Vec<usize> = (0..self.n).collect();
-        for i in (1..self.n).rev() {
-            let j = self.rng.random_range(0..=i);
-            perm.swap(i, j);
-        }
-        let idx = Tensor::from_vec(
-            perm.iter().map(|&p| p as u32).collect::<Vec<_>>(),
-            self.n,
-            &Device::Cpu,
-        )?;
-        let xm = ((&self.x * lam)? + (self.x.index_select(&idx, 0)? * (1.0 - lam))?)?;
-        let y_b = loss::permute_labels(&self.y, &perm, T);
-        let out = self.model.net.forward_t(&xm, Mode::Train)?;
-        let ce = loss::mixup_cross_entropy(&out.logits, &self.y, &y_b, lam)?;
-        let yd = loss::dominant_labels(&self.y, &y_b, lam).to_vec();
-        let terms = self.tc.forward(&out.feat, &yd, true)?;
-        let total = (ce + ((terms.intra + terms.inter)? * self.tc.config().beta)?)?;
-        let grads = total.backward()?;
-        self.opt.step(&grads)?;
-        Ok(total.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+    /// One training step (lr 0.1); returns the trainer's figures, phase timings included.
+    pub fn step(&mut self) -> crate::Result<StepResult> {
+        train::step(
+            &self.model,
+            &self.loss,
+            &mut self.tc,
+            &mut self.opt,
+            self.x.clone(),
+            &self.y,
+            0.1,
+            &self.beta,
+            &mut self.rng,
+        )
     }
 }
 
@@ -535,20 +503,5 @@ mod tests {
         let s = Stats::of(&[3.0, 1.0, 2.0, 10.0]);
         assert_eq!((s.median, s.min, s.max, s.n), (2.5, 1.0, 10.0, 4));
         assert_eq!(Stats::of(&[5.0, 1.0, 2.0]).median, 2.0);
-    }
-
-    #[test]
-    fn nesterov_matches_hand_computation() {
-        // One variable, loss = x²/2 ⇒ grad = x. With lr 0.1, μ 0.9, wd 1e-3, starting at 1:
-        // g = 1 + 1e-3; b = g; upd = g + 0.9·b = 1.9·g; x = 1 − 0.1·1.9·1.001 = 0.80981.
-        let x = Var::new(&[1f32], &Device::Cpu).unwrap();
-        let mut opt = NesterovSgd::new(vec![x.clone()], 0.1);
-        let loss = (x.as_tensor().sqr().unwrap() * 0.5)
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        opt.step(&loss.backward().unwrap()).unwrap();
-        let v = x.as_tensor().to_vec1::<f32>().unwrap()[0];
-        assert!((v - 0.80981).abs() < 1e-6, "{v}");
     }
 }

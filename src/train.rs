@@ -889,15 +889,35 @@ struct TrainState {
     best: Option<BestRecord>,
 }
 
-struct StepResult {
-    loss: f64,
-    ce: f64,
-    tc: f64,
-    right: usize,
-    counted: usize,
+/// What one training step measured.
+#[derive(Debug, Clone)]
+pub struct StepResult {
+    /// Total loss (CE plus the weighted clustering terms).
+    pub loss: f64,
+    /// Cross-entropy (Mixup-weighted when Mixup is on).
+    pub ce: f64,
+    /// β·(L_intra + L_inter), 0 without the clustering loss.
+    pub tc: f64,
+    /// Frames whose prediction matched the dominant label.
+    pub right: usize,
+    /// Labelled frames.
+    pub counted: usize,
+    /// Wall time of the phases.
+    pub times: StepTimes,
 }
 
-/// Builds the (augmented, mixed) batch, runs forward and backward, and updates the weights.
+/// Wall time of one step's phases, in seconds.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StepTimes {
+    /// Mixup, forward pass and losses.
+    pub forward: f64,
+    /// `backward()`.
+    pub backward: f64,
+    /// The optimiser update.
+    pub optimiser: f64,
+}
+
+/// Builds the (augmented) batch of `batch` and runs one [`step`] on it.
 #[allow(clippy::too_many_arguments)]
 fn train_step(
     cfg: &TrainConfig,
@@ -921,9 +941,37 @@ fn train_step(
         labels.extend(l);
     }
     let refs: Vec<&[f32]> = coords.iter().map(|c| c.as_slice()).collect();
-    let mut x = batch_input(&refs, w, v, &model.device)?;
-    let n = batch.len();
-    let (y_b, lam) = if cfg.loss.mixup && n > 1 {
+    let x = batch_input(&refs, w, v, &model.device)?;
+    step(model, &cfg.loss, tc, sgd, x, &labels, lr, beta, rng)
+}
+
+/// One optimisation step on a batch `x [N, C, W, V]` with per-frame model-class `labels`
+/// (`N·W`, −1 = none): Mixup (when on and `N > 1`), forward in training mode, Mixup
+/// cross-entropy plus β·(L_intra + L_inter), backward, optimiser update. The trainer and the
+/// training benchmark both run exactly this.
+#[allow(clippy::too_many_arguments)]
+pub fn step(
+    model: &Model,
+    loss_cfg: &LossConfig,
+    tc: &mut TemporalClustering,
+    sgd: &mut Sgd,
+    x: Tensor,
+    labels: &[i64],
+    lr: f64,
+    beta: &Beta<f64>,
+    rng: &mut impl Rng,
+) -> Result<StepResult> {
+    let t0 = Instant::now();
+    let n = x.dim(0)?;
+    let w = x.dim(2)?;
+    if labels.len() != n * w {
+        return Err(Error::Other(format!(
+            "training batch of {n} windows of {w} frames has {} labels",
+            labels.len()
+        )));
+    }
+    let mut x = x;
+    let (y_b, lam) = if loss_cfg.mixup && n > 1 {
         let lam = beta.sample(rng);
         let mut perm: Vec<usize> = (0..n).collect();
         perm.shuffle(rng);
@@ -933,22 +981,22 @@ fn train_step(
             &model.device,
         )?;
         x = ((&x * lam)? + (x.index_select(&idx, 0)? * (1.0 - lam))?)?;
-        (loss::permute_labels(&labels, &perm, w), lam)
+        (loss::permute_labels(labels, &perm, w), lam)
     } else {
-        (labels.clone(), 1.0)
+        (labels.to_vec(), 1.0)
     };
     let out = model.net.forward_t(&x, Mode::Train)?;
-    let ce = loss::mixup_cross_entropy(&out.logits, &labels, &y_b, lam)?;
+    let ce = loss::mixup_cross_entropy(&out.logits, labels, &y_b, lam)?;
     let mut total = ce.clone();
     let mut tc_val = 0.0;
-    if cfg.loss.temporal_clustering {
-        let feat = match cfg.loss.tc_on {
+    if loss_cfg.temporal_clustering {
+        let feat = match loss_cfg.tc_on {
             TcOn::Decoder => out.feat.clone(),
             TcOn::G4 => out.taps.g4.narrow(2, 0, w)?.mean(3)?,
         };
-        let y_tc = loss::dominant_labels(&labels, &y_b, lam);
+        let y_tc = loss::dominant_labels(labels, &y_b, lam);
         let terms = tc.forward(&feat, y_tc, true)?;
-        let t = ((&terms.intra + &terms.inter)? * cfg.loss.tc.beta)?;
+        let t = ((&terms.intra + &terms.inter)? * loss_cfg.tc.beta)?;
         tc_val = t.to_scalar::<f32>()? as f64;
         total = (total + t)?;
     }
@@ -958,11 +1006,14 @@ fn train_step(
             "training diverged: loss is {loss_val} (try a lower optim.lr)"
         )));
     }
+    let t1 = Instant::now();
     let grads = total.backward()?;
+    let t2 = Instant::now();
     sgd.step(&grads, lr)?;
+    let t3 = Instant::now();
     // Training accuracy against the dominant label set.
     let pred = out.logits.argmax(1)?.flatten_all()?.to_vec1::<u32>()?;
-    let y = loss::dominant_labels(&labels, &y_b, lam);
+    let y = loss::dominant_labels(labels, &y_b, lam);
     let (mut right, mut counted) = (0, 0);
     for (p, &t) in pred.iter().zip(y) {
         if t >= 0 {
@@ -978,6 +1029,11 @@ fn train_step(
         tc: tc_val,
         right,
         counted,
+        times: StepTimes {
+            forward: (t1 - t0).as_secs_f64(),
+            backward: (t2 - t1).as_secs_f64(),
+            optimiser: (t3 - t2).as_secs_f64(),
+        },
     })
 }
 
@@ -1058,5 +1114,34 @@ pub fn device_by_name(name: &str) -> Result<Device> {
         other => Err(Error::Config(format!(
             "unknown device `{other}` (cpu, cuda, cuda:N)"
         ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nesterov_sgd_matches_hand_computation() {
+        // One variable, loss = x²/2 ⇒ grad = x. With lr 0.1, μ 0.9, wd 1e-3, starting at 1:
+        // d = 1 + 1e-3; b = d; p −= lr·(d + 0.9·b) = 1 − 0.1·1.9·1.001 = 0.80981. A second
+        // step at p: d = 1.001·p, b = 0.9·b + d, p −= lr·(d + 0.9·b).
+        let x = Var::new(&[1f32], &Device::Cpu).unwrap();
+        let mut opt = Sgd::new(vec![("x".into(), x.clone())], 0.9, 1e-3, true);
+        let grad_step = |opt: &mut Sgd| {
+            let loss = (x.as_tensor().sqr().unwrap() * 0.5)
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            opt.step(&loss.backward().unwrap(), 0.1).unwrap();
+            x.as_tensor().to_vec1::<f32>().unwrap()[0] as f64
+        };
+        let p1 = grad_step(&mut opt);
+        assert!((p1 - 0.80981).abs() < 1e-6, "{p1}");
+        let d = 1.001 * p1;
+        let b = 0.9 * 1.001 + d;
+        let want = p1 - 0.1 * (d + 0.9 * b);
+        let p2 = grad_step(&mut opt);
+        assert!((p2 - want).abs() < 1e-6, "{p2} vs {want}");
     }
 }

@@ -440,11 +440,16 @@ fn train_bench(
     let mut ours = Vec::new();
     let mut theirs = Vec::new();
     let mut losses = Vec::new();
+    let mut phases = [0.0f64; 3];
     for i in 0..ta.runs.max(1) {
         eprintln!("training step {}/{}", i + 1, ta.runs.max(1));
         let t0 = std::time::Instant::now();
-        losses.push(case.step()?);
+        let r = case.step()?;
         ours.push(t0.elapsed().as_secs_f64() * 1e3);
+        losses.push((r.loss * 1e4).round() / 1e4);
+        phases[0] += r.times.forward;
+        phases[1] += r.times.backward;
+        phases[2] += r.times.optimiser;
         if let Some(t) = torch.as_mut() {
             theirs.extend(t.times(json!({"cmd": "train", "runs": 1, "warmup": 0}))?);
         }
@@ -456,14 +461,22 @@ fn train_bench(
         owas_bench::T
     );
     println!(
-        "  owas (candle)    median {:8.0} ms  [{:.0}..{:.0}]  {:5.0} GFLOP/s  losses {:?}",
+        "  owas             median {:8.0} ms  [{:.0}..{:.0}]  {:5.0} GFLOP/s  losses {:?}",
         o.median,
         o.min,
         o.max,
         gf / (o.median / 1e3),
         losses
     );
-    let mut row = json!({"kind": "train", "N": TRAIN_N, "gflop": gf, "owas_ms": ours});
+    let tot: f64 = phases.iter().sum::<f64>().max(1e-12);
+    println!(
+        "  owas phases      forward {:.0} %  backward {:.0} %  optimiser {:.0} %",
+        100.0 * phases[0] / tot,
+        100.0 * phases[1] / tot,
+        100.0 * phases[2] / tot
+    );
+    let mut row = json!({"kind": "train", "N": TRAIN_N, "gflop": gf, "owas_ms": ours,
+        "phase_share": {"forward": phases[0] / tot, "backward": phases[1] / tot, "optimiser": phases[2] / tot}});
     if !theirs.is_empty() {
         let p = Stats::of(&theirs);
         println!(

@@ -109,17 +109,19 @@ impl AdaptiveGraphConv {
         let att = (th.matmul(&ph)? / (ce * t) as f64)?;
         let att = super::nn::sigmoid(&att.broadcast_mul(&self.s.reshape((1, k, 1, 1))?)?)?;
         let adj = att.broadcast_add(&(&self.a + &self.pa)?.unsqueeze(0)?)?; // [N, K, V, V]
-        let adj2 = adj.permute((0, 2, 1, 3))?.reshape((n, v, k * v))?;
-        let xa = x.reshape((n, c * t, v))?.matmul(&adj2)?; // [N, C·T, K·V]
-        let xa = xa
-            .reshape((n, c, t, k, v))?
-            .permute((0, 3, 1, 2, 4))?
-            .reshape((n, k * c, t * v))?;
         let w = self.w.reshape((self.c_out, k * self.c_in))?;
-        let y = w
-            .broadcast_matmul(&xa)?
-            .reshape((n, self.c_out, t, v))?
-            .broadcast_add(&self.b.sum(0)?.reshape((1, self.c_out, 1, 1))?)?;
+        let y = if super::ops::available(x) {
+            super::ops::graph_conv(x, &adj, &w)?
+        } else {
+            let adj2 = adj.permute((0, 2, 1, 3))?.reshape((n, v, k * v))?;
+            let xa = x.reshape((n, c * t, v))?.matmul(&adj2)?; // [N, C·T, K·V]
+            let xa = xa
+                .reshape((n, c, t, k, v))?
+                .permute((0, 3, 1, 2, 4))?
+                .reshape((n, k * c, t * v))?;
+            w.broadcast_matmul(&xa)?.reshape((n, self.c_out, t, v))?
+        };
+        let y = y.broadcast_add(&self.b.sum(0)?.reshape((1, self.c_out, 1, 1))?)?;
         let y = self.bn.forward_t(&y, mode)?;
         let res = match &self.down {
             Some((conv, bn)) => bn.forward_t(&conv.forward(x)?, mode)?,

@@ -28,6 +28,7 @@ use candle_core::{DType, Device, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::gemm::{mm, rm, split_phases, take, View};
 use super::{ClassifierKind, Config, DecoderKind, Model};
 use crate::error::Error;
 use crate::layout::Layout;
@@ -35,97 +36,6 @@ use crate::layout::Layout;
 const BN_EPS: f64 = super::nn::BN_EPS;
 /// Graph partition subsets.
 const K_SUB: usize = 3;
-
-// ------------------------------------------------------------------------------------------
-// GEMM on strided views
-
-/// Where a matrix sits in a slice: element `(i, j)` is at `off + i·rs + j·cs`.
-#[derive(Debug, Clone, Copy)]
-struct View {
-    off: usize,
-    rs: usize,
-    cs: usize,
-}
-
-/// A row-major matrix with `ld` elements per row, starting at `off`.
-fn rm(off: usize, ld: usize) -> View {
-    View { off, rs: ld, cs: 1 }
-}
-
-/// One past the largest index a `rows × cols` view touches.
-fn span(v: View, rows: usize, cols: usize) -> usize {
-    if rows == 0 || cols == 0 {
-        0
-    } else {
-        v.off + (rows - 1) * v.rs + (cols - 1) * v.cs + 1
-    }
-}
-
-/// `dst[m×n] = (acc ? dst : 0) + lhs[m×k] · rhs[k×n]`.
-#[allow(clippy::too_many_arguments)]
-fn mm(
-    par: Parallelism,
-    (m, n, k): (usize, usize, usize),
-    dst: &mut [f32],
-    d: View,
-    acc: bool,
-    lhs: &[f32],
-    l: View,
-    rhs: &[f32],
-    r: View,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    // The views are computed from the model's own shapes; a violation is a bug, and the checks
-    // are what makes the raw-pointer call below sound.
-    assert!(span(d, m, n) <= dst.len(), "gemm dst view out of bounds");
-    assert!(span(l, m, k) <= lhs.len(), "gemm lhs view out of bounds");
-    assert!(span(r, k, n) <= rhs.len(), "gemm rhs view out of bounds");
-    if k == 0 {
-        if !acc {
-            for i in 0..m {
-                for j in 0..n {
-                    dst[d.off + i * d.rs + j * d.cs] = 0.0;
-                }
-            }
-        }
-        return;
-    }
-    // SAFETY: all three views lie inside their slices (checked above); `dst` is a unique borrow
-    // and so cannot alias `lhs` or `rhs`.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().add(d.off),
-            d.cs as isize,
-            d.rs as isize,
-            acc,
-            lhs.as_ptr().add(l.off),
-            l.cs as isize,
-            l.rs as isize,
-            rhs.as_ptr().add(r.off),
-            r.cs as isize,
-            r.rs as isize,
-            1.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            par,
-        )
-    }
-}
-
-/// Grows `v` to at least `n` elements and returns the first `n`.
-fn take(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
-    if v.len() < n {
-        v.resize(n, 0.0);
-    }
-    &mut v[..n]
-}
 
 /// Fills `rows` rows of length `n` (row stride `ld`) with the per-row bias.
 fn fill_rows(dst: &mut [f32], ld: usize, n: usize, bias: &[f32]) {
@@ -390,34 +300,6 @@ struct BlockWs {
     g: Vec<f32>,
     phase: Vec<f32>,
     xres: Vec<f32>,
-}
-
-/// Splits `[c, t, v]` into its `s` time phases, stored one after the other; returns each
-/// phase's `(offset, length)`.
-fn split_phases(
-    src: &[f32],
-    c: usize,
-    t: usize,
-    v: usize,
-    s: usize,
-    dst: &mut Vec<f32>,
-) -> Vec<(usize, usize)> {
-    let dst = take(dst, c * t * v);
-    let mut out = Vec::with_capacity(s);
-    let mut off = 0;
-    for p in 0..s {
-        let len = if p < t { (t - p).div_ceil(s) } else { 0 };
-        for ch in 0..c {
-            for i in 0..len {
-                let so = (ch * t + p + i * s) * v;
-                let d = off + (ch * len + i) * v;
-                dst[d..d + v].copy_from_slice(&src[so..so + v]);
-            }
-        }
-        out.push((off, len));
-        off += c * len * v;
-    }
-    out
 }
 
 impl Block {

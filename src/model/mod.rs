@@ -8,7 +8,9 @@
 pub mod decoder;
 pub mod encoder;
 pub mod fast;
+pub mod gemm;
 pub mod nn;
+pub mod ops;
 pub mod runner;
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var};

@@ -74,14 +74,22 @@ impl BatchNorm {
             }
             Mode::Train => {
                 let count = (n * l) as f64;
-                let mean = (x3.sum_keepdim(2)?.sum_keepdim(0)? / count)?; // [1, C, 1]
-                let xc = x3.broadcast_sub(&mean)?;
-                let var = (xc.sqr()?.sum_keepdim(2)?.sum_keepdim(0)? / count)?;
-                let inv = (var.clone() + BN_EPS)?.sqrt()?.recip()?;
-                let y = xc
-                    .broadcast_mul(&inv)?
-                    .broadcast_mul(&self.weight.reshape((1, c, 1))?)?
-                    .broadcast_add(&self.bias.reshape((1, c, 1))?)?;
+                let (y, mean, var) = if super::ops::available(&x3) {
+                    let (y, st) =
+                        super::ops::batch_norm_train(&x3, &self.weight, &self.bias, BN_EPS)?;
+                    let dev = x3.device();
+                    (y, Tensor::new(st.mean, dev)?, Tensor::new(st.var, dev)?)
+                } else {
+                    let mean = (x3.sum_keepdim(2)?.sum_keepdim(0)? / count)?; // [1, C, 1]
+                    let xc = x3.broadcast_sub(&mean)?;
+                    let var = (xc.sqr()?.sum_keepdim(2)?.sum_keepdim(0)? / count)?;
+                    let inv = (var.clone() + BN_EPS)?.sqrt()?.recip()?;
+                    let y = xc
+                        .broadcast_mul(&inv)?
+                        .broadcast_mul(&self.weight.reshape((1, c, 1))?)?
+                        .broadcast_add(&self.bias.reshape((1, c, 1))?)?;
+                    (y, mean.detach().flatten_all()?, var.detach().flatten_all()?)
+                };
                 // Running variance uses the unbiased estimate, as PyTorch does.
                 let unbias = if count > 1.0 {
                     count / (count - 1.0)
@@ -89,10 +97,9 @@ impl BatchNorm {
                     1.0
                 };
                 let m = BN_MOMENTUM;
-                let new_mean = ((self.running_mean.as_tensor() * (1.0 - m))?
-                    + (mean.detach().flatten_all()? * m)?)?;
-                let new_var = ((self.running_var.as_tensor() * (1.0 - m))?
-                    + (var.detach().flatten_all()? * (m * unbias))?)?;
+                let new_mean = ((self.running_mean.as_tensor() * (1.0 - m))? + (mean * m)?)?;
+                let new_var =
+                    ((self.running_var.as_tensor() * (1.0 - m))? + (var * (m * unbias))?)?;
                 self.running_mean.set(&new_mean)?;
                 self.running_var.set(&new_var)?;
                 y
@@ -235,8 +242,13 @@ impl Module for TimeConv {
                 Some(a) => a,
                 None => candle_core::bail!("empty kernel"),
             }
+        } else if super::ops::available(x) {
+            // The bias is applied inside the op.
+            return super::ops::time_conv(x, &self.weight, self.bias.as_ref(), self.stride);
         } else if self.k == 1 {
-            let xs = time_slice(x, 0, t_out, self.stride)?;
+            // Frames past the end pad the last stride group, so that T need not divide by it.
+            let xs = x.pad_with_zeros(2, 0, t_out * self.stride - t)?;
+            let xs = time_slice(&xs, 0, t_out, self.stride)?;
             let w = self.weight.reshape((self.c_out, c))?;
             w.broadcast_matmul(&xs.reshape((n, c, t_out * v))?)?
                 .reshape((n, self.c_out, t_out, v))?

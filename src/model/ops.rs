@@ -1,0 +1,1089 @@
+//! The model's hot ops as candle custom ops with an explicit backward, computed with the GEMM
+//! primitives of [`super::gemm`] on the CPU.
+//!
+//! candle's own autograd expresses a `k × 1` conv as a concatenation of `k` shifted views and a
+//! broadcast matmul, a graph aggregation as a chain of permutes, copies and batched matmuls, and
+//! a training-mode BatchNorm as about a dozen broadcast ops; each of those ops allocates its
+//! result and, in the backward pass, a zero gradient plus an add. The ops here do each of these
+//! steps in one pass over the `[N, C, T, V]` maps, forward and backward, with the work
+//! parallelised over the batch (or over channels) on the rayon pool:
+//! - [`time_conv`]: a `k × 1` conv with zero padding `(k−1)/2` and a time stride, optional bias;
+//! - [`graph_conv`]: the adaptive graph conv's aggregation `x · adj_k` fused with the 1×1 conv
+//!   over the stacked subsets;
+//! - [`batch_norm_train`]: training-mode BatchNorm (batch statistics, biased variance), which
+//!   also hands back the batch statistics for the running averages.
+//!
+//! They run on CPU `f32` tensors only; [`available`] says whether a tensor qualifies, and the
+//! layers fall back to plain candle ops otherwise (other devices, other dtypes).
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{
+    bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor,
+};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use super::gemm::{mm, rm, split_phases, View};
+
+/// Whether the custom ops can run on `x` (a CPU `f32` tensor).
+pub fn available(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == DType::F32
+}
+
+/// The contiguous `f32` slice behind a custom op's argument.
+fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let v = match s {
+        CpuStorage::F32(v) => v,
+        _ => bail!("{what}: expected an f32 tensor"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => bail!("{what}: expected a contiguous tensor"),
+    }
+}
+
+/// Runs `f` on the contiguous `f32` data of a CPU tensor (copied first when strided).
+fn with_data<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (st, l) = t.storage_and_layout();
+    match &*st {
+        Storage::Cpu(s) => f(slice(s, l, what)?),
+        _ => bail!("{what}: expected a CPU tensor"),
+    }
+}
+
+/// Like [`with_data`] for two tensors.
+fn with_data2<R>(
+    a: &Tensor,
+    b: &Tensor,
+    what: &str,
+    f: impl FnOnce(&[f32], &[f32]) -> Result<R>,
+) -> Result<R> {
+    with_data(a, what, |a| with_data(b, what, |b| f(a, b)))
+}
+
+/// Like [`with_data`] for three tensors.
+fn with_data3<R>(
+    a: &Tensor,
+    b: &Tensor,
+    c: &Tensor,
+    what: &str,
+    f: impl FnOnce(&[f32], &[f32], &[f32]) -> Result<R>,
+) -> Result<R> {
+    with_data(a, what, |a| with_data2(b, c, what, |b, c| f(a, b, c)))
+}
+
+/// Threads of the rayon pool the ops run on.
+fn threads() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+/// GEMM parallelism for a loop over `n` independent samples: the samples are spread over the
+/// pool when there are enough of them, otherwise each GEMM uses the pool itself.
+fn inner_par(n: usize) -> Parallelism {
+    let t = threads();
+    if n >= t || t == 1 {
+        Parallelism::None
+    } else {
+        Parallelism::Rayon(t)
+    }
+}
+
+/// Splits `0..n` into at most `threads()` contiguous groups.
+fn groups(n: usize) -> Vec<std::ops::Range<usize>> {
+    let g = threads().min(n).max(1);
+    let per = n.div_ceil(g);
+    (0..g)
+        .map(|i| (i * per).min(n)..((i + 1) * per).min(n))
+        .filter(|r| !r.is_empty())
+        .collect()
+}
+
+/// Runs `f(sample, out_chunk)` over `n` samples whose outputs are consecutive chunks of `out`.
+fn per_sample(out: &mut [f32], n: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    if n == 0 {
+        return;
+    }
+    let len = out.len() / n;
+    out.par_chunks_mut(len.max(1))
+        .enumerate()
+        .for_each(|(i, o)| f(i, o));
+}
+
+/// Sums, over groups of samples run in parallel, the `len`-element partial results that
+/// `f(samples, acc)` accumulates (a weight gradient is a sum over the batch).
+fn reduce_samples(
+    n: usize,
+    len: usize,
+    f: impl Fn(std::ops::Range<usize>, &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let parts: Vec<Vec<f32>> = groups(n)
+        .into_par_iter()
+        .map(|r| {
+            let mut acc = vec![0f32; len];
+            f(r, &mut acc);
+            acc
+        })
+        .collect();
+    sum_parts(parts, len)
+}
+
+/// [`reduce_samples`] for a pass that also writes per-sample outputs: sample `i` owns
+/// `a[i·a_per..]` and `b[i·b_per..]`, handed to `f` group by group with the group's samples.
+fn reduce_samples_into(
+    n: usize,
+    len: usize,
+    (a, a_per): (&mut [f32], usize),
+    (b, b_per): (&mut [f32], usize),
+    f: impl Fn(std::ops::Range<usize>, &mut [f32], &mut [f32], &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let gs = groups(n);
+    let per = gs.first().map_or(1, |r| r.len()).max(1);
+    let parts: Vec<Vec<f32>> = gs
+        .into_par_iter()
+        .zip(a.par_chunks_mut((per * a_per).max(1)))
+        .zip(b.par_chunks_mut((per * b_per).max(1)))
+        .map(|((r, ac), bc)| {
+            let mut acc = vec![0f32; len];
+            f(r, ac, bc, &mut acc);
+            acc
+        })
+        .collect();
+    sum_parts(parts, len)
+}
+
+fn sum_parts(parts: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
+    let mut it = parts.into_iter();
+    let mut total = it.next().unwrap_or_else(|| vec![0f32; len]);
+    for p in it {
+        for (a, b) in total.iter_mut().zip(p) {
+            *a += b;
+        }
+    }
+    total
+}
+
+// ------------------------------------------------------------------------------------------
+// k × 1 conv over time
+
+/// Shapes of one [`time_conv`].
+#[derive(Debug, Clone, Copy)]
+struct ConvGeom {
+    n: usize,
+    cin: usize,
+    cout: usize,
+    t: usize,
+    v: usize,
+    k: usize,
+    s: usize,
+    pad: usize,
+    tout: usize,
+}
+
+impl ConvGeom {
+    fn new(x: &[usize], w: &[usize], stride: usize) -> Result<Self> {
+        let (&[n, cin, t, v], &[cout, wcin, k, 1]) = (x, w) else {
+            bail!("time_conv: expected x [N, C, T, V] and w [Cout, Cin, k, 1], got {x:?} and {w:?}")
+        };
+        if wcin != cin || k % 2 == 0 || stride == 0 {
+            bail!("time_conv: x {x:?} does not fit w {w:?} (odd k, stride {stride})")
+        }
+        let pad = (k - 1) / 2;
+        let tout = (t + 2 * pad - k) / stride + 1;
+        Ok(Self {
+            n,
+            cin,
+            cout,
+            t,
+            v,
+            k,
+            s: stride,
+            pad,
+            tout,
+        })
+    }
+
+    /// For tap `j`: the input phase, the phase-frame offset `d` (output frame `o` reads phase
+    /// frame `o + d`) and the output frames `o0..o1` that read inside the input.
+    fn tap(&self, j: usize, phases: &[(usize, usize)]) -> (usize, isize, usize, usize) {
+        let q = j as isize - self.pad as isize;
+        let s = self.s as isize;
+        let p = q.rem_euclid(s) as usize;
+        let d = q.div_euclid(s);
+        let len = phases[p].1 as isize;
+        let o0 = (-d).max(0) as usize;
+        let o1 = (len - d).clamp(0, self.tout as isize) as usize;
+        (p, d, o0, o1.max(o0))
+    }
+
+    /// Taps in the order the forward accumulates them: the centre tap first (it covers every
+    /// output frame, so it initialises the output), then the others.
+    fn taps(&self) -> impl Iterator<Item = usize> {
+        let c = self.pad;
+        std::iter::once(c).chain((0..self.k).filter(move |&j| j != c))
+    }
+
+    /// The `s` time phases of one sample (`x` itself when the stride is 1).
+    fn phases<'a>(&self, x: &'a [f32], buf: &'a mut Vec<f32>) -> (&'a [f32], Vec<(usize, usize)>) {
+        if self.s == 1 {
+            (x, vec![(0, self.t)])
+        } else {
+            let ph = split_phases(x, self.cin, self.t, self.v, self.s, buf);
+            (&buf[..], ph)
+        }
+    }
+}
+
+/// One sample of the conv forward: `y [Cout, Tout, V] = Σ_j W_j · shift_j(x)`.
+fn conv_fwd_sample(g: &ConvGeom, x: &[f32], w: &[f32], y: &mut [f32], par: Parallelism) {
+    let mut buf = Vec::new();
+    let (xs, phases) = g.phases(x, &mut buf);
+    let v = g.v;
+    for (i, j) in g.taps().enumerate() {
+        let (p, d, o0, o1) = g.tap(j, &phases);
+        let (off, len) = phases[p];
+        if o1 == o0 {
+            continue;
+        }
+        mm(
+            par,
+            (g.cout, (o1 - o0) * v, g.cin),
+            y,
+            rm(o0 * v, g.tout * v),
+            i != 0,
+            w,
+            View {
+                off: j,
+                rs: g.cin * g.k,
+                cs: g.k,
+            },
+            xs,
+            rm(off + ((o0 as isize + d) as usize) * v, len * v),
+        );
+    }
+}
+
+/// One sample of the input gradient: `gx = Σ_j shift_j⁻¹(W_jᵀ · gy)`.
+fn conv_bwd_x_sample(g: &ConvGeom, gy: &[f32], w: &[f32], gx: &mut [f32], par: Parallelism) {
+    let v = g.v;
+    let mut buf = Vec::new();
+    let phases: Vec<(usize, usize)> = if g.s == 1 {
+        vec![(0, g.t)]
+    } else {
+        // Phase lengths and offsets as `split_phases` lays them out.
+        let mut off = 0;
+        (0..g.s)
+            .map(|p| {
+                let len = if p < g.t { (g.t - p).div_ceil(g.s) } else { 0 };
+                let r = (off, len);
+                off += g.cin * len * v;
+                r
+            })
+            .collect()
+    };
+    let dst: &mut [f32] = if g.s == 1 {
+        gx.fill(0.0);
+        gx
+    } else {
+        buf.clear();
+        buf.resize(g.cin * g.t * v, 0.0);
+        &mut buf
+    };
+    for j in 0..g.k {
+        let (p, d, o0, o1) = g.tap(j, &phases);
+        let (off, len) = phases[p];
+        if o1 == o0 {
+            continue;
+        }
+        mm(
+            par,
+            (g.cin, (o1 - o0) * v, g.cout),
+            dst,
+            rm(off + ((o0 as isize + d) as usize) * v, len * v),
+            true,
+            w,
+            View {
+                off: j,
+                rs: g.k,
+                cs: g.cin * g.k,
+            },
+            gy,
+            rm(o0 * v, g.tout * v),
+        );
+    }
+    if g.s > 1 {
+        for (p, &(off, len)) in phases.iter().enumerate() {
+            for ch in 0..g.cin {
+                for i in 0..len {
+                    let so = off + (ch * len + i) * v;
+                    let d = (ch * g.t + p + i * g.s) * v;
+                    gx[d..d + v].copy_from_slice(&buf[so..so + v]);
+                }
+            }
+        }
+    }
+}
+
+/// Adds one sample's weight gradient, tap-major `[k, Cout, Cin]`, to `acc`.
+fn conv_bwd_w_sample(g: &ConvGeom, gy: &[f32], x: &[f32], acc: &mut [f32], par: Parallelism) {
+    let mut buf = Vec::new();
+    let (xs, phases) = g.phases(x, &mut buf);
+    let v = g.v;
+    for j in 0..g.k {
+        let (p, d, o0, o1) = g.tap(j, &phases);
+        let (off, len) = phases[p];
+        if o1 == o0 {
+            continue;
+        }
+        mm(
+            par,
+            (g.cout, g.cin, (o1 - o0) * v),
+            acc,
+            rm(j * g.cout * g.cin, g.cin),
+            true,
+            gy,
+            rm(o0 * v, g.tout * v),
+            xs,
+            View {
+                off: off + ((o0 as isize + d) as usize) * v,
+                rs: 1,
+                cs: len * v,
+            },
+        );
+    }
+}
+
+/// The conv as a custom op; the bias, when there is one, is the third argument.
+struct TimeConvOp {
+    stride: usize,
+}
+
+impl TimeConvOp {
+    fn fwd(
+        &self,
+        x: &[f32],
+        xl: &Layout,
+        w: &[f32],
+        wl: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = ConvGeom::new(xl.dims(), wl.dims(), self.stride)?;
+        let per_out = g.cout * g.tout * g.v;
+        let mut y = vec![0f32; g.n * per_out];
+        let par = inner_par(g.n);
+        let per_in = g.cin * g.t * g.v;
+        per_sample(&mut y, g.n, |i, yo| {
+            conv_fwd_sample(&g, &x[i * per_in..(i + 1) * per_in], w, yo, par);
+            if let Some(b) = bias {
+                for (o, &bo) in b.iter().enumerate() {
+                    yo[o * g.tout * g.v..(o + 1) * g.tout * g.v]
+                        .iter_mut()
+                        .for_each(|e| *e += bo);
+                }
+            }
+        });
+        Ok((CpuStorage::F32(y), Shape::from((g.n, g.cout, g.tout, g.v))))
+    }
+
+    fn grads(&self, x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let g = ConvGeom::new(x.dims(), w.dims(), self.stride)?;
+        let (per_in, per_out) = (g.cin * g.t * g.v, g.cout * g.tout * g.v);
+        let par = inner_par(g.n);
+        let (gx, gw, gb) = with_data3(x, w, gy, "time_conv backward", |x, w, gy| {
+            let mut gx = vec![0f32; g.n * per_in];
+            per_sample(&mut gx, g.n, |i, o| {
+                conv_bwd_x_sample(&g, &gy[i * per_out..(i + 1) * per_out], w, o, par)
+            });
+            let wlen = g.k * g.cout * g.cin;
+            let tap_major = reduce_samples(g.n, wlen + g.cout, |r, acc| {
+                let (aw, ab) = acc.split_at_mut(wlen);
+                for i in r {
+                    let gyi = &gy[i * per_out..(i + 1) * per_out];
+                    conv_bwd_w_sample(&g, gyi, &x[i * per_in..(i + 1) * per_in], aw, par);
+                    for (o, b) in ab.iter_mut().enumerate() {
+                        *b += gyi[o * g.tout * g.v..(o + 1) * g.tout * g.v]
+                            .iter()
+                            .sum::<f32>();
+                    }
+                }
+            });
+            // Tap-major [k, Cout, Cin] back to PyTorch's [Cout, Cin, k].
+            let mut gw = vec![0f32; wlen];
+            for j in 0..g.k {
+                for o in 0..g.cout {
+                    for c in 0..g.cin {
+                        gw[(o * g.cin + c) * g.k + j] = tap_major[(j * g.cout + o) * g.cin + c];
+                    }
+                }
+            }
+            Ok((gx, gw, tap_major[wlen..].to_vec()))
+        })?;
+        let dev = x.device();
+        Ok((
+            Tensor::from_vec(gx, x.shape(), dev)?,
+            Tensor::from_vec(gw, w.shape(), dev)?,
+            Tensor::from_vec(gb, g.cout, dev)?,
+        ))
+    }
+}
+
+impl CustomOp2 for TimeConvOp {
+    fn name(&self) -> &'static str {
+        "time-conv"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, "time_conv x")?;
+        let w = slice(s2, l2, "time_conv w")?;
+        self.fwd(x, l1, w, l2, None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (gx, gw, _) = self.grads(x, w, gy)?;
+        Ok((Some(gx), Some(gw)))
+    }
+}
+
+impl CustomOp3 for TimeConvOp {
+    fn name(&self) -> &'static str {
+        "time-conv-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, "time_conv x")?;
+        let w = slice(s2, l2, "time_conv w")?;
+        let b = slice(s3, l3, "time_conv bias")?;
+        if b.len() != l2.dims()[0] {
+            bail!(
+                "time_conv: bias of {} for {} output channels",
+                b.len(),
+                l2.dims()[0]
+            )
+        }
+        self.fwd(x, l1, w, l2, Some(b))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (gx, gw, gb) = self.grads(x, w, gy)?;
+        Ok((Some(gx), Some(gw), Some(gb)))
+    }
+}
+
+/// `k × 1` conv over time with zero padding `(k−1)/2` and time stride `stride`:
+/// `x [N, Cin, T, V]`, `w [Cout, Cin, k, 1]`, optional `bias [Cout]` → `[N, Cout, Tout, V]`.
+pub fn time_conv(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, stride: usize) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    let op = TimeConvOp { stride };
+    match bias {
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
+        None => x.apply_op2(&w, op),
+    }
+}
+
+// ------------------------------------------------------------------------------------------
+// graph aggregation + 1×1 conv over the stacked subsets
+
+/// Shapes of one [`graph_conv`].
+#[derive(Debug, Clone, Copy)]
+struct GraphGeom {
+    n: usize,
+    cin: usize,
+    cout: usize,
+    t: usize,
+    v: usize,
+    k: usize,
+}
+
+impl GraphGeom {
+    fn new(x: &[usize], adj: &[usize], w: &[usize]) -> Result<Self> {
+        let (&[n, cin, t, v], &[an, k, av, aw], &[cout, wk]) = (x, adj, w) else {
+            bail!("graph_conv: expected x [N, C, T, V], adj [N, K, V, V], w [Cout, K·C], got {x:?}, {adj:?}, {w:?}")
+        };
+        if an != n || av != v || aw != v || wk != k * cin {
+            bail!("graph_conv: x {x:?}, adj {adj:?} and w {w:?} do not fit")
+        }
+        Ok(Self {
+            n,
+            cin,
+            cout,
+            t,
+            v,
+            k,
+        })
+    }
+
+    /// `xa_k = x [Cin·T, V] · adj_k [V, V]`, stacked subset-major: `[K·Cin, T·V]`.
+    fn aggregate(&self, x: &[f32], adj: &[f32], xa: &mut [f32], par: Parallelism) {
+        let (ct, v) = (self.cin * self.t, self.v);
+        for k in 0..self.k {
+            mm(
+                par,
+                (ct, v, v),
+                xa,
+                rm(k * ct * v, v),
+                false,
+                x,
+                rm(0, v),
+                adj,
+                rm(k * v * v, v),
+            );
+        }
+    }
+}
+
+/// The fused aggregation and conv as a custom op.
+struct GraphConvOp;
+
+impl CustomOp3 for GraphConvOp {
+    fn name(&self) -> &'static str {
+        "graph-conv"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, "graph_conv x")?;
+        let adj = slice(s2, l2, "graph_conv adj")?;
+        let w = slice(s3, l3, "graph_conv w")?;
+        let g = GraphGeom::new(l1.dims(), l2.dims(), l3.dims())?;
+        let (tv, kc) = (g.t * g.v, g.k * g.cin);
+        let mut y = vec![0f32; g.n * g.cout * tv];
+        let par = inner_par(g.n);
+        per_sample(&mut y, g.n, |i, yo| {
+            let mut xa = vec![0f32; kc * tv];
+            g.aggregate(
+                &x[i * g.cin * tv..(i + 1) * g.cin * tv],
+                &adj[i * g.k * g.v * g.v..(i + 1) * g.k * g.v * g.v],
+                &mut xa,
+                par,
+            );
+            mm(
+                par,
+                (g.cout, tv, kc),
+                yo,
+                rm(0, tv),
+                false,
+                w,
+                rm(0, kc),
+                &xa,
+                rm(0, tv),
+            );
+        });
+        Ok((CpuStorage::F32(y), Shape::from((g.n, g.cout, g.t, g.v))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        adj: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = GraphGeom::new(x.dims(), adj.dims(), w.dims())?;
+        let (tv, kc, vv) = (g.t * g.v, g.k * g.cin, g.v * g.v);
+        let (ct, v) = (g.cin * g.t, g.v);
+        let par = inner_par(g.n);
+        let (gx, gadj, gw) = with_data2(x, adj, "graph_conv backward", |x, adj| {
+            with_data2(w, gy, "graph_conv backward", |w, gy| {
+                let mut gx = vec![0f32; g.n * g.cin * tv];
+                let mut gadj = vec![0f32; g.n * g.k * vv];
+                // Per sample: gxa = Wᵀ gy, gx = Σ_k gxa_k adj_kᵀ, gadj_k = xᵀ gxa_k; the
+                // weight gradient gy · xaᵀ needs xa, which is recomputed rather than kept.
+                let gw = reduce_samples_into(
+                    g.n,
+                    g.cout * kc,
+                    (&mut gx, ct * v),
+                    (&mut gadj, g.k * vv),
+                    |r, gxs, gas, acc| {
+                        let mut xa = vec![0f32; kc * tv];
+                        let mut gxa = vec![0f32; kc * tv];
+                        let first = r.start;
+                        for i in r {
+                            let xi = &x[i * ct * v..(i + 1) * ct * v];
+                            let ai = &adj[i * g.k * vv..(i + 1) * g.k * vv];
+                            let gyi = &gy[i * g.cout * tv..(i + 1) * g.cout * tv];
+                            g.aggregate(xi, ai, &mut xa, par);
+                            mm(
+                                par,
+                                (g.cout, kc, tv),
+                                acc,
+                                rm(0, kc),
+                                true,
+                                gyi,
+                                rm(0, tv),
+                                &xa,
+                                View {
+                                    off: 0,
+                                    rs: 1,
+                                    cs: tv,
+                                },
+                            );
+                            mm(
+                                par,
+                                (kc, tv, g.cout),
+                                &mut gxa,
+                                rm(0, tv),
+                                false,
+                                w,
+                                View {
+                                    off: 0,
+                                    rs: 1,
+                                    cs: kc,
+                                },
+                                gyi,
+                                rm(0, tv),
+                            );
+                            let j = i - first;
+                            let gxi = &mut gxs[j * ct * v..(j + 1) * ct * v];
+                            let gai = &mut gas[j * g.k * vv..(j + 1) * g.k * vv];
+                            for k in 0..g.k {
+                                mm(
+                                    par,
+                                    (ct, v, v),
+                                    gxi,
+                                    rm(0, v),
+                                    k != 0,
+                                    &gxa,
+                                    rm(k * ct * v, v),
+                                    ai,
+                                    View {
+                                        off: k * vv,
+                                        rs: 1,
+                                        cs: v,
+                                    },
+                                );
+                                mm(
+                                    par,
+                                    (v, v, ct),
+                                    gai,
+                                    rm(k * vv, v),
+                                    false,
+                                    xi,
+                                    View {
+                                        off: 0,
+                                        rs: 1,
+                                        cs: v,
+                                    },
+                                    &gxa,
+                                    rm(k * ct * v, v),
+                                );
+                            }
+                        }
+                    },
+                );
+                Ok((gx, gadj, gw))
+            })
+        })?;
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, x.shape(), dev)?),
+            Some(Tensor::from_vec(gadj, adj.shape(), dev)?),
+            Some(Tensor::from_vec(gw, w.shape(), dev)?),
+        ))
+    }
+}
+
+/// Graph aggregation fused with the 1×1 conv over the stacked subsets:
+/// `y[o, t, w] = Σ_k Σ_c W[o, k·Cin + c] Σ_u x[c, t, u] adj_k[u, w]`, for
+/// `x [N, Cin, T, V]`, `adj [N, K, V, V]`, `w [Cout, K·Cin]` → `[N, Cout, T, V]`.
+pub fn graph_conv(x: &Tensor, adj: &Tensor, w: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&adj.contiguous()?, &w.contiguous()?, GraphConvOp)
+}
+
+// ------------------------------------------------------------------------------------------
+// training-mode BatchNorm
+
+/// Batch statistics of one training-mode BatchNorm: per-channel mean and biased variance.
+#[derive(Debug, Clone, Default)]
+pub struct BnStats {
+    /// Per-channel mean.
+    pub mean: Vec<f32>,
+    /// Per-channel biased variance (what the normalisation divides by).
+    pub var: Vec<f32>,
+}
+
+/// Training-mode BatchNorm over dimension 1 of `[N, C, L]`; the batch statistics are left in
+/// `stats` for the running averages and the backward pass.
+struct BnTrainOp {
+    eps: f64,
+    stats: Arc<Mutex<Option<BnStats>>>,
+}
+
+fn bn_dims(d: &[usize]) -> Result<(usize, usize, usize)> {
+    match d {
+        &[n, c, l] => Ok((n, c, l)),
+        _ => bail!("batch_norm_train: expected [N, C, L], got {d:?}"),
+    }
+}
+
+/// Per-channel sums over `[N, C, L]` of `f(n, c, offset of row (n, c))`, in parallel over
+/// channels (f64 accumulation keeps the statistics of long rows exact to f32).
+fn channel_sums(
+    n: usize,
+    c: usize,
+    l: usize,
+    f: impl Fn(usize, usize) -> (f64, f64) + Sync,
+) -> Vec<(f64, f64)> {
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let mut acc = (0.0, 0.0);
+            for i in 0..n {
+                let (a, b) = f(ch, (i * c + ch) * l);
+                acc.0 += a;
+                acc.1 += b;
+            }
+            acc
+        })
+        .collect()
+}
+
+impl CustomOp3 for BnTrainOp {
+    fn name(&self) -> &'static str {
+        "batch-norm-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, "batch_norm x")?;
+        let w = slice(s2, l2, "batch_norm weight")?;
+        let b = slice(s3, l3, "batch_norm bias")?;
+        let (n, c, l) = bn_dims(l1.dims())?;
+        if w.len() != c || b.len() != c {
+            bail!(
+                "batch_norm_train: {c} channels but weight {} and bias {}",
+                w.len(),
+                b.len()
+            )
+        }
+        let m = (n * l) as f64;
+        let sums = channel_sums(n, c, l, |_, off| {
+            let row = &x[off..off + l];
+            (row.iter().map(|&e| e as f64).sum(), 0.0)
+        });
+        let mean: Vec<f64> = sums.iter().map(|s| s.0 / m).collect();
+        let sq = channel_sums(n, c, l, |ch, off| {
+            let mu = mean[ch];
+            let row = &x[off..off + l];
+            (row.iter().map(|&e| (e as f64 - mu).powi(2)).sum(), 0.0)
+        });
+        let var: Vec<f64> = sq.iter().map(|s| s.0 / m).collect();
+        let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c)
+            .map(|ch| {
+                let inv = 1.0 / (var[ch] + self.eps).sqrt();
+                let sc = w[ch] as f64 * inv;
+                (sc as f32, (b[ch] as f64 - mean[ch] * sc) as f32)
+            })
+            .unzip();
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(l.max(1))
+            .zip(x.par_chunks(l.max(1)))
+            .enumerate()
+            .for_each(|(r, (yo, xi))| {
+                let ch = r % c;
+                let (a, s) = (scale[ch], shift[ch]);
+                for (o, &e) in yo.iter_mut().zip(xi) {
+                    *o = e * a + s;
+                }
+            });
+        if let Ok(mut st) = self.stats.lock() {
+            *st = Some(BnStats {
+                mean: mean.iter().map(|&e| e as f32).collect(),
+                var: var.iter().map(|&e| e as f32).collect(),
+            });
+        }
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, c, l) = bn_dims(x.dims())?;
+        let stats = match self.stats.lock() {
+            Ok(s) => s.clone(),
+            Err(_) => None,
+        };
+        let Some(stats) = stats else {
+            bail!("batch_norm_train: backward before forward")
+        };
+        let m = (n * l) as f64;
+        let (gx, gw, gb) = with_data3(x, w, gy, "batch_norm backward", |x, w, gy| {
+            let inv: Vec<f64> = stats
+                .var
+                .iter()
+                .map(|&v| 1.0 / (v as f64 + self.eps).sqrt())
+                .collect();
+            let sums = channel_sums(n, c, l, |ch, off| {
+                let (mu, iv) = (stats.mean[ch] as f64, inv[ch]);
+                let mut sg = 0.0;
+                let mut sgx = 0.0;
+                for (&g, &e) in gy[off..off + l].iter().zip(&x[off..off + l]) {
+                    sg += g as f64;
+                    sgx += g as f64 * (e as f64 - mu) * iv;
+                }
+                (sg, sgx)
+            });
+            // gx = w·inv·(gy − Σgy/M − x̂·Σ(gy·x̂)/M)
+            let coef: Vec<(f32, f32, f32)> = (0..c)
+                .map(|ch| {
+                    let a = w[ch] as f64 * inv[ch];
+                    let mu = stats.mean[ch] as f64;
+                    let (sg, sgx) = sums[ch];
+                    // gx = a·gy − a·sg/M − a·inv·sgx/M·(x − mu)
+                    let kx = a * inv[ch] * sgx / m;
+                    (a as f32, (-a * sg / m + kx * mu) as f32, -kx as f32)
+                })
+                .collect();
+            let mut gx = vec![0f32; x.len()];
+            gx.par_chunks_mut(l.max(1)).enumerate().for_each(|(r, o)| {
+                let ch = r % c;
+                let (a, k0, kx) = coef[ch];
+                let off = r * l;
+                for ((o, &g), &e) in o.iter_mut().zip(&gy[off..off + l]).zip(&x[off..off + l]) {
+                    *o = a * g + k0 + kx * e;
+                }
+            });
+            let gw: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
+            let gb: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();
+            Ok((gx, gw, gb))
+        })?;
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, x.shape(), dev)?),
+            Some(Tensor::from_vec(gw, c, dev)?),
+            Some(Tensor::from_vec(gb, c, dev)?),
+        ))
+    }
+}
+
+/// Training-mode BatchNorm of `x [N, C, L]` with affine `weight`, `bias` (`[C]`), normalising
+/// with the biased batch variance. Returns the output and the batch statistics.
+pub fn batch_norm_train(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+) -> Result<(Tensor, BnStats)> {
+    let stats = Arc::new(Mutex::new(None));
+    let op = BnTrainOp {
+        eps,
+        stats: stats.clone(),
+    };
+    let y = x
+        .contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)?;
+    let st = match stats.lock() {
+        Ok(s) => s.clone(),
+        Err(_) => None,
+    };
+    match st {
+        Some(s) => Ok((y, s)),
+        None => bail!("batch_norm_train: no statistics"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Each op against the plain candle formulation of the same layer, which the layers use
+    //! for tensors the ops do not take: the reference runs in f64, the op in f32, and the
+    //! outputs and the gradients of a fixed random projection of them must agree.
+    use candle_core::{DType, Device, Tensor, Var};
+    use candle_nn::{VarBuilder, VarMap};
+
+    use crate::layout::Layout;
+    use crate::model::encoder::GcnBlock;
+    use crate::model::nn::{BatchNorm, ConvInit, Mode, TimeConv};
+
+    type Forward<L> = dyn Fn(&L, &Tensor) -> candle_core::Result<Tensor>;
+
+    fn rel(a: &Tensor, b: &Tensor) -> f64 {
+        let a = a.to_dtype(DType::F64).unwrap();
+        let b = b.to_dtype(DType::F64).unwrap();
+        let d = (&a - &b).unwrap().sqr().unwrap().sum_all().unwrap();
+        let s = b.sqr().unwrap().sum_all().unwrap();
+        let d: f64 = d.to_scalar().unwrap();
+        let s: f64 = s.to_scalar().unwrap();
+        (d / s.max(1e-30)).sqrt()
+    }
+
+    /// Builds the layer twice (f64 reference, f32 with the same values), runs both on the same
+    /// input and compares outputs and every gradient.
+    fn check<L>(
+        what: &str,
+        build: impl Fn(VarBuilder) -> candle_core::Result<L>,
+        x_shape: &[usize],
+        fwd: &Forward<L>,
+    ) {
+        let dev = Device::Cpu;
+        let vm64 = VarMap::new();
+        let l64 = build(VarBuilder::from_varmap(&vm64, DType::F64, &dev)).unwrap();
+        let vm32 = VarMap::new();
+        let l32 = build(VarBuilder::from_varmap(&vm32, DType::F32, &dev)).unwrap();
+        {
+            let d64 = vm64.data().lock().unwrap();
+            let d32 = vm32.data().lock().unwrap();
+            for (k, v) in d64.iter() {
+                // Perturb constant initialisations so that no gradient is trivially zero.
+                let noise = Tensor::randn(0f64, 0.3, v.shape(), &dev).unwrap();
+                let val = (v.as_tensor() + noise).unwrap();
+                let val = if k.ends_with("running_var") {
+                    val.abs().unwrap()
+                } else {
+                    val
+                };
+                v.set(&val).unwrap();
+                d32[k].set(&val.to_dtype(DType::F32).unwrap()).unwrap();
+            }
+        }
+        let x64 = Var::from_tensor(&Tensor::randn(0f64, 1.0, x_shape, &dev).unwrap()).unwrap();
+        let x32 = Var::from_tensor(&x64.to_dtype(DType::F32).unwrap()).unwrap();
+        let y64 = fwd(&l64, x64.as_tensor()).unwrap();
+        let y32 = fwd(&l32, x32.as_tensor()).unwrap();
+        assert_eq!(y64.dims(), y32.dims(), "{what}: output shape");
+        let e = rel(&y32, &y64);
+        assert!(e < 1e-5, "{what}: output rel err {e}");
+        let r = Tensor::randn(0f64, 1.0, y64.shape(), &dev).unwrap();
+        let g64 = (&y64 * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let r32 = r.to_dtype(DType::F32).unwrap();
+        let g32 = (&y32 * &r32)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gx = rel(
+            g32.get(x32.as_tensor()).unwrap(),
+            g64.get(x64.as_tensor()).unwrap(),
+        );
+        assert!(gx < 1e-4, "{what}: input gradient rel err {gx}");
+        let d64 = vm64.data().lock().unwrap();
+        let d32 = vm32.data().lock().unwrap();
+        for (k, v) in d64.iter() {
+            let Some(want) = g64.get(v.as_tensor()) else {
+                continue;
+            };
+            let got = g32
+                .get(d32[k].as_tensor())
+                .unwrap_or_else(|| panic!("{what}: no gradient for {k}"));
+            let norm = |t: &Tensor| -> f64 {
+                let t = t
+                    .to_dtype(DType::F64)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap();
+                t.to_scalar::<f64>().unwrap().sqrt()
+            };
+            if norm(want) < 1e-9 {
+                // Structurally zero (a bias in front of a training-mode BatchNorm): both sides
+                // must be float noise.
+                assert!(norm(got) < 1e-4, "{what}: gradient of {k} should vanish");
+                continue;
+            }
+            let e = rel(got, want);
+            assert!(e < 1e-4, "{what}: gradient of {k} rel err {e}");
+        }
+        // Training-mode BatchNorm updates its running statistics the same way on both paths.
+        for (k, v) in d64.iter().filter(|(k, _)| k.contains("running")) {
+            let e = rel(d32[k].as_tensor(), v.as_tensor());
+            assert!(e < 1e-5, "{what}: {k} rel err {e}");
+        }
+    }
+
+    fn conv_case(c_in: usize, c_out: usize, k: usize, stride: usize, bias: bool, n: usize) {
+        let what = format!("time_conv {c_in}->{c_out} k{k} s{stride} bias {bias} n{n}");
+        check(
+            &what,
+            |vb| TimeConv::new(c_in, c_out, k, stride, bias, ConvInit::Default, vb),
+            &[n, c_in, 11, 5],
+            &|l: &TimeConv, x| candle_core::Module::forward(l, x),
+        );
+    }
+
+    #[test]
+    fn time_conv_matches_candle() {
+        conv_case(4, 6, 9, 1, true, 3);
+        conv_case(4, 6, 9, 2, true, 3);
+        conv_case(5, 3, 1, 2, false, 2);
+        conv_case(3, 7, 3, 1, false, 1);
+        conv_case(3, 2, 9, 3, true, 4);
+    }
+
+    #[test]
+    fn batch_norm_train_matches_candle() {
+        check(
+            "batch_norm",
+            |vb| BatchNorm::new(6, 1.0, vb),
+            &[3, 6, 7, 4],
+            &|l: &BatchNorm, x| l.forward_t(x, Mode::Train),
+        );
+    }
+
+    #[test]
+    fn gcn_block_matches_candle() {
+        for (c_in, c_out, stride, residual, n) in [(3, 8, 1, false, 3), (8, 12, 2, true, 2)] {
+            let v = Layout::bimacs().num_nodes();
+            check(
+                &format!("gcn block {c_in}->{c_out} s{stride}"),
+                |vb| {
+                    let a =
+                        Tensor::from_vec(Layout::bimacs().partition(), (3, v, v), &Device::Cpu)?
+                            .to_dtype(vb.dtype())?;
+                    GcnBlock::new(c_in, c_out, &a, stride, residual, vb)
+                },
+                &[n, c_in, 12, v],
+                &|l: &GcnBlock, x| l.forward_t(x, Mode::Train),
+            );
+        }
+    }
+}
