@@ -99,19 +99,17 @@ impl AdaptiveGraphConv {
         let (n, c, t, v) = x.dims4()?;
         let k = self.a.dim(0)?;
         let ce = self.ce;
-        let th = self
-            .theta
-            .forward(x)?
-            .reshape((n, k, ce, t, v))?
-            .permute((0, 1, 4, 2, 3))?
-            .reshape((n, k, v, ce * t))?;
+        // att_k = θ_kᵀ φ_k contracting channels and time: a matmul with a transposed view of
+        // θ_k as [C'·T, V], so that θ is never permuted into a copy.
+        let th = self.theta.forward(x)?.reshape((n, k, ce * t, v))?;
         let ph = self.phi.forward(x)?.reshape((n, k, ce * t, v))?;
-        let att = (th.matmul(&ph)? / (ce * t) as f64)?;
+        let att = (th.transpose(2, 3)?.matmul(&ph)? / (ce * t) as f64)?;
         let att = super::nn::sigmoid(&att.broadcast_mul(&self.s.reshape((1, k, 1, 1))?)?)?;
         let adj = att.broadcast_add(&(&self.a + &self.pa)?.unsqueeze(0)?)?; // [N, K, V, V]
         let w = self.w.reshape((self.c_out, k * self.c_in))?;
+        let bias = self.b.sum(0)?;
         let y = if super::ops::available(x) {
-            super::ops::graph_conv(x, &adj, &w)?
+            super::ops::graph_conv(x, &adj, &w, &bias)?
         } else {
             let adj2 = adj.permute((0, 2, 1, 3))?.reshape((n, v, k * v))?;
             let xa = x.reshape((n, c * t, v))?.matmul(&adj2)?; // [N, C·T, K·V]
@@ -119,15 +117,15 @@ impl AdaptiveGraphConv {
                 .reshape((n, c, t, k, v))?
                 .permute((0, 3, 1, 2, 4))?
                 .reshape((n, k * c, t * v))?;
-            w.broadcast_matmul(&xa)?.reshape((n, self.c_out, t, v))?
+            w.broadcast_matmul(&xa)?
+                .reshape((n, self.c_out, t, v))?
+                .broadcast_add(&bias.reshape((1, self.c_out, 1, 1))?)?
         };
-        let y = y.broadcast_add(&self.b.sum(0)?.reshape((1, self.c_out, 1, 1))?)?;
-        let y = self.bn.forward_t(&y, mode)?;
         let res = match &self.down {
             Some((conv, bn)) => bn.forward_t(&conv.forward(x)?, mode)?,
             None => x.clone(),
         };
-        (y + res)?.relu()
+        self.bn.forward_act(&y, Some(&res), true, mode)
     }
 }
 
@@ -157,6 +155,18 @@ impl TemporalConv {
     /// Forward in the given mode.
     pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         self.bn.forward_t(&self.conv.forward(x)?, mode)
+    }
+
+    /// `act(BN(conv(x)) + residual)`, fused where the BatchNorm can be.
+    pub fn forward_act(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        relu: bool,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        self.bn
+            .forward_act(&self.conv.forward(x)?, residual, relu, mode)
     }
 }
 
@@ -200,13 +210,13 @@ impl GcnBlock {
 
     /// Forward in the given mode.
     pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let y = self.tcn.forward_t(&self.gcn.forward_t(x, mode)?, mode)?;
-        let y = match &self.res {
-            Residual::None => y,
-            Residual::Identity => (y + x)?,
-            Residual::Conv(r) => (y + r.forward_t(x, mode)?)?,
+        let g = self.gcn.forward_t(x, mode)?;
+        let res = match &self.res {
+            Residual::None => None,
+            Residual::Identity => Some(x.clone()),
+            Residual::Conv(r) => Some(r.forward_t(x, mode)?),
         };
-        y.relu()
+        self.tcn.forward_act(&g, res.as_ref(), true, mode)
     }
 }
 

@@ -57,6 +57,18 @@ impl BatchNorm {
 
     /// Normalises `x` (`[N, C, ...]`).
     pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        self.forward_act(x, None, false, mode)
+    }
+
+    /// `act(BN(x) + residual)`: the normalisation, then the residual (same shape as `x`) when
+    /// given, then a ReLU when `relu`. In training mode on the CPU this is one fused op.
+    pub fn forward_act(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        relu: bool,
+        mode: Mode,
+    ) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let (n, c) = (dims[0], dims[1]);
         if c != self.channels {
@@ -72,40 +84,65 @@ impl BatchNorm {
                 x3.broadcast_mul(&scale.reshape((1, c, 1))?)?
                     .broadcast_add(&shift.reshape((1, c, 1))?)?
             }
+            Mode::Train if super::ops::available(&x3) => {
+                let (y, st) = super::ops::batch_norm_train(
+                    &x3,
+                    &self.weight,
+                    &self.bias,
+                    BN_EPS,
+                    residual,
+                    relu,
+                )?;
+                let dev = x3.device();
+                let (mean, var) = (Tensor::new(st.mean, dev)?, Tensor::new(st.var, dev)?);
+                self.update_running((n * l) as f64, mean, var)?;
+                return y.reshape(dims);
+            }
             Mode::Train => {
                 let count = (n * l) as f64;
-                let (y, mean, var) = if super::ops::available(&x3) {
-                    let (y, st) =
-                        super::ops::batch_norm_train(&x3, &self.weight, &self.bias, BN_EPS)?;
-                    let dev = x3.device();
-                    (y, Tensor::new(st.mean, dev)?, Tensor::new(st.var, dev)?)
-                } else {
-                    let mean = (x3.sum_keepdim(2)?.sum_keepdim(0)? / count)?; // [1, C, 1]
-                    let xc = x3.broadcast_sub(&mean)?;
-                    let var = (xc.sqr()?.sum_keepdim(2)?.sum_keepdim(0)? / count)?;
-                    let inv = (var.clone() + BN_EPS)?.sqrt()?.recip()?;
-                    let y = xc
-                        .broadcast_mul(&inv)?
-                        .broadcast_mul(&self.weight.reshape((1, c, 1))?)?
-                        .broadcast_add(&self.bias.reshape((1, c, 1))?)?;
-                    (y, mean.detach().flatten_all()?, var.detach().flatten_all()?)
-                };
-                // Running variance uses the unbiased estimate, as PyTorch does.
-                let unbias = if count > 1.0 {
-                    count / (count - 1.0)
-                } else {
-                    1.0
-                };
-                let m = BN_MOMENTUM;
-                let new_mean = ((self.running_mean.as_tensor() * (1.0 - m))? + (mean * m)?)?;
-                let new_var =
-                    ((self.running_var.as_tensor() * (1.0 - m))? + (var * (m * unbias))?)?;
-                self.running_mean.set(&new_mean)?;
-                self.running_var.set(&new_var)?;
+                let mean = (x3.sum_keepdim(2)?.sum_keepdim(0)? / count)?; // [1, C, 1]
+                let xc = x3.broadcast_sub(&mean)?;
+                let var = (xc.sqr()?.sum_keepdim(2)?.sum_keepdim(0)? / count)?;
+                let inv = (var.clone() + BN_EPS)?.sqrt()?.recip()?;
+                let y = xc
+                    .broadcast_mul(&inv)?
+                    .broadcast_mul(&self.weight.reshape((1, c, 1))?)?
+                    .broadcast_add(&self.bias.reshape((1, c, 1))?)?;
+                self.update_running(
+                    count,
+                    mean.detach().flatten_all()?,
+                    var.detach().flatten_all()?,
+                )?;
                 y
             }
         };
-        y.reshape(dims)
+        let y = y.reshape(dims)?;
+        let y = match residual {
+            Some(r) => (y + r)?,
+            None => y,
+        };
+        if relu {
+            y.relu()
+        } else {
+            Ok(y)
+        }
+    }
+
+    /// Moves the running statistics towards a batch's `mean` and biased `var` (`[C]`, over
+    /// `count` values per channel).
+    fn update_running(&self, count: f64, mean: Tensor, var: Tensor) -> Result<()> {
+        // Running variance uses the unbiased estimate, as PyTorch does.
+        let unbias = if count > 1.0 {
+            count / (count - 1.0)
+        } else {
+            1.0
+        };
+        let m = BN_MOMENTUM;
+        let new_mean = ((self.running_mean.as_tensor() * (1.0 - m))? + (mean * m)?)?;
+        let new_var = ((self.running_var.as_tensor() * (1.0 - m))? + (var * (m * unbias))?)?;
+        self.running_mean.set(&new_mean)?;
+        self.running_var.set(&new_var)?;
+        Ok(())
     }
 
     /// Per-channel `(scale, shift)` of the eval-mode affine map, for folding into a conv.
@@ -334,12 +371,8 @@ impl ConvBn {
 
     /// Forward in the given mode.
     pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let y = self.bn.forward_t(&self.conv.forward(x)?, mode)?;
-        if self.relu {
-            y.relu()
-        } else {
-            Ok(y)
-        }
+        self.bn
+            .forward_act(&self.conv.forward(x)?, None, self.relu, mode)
     }
 }
 

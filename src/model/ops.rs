@@ -526,9 +526,9 @@ struct GraphGeom {
 impl GraphGeom {
     fn new(x: &[usize], adj: &[usize], w: &[usize]) -> Result<Self> {
         let (&[n, cin, t, v], &[an, k, av, aw], &[cout, wk]) = (x, adj, w) else {
-            bail!("graph_conv: expected x [N, C, T, V], adj [N, K, V, V], w [Cout, K·C], got {x:?}, {adj:?}, {w:?}")
+            bail!("graph_conv: expected x [N, C, T, V], adj [N, K, V, V], w [Cout, K·C + 1], got {x:?}, {adj:?}, {w:?}")
         };
-        if an != n || av != v || aw != v || wk != k * cin {
+        if an != n || av != v || aw != v || wk != k * cin + 1 {
             bail!("graph_conv: x {x:?}, adj {adj:?} and w {w:?} do not fit")
         }
         Ok(Self {
@@ -599,10 +599,14 @@ impl CustomOp3 for GraphConvOp {
                 rm(0, tv),
                 false,
                 w,
-                rm(0, kc),
+                rm(0, kc + 1),
                 &xa,
                 rm(0, tv),
             );
+            for o in 0..g.cout {
+                let b = w[o * (kc + 1) + kc];
+                yo[o * tv..(o + 1) * tv].iter_mut().for_each(|e| *e += b);
+            }
         });
         Ok((CpuStorage::F32(y), Shape::from((g.n, g.cout, g.t, g.v))))
     }
@@ -627,7 +631,7 @@ impl CustomOp3 for GraphConvOp {
                 // weight gradient gy · xaᵀ needs xa, which is recomputed rather than kept.
                 let gw = reduce_samples_into(
                     g.n,
-                    g.cout * kc,
+                    g.cout * (kc + 1),
                     (&mut gx, ct * v),
                     (&mut gadj, g.k * vv),
                     |r, gxs, gas, acc| {
@@ -639,11 +643,15 @@ impl CustomOp3 for GraphConvOp {
                             let ai = &adj[i * g.k * vv..(i + 1) * g.k * vv];
                             let gyi = &gy[i * g.cout * tv..(i + 1) * g.cout * tv];
                             g.aggregate(xi, ai, &mut xa, par);
+                            for o in 0..g.cout {
+                                acc[o * (kc + 1) + kc] +=
+                                    gyi[o * tv..(o + 1) * tv].iter().sum::<f32>();
+                            }
                             mm(
                                 par,
                                 (g.cout, kc, tv),
                                 acc,
-                                rm(0, kc),
+                                rm(0, kc + 1),
                                 true,
                                 gyi,
                                 rm(0, tv),
@@ -664,7 +672,7 @@ impl CustomOp3 for GraphConvOp {
                                 View {
                                     off: 0,
                                     rs: 1,
-                                    cs: kc,
+                                    cs: kc + 1,
                                 },
                                 gyi,
                                 rm(0, tv),
@@ -720,11 +728,13 @@ impl CustomOp3 for GraphConvOp {
 }
 
 /// Graph aggregation fused with the 1×1 conv over the stacked subsets:
-/// `y[o, t, w] = Σ_k Σ_c W[o, k·Cin + c] Σ_u x[c, t, u] adj_k[u, w]`, for
-/// `x [N, Cin, T, V]`, `adj [N, K, V, V]`, `w [Cout, K·Cin]` → `[N, Cout, T, V]`.
-pub fn graph_conv(x: &Tensor, adj: &Tensor, w: &Tensor) -> Result<Tensor> {
+/// `y[o, t, w] = b[o] + Σ_k Σ_c W[o, k·Cin + c] Σ_u x[c, t, u] adj_k[u, w]`, for
+/// `x [N, Cin, T, V]`, `adj [N, K, V, V]`, `w [Cout, K·Cin]`, `b [Cout]` → `[N, Cout, T, V]`.
+pub fn graph_conv(x: &Tensor, adj: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    // The bias rides along as the weight's last column: a custom op takes three arguments.
+    let wb = Tensor::cat(&[w, &b.unsqueeze(1)?], 1)?;
     x.contiguous()?
-        .apply_op3(&adj.contiguous()?, &w.contiguous()?, GraphConvOp)
+        .apply_op3(&adj.contiguous()?, &wb, GraphConvOp)
 }
 
 // ------------------------------------------------------------------------------------------
@@ -739,10 +749,13 @@ pub struct BnStats {
     pub var: Vec<f32>,
 }
 
-/// Training-mode BatchNorm over dimension 1 of `[N, C, L]`; the batch statistics are left in
-/// `stats` for the running averages and the backward pass.
+/// Training-mode BatchNorm over dimension 1 of `[N, C, L]`, optionally followed by a residual
+/// add and a ReLU: `y = act(BN(x) + r)`. The affine parameters come as one `[2, C]` argument
+/// (weight; bias) and the residual, when there is one, as the third. The batch statistics are
+/// left in `stats` for the running averages and the backward pass.
 struct BnTrainOp {
     eps: f64,
+    relu: bool,
     stats: Arc<Mutex<Option<BnStats>>>,
 }
 
@@ -753,7 +766,7 @@ fn bn_dims(d: &[usize]) -> Result<(usize, usize, usize)> {
     }
 }
 
-/// Per-channel sums over `[N, C, L]` of `f(n, c, offset of row (n, c))`, in parallel over
+/// Per-channel sums over `[N, C, L]` of `f(c, offset of row (n, c))`, in parallel over
 /// channels (f64 accumulation keeps the statistics of long rows exact to f32).
 fn channel_sums(
     n: usize,
@@ -775,30 +788,23 @@ fn channel_sums(
         .collect()
 }
 
-impl CustomOp3 for BnTrainOp {
-    fn name(&self) -> &'static str {
-        "batch-norm-train"
-    }
-
-    fn cpu_fwd(
+impl BnTrainOp {
+    fn fwd(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
+        x: &[f32],
+        xl: &Layout,
+        wb: &[f32],
+        res: Option<&[f32]>,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s1, l1, "batch_norm x")?;
-        let w = slice(s2, l2, "batch_norm weight")?;
-        let b = slice(s3, l3, "batch_norm bias")?;
-        let (n, c, l) = bn_dims(l1.dims())?;
-        if w.len() != c || b.len() != c {
+        let (n, c, l) = bn_dims(xl.dims())?;
+        if wb.len() != 2 * c {
             bail!(
-                "batch_norm_train: {c} channels but weight {} and bias {}",
-                w.len(),
-                b.len()
+                "batch_norm_train: {c} channels but {} affine values",
+                wb.len()
             )
+        }
+        if res.is_some_and(|r| r.len() != x.len()) {
+            bail!("batch_norm_train: the residual's shape differs from the input's")
         }
         let m = (n * l) as f64;
         let sums = channel_sums(n, c, l, |_, off| {
@@ -815,11 +821,12 @@ impl CustomOp3 for BnTrainOp {
         let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c)
             .map(|ch| {
                 let inv = 1.0 / (var[ch] + self.eps).sqrt();
-                let sc = w[ch] as f64 * inv;
-                (sc as f32, (b[ch] as f64 - mean[ch] * sc) as f32)
+                let sc = wb[ch] as f64 * inv;
+                (sc as f32, (wb[c + ch] as f64 - mean[ch] * sc) as f32)
             })
             .unzip();
         let mut y = vec![0f32; x.len()];
+        let relu = self.relu;
         y.par_chunks_mut(l.max(1))
             .zip(x.par_chunks(l.max(1)))
             .enumerate()
@@ -829,6 +836,14 @@ impl CustomOp3 for BnTrainOp {
                 for (o, &e) in yo.iter_mut().zip(xi) {
                     *o = e * a + s;
                 }
+                if let Some(res) = res {
+                    for (o, &e) in yo.iter_mut().zip(&res[r * l..(r + 1) * l]) {
+                        *o += e;
+                    }
+                }
+                if relu {
+                    yo.iter_mut().for_each(|o| *o = o.max(0.0));
+                }
             });
         if let Ok(mut st) = self.stats.lock() {
             *st = Some(BnStats {
@@ -836,17 +851,12 @@ impl CustomOp3 for BnTrainOp {
                 var: var.iter().map(|&e| e as f32).collect(),
             });
         }
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
+        Ok((CpuStorage::F32(y), xl.shape().clone()))
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        gy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    /// Gradients of x, of the `[2, C]` affine parameters and of the residual (which is the
+    /// gradient through the activation).
+    fn grads(&self, x: &Tensor, wb: &Tensor, y: &Tensor, gy: &Tensor) -> Result<[Tensor; 3]> {
         let (n, c, l) = bn_dims(x.dims())?;
         let stats = match self.stats.lock() {
             Ok(s) => s.clone(),
@@ -856,71 +866,151 @@ impl CustomOp3 for BnTrainOp {
             bail!("batch_norm_train: backward before forward")
         };
         let m = (n * l) as f64;
-        let (gx, gw, gb) = with_data3(x, w, gy, "batch_norm backward", |x, w, gy| {
-            let inv: Vec<f64> = stats
-                .var
-                .iter()
-                .map(|&v| 1.0 / (v as f64 + self.eps).sqrt())
-                .collect();
-            let sums = channel_sums(n, c, l, |ch, off| {
-                let (mu, iv) = (stats.mean[ch] as f64, inv[ch]);
-                let mut sg = 0.0;
-                let mut sgx = 0.0;
-                for (&g, &e) in gy[off..off + l].iter().zip(&x[off..off + l]) {
-                    sg += g as f64;
-                    sgx += g as f64 * (e as f64 - mu) * iv;
-                }
-                (sg, sgx)
-            });
-            // gx = w·inv·(gy − Σgy/M − x̂·Σ(gy·x̂)/M)
-            let coef: Vec<(f32, f32, f32)> = (0..c)
-                .map(|ch| {
-                    let a = w[ch] as f64 * inv[ch];
-                    let mu = stats.mean[ch] as f64;
-                    let (sg, sgx) = sums[ch];
-                    // gx = a·gy − a·sg/M − a·inv·sgx/M·(x − mu)
-                    let kx = a * inv[ch] * sgx / m;
-                    (a as f32, (-a * sg / m + kx * mu) as f32, -kx as f32)
-                })
-                .collect();
-            let mut gx = vec![0f32; x.len()];
-            gx.par_chunks_mut(l.max(1)).enumerate().for_each(|(r, o)| {
-                let ch = r % c;
-                let (a, k0, kx) = coef[ch];
-                let off = r * l;
-                for ((o, &g), &e) in o.iter_mut().zip(&gy[off..off + l]).zip(&x[off..off + l]) {
-                    *o = a * g + k0 + kx * e;
-                }
-            });
-            let gw: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
-            let gb: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();
-            Ok((gx, gw, gb))
+        let relu = self.relu;
+        let (gx, gwb, gz) = with_data2(x, wb, "batch_norm backward", |x, wb| {
+            with_data2(y, gy, "batch_norm backward", |y, gy| {
+                // Gradient at the BN output: through the ReLU (y > 0), and equal to the
+                // residual's gradient.
+                let gz: Vec<f32> = if relu {
+                    gy.par_iter()
+                        .zip(y.par_iter())
+                        .map(|(&g, &o)| if o > 0.0 { g } else { 0.0 })
+                        .collect()
+                } else {
+                    gy.to_vec()
+                };
+                let inv: Vec<f64> = stats
+                    .var
+                    .iter()
+                    .map(|&v| 1.0 / (v as f64 + self.eps).sqrt())
+                    .collect();
+                let sums = channel_sums(n, c, l, |ch, off| {
+                    let (mu, iv) = (stats.mean[ch] as f64, inv[ch]);
+                    let mut sg = 0.0;
+                    let mut sgx = 0.0;
+                    for (&g, &e) in gz[off..off + l].iter().zip(&x[off..off + l]) {
+                        sg += g as f64;
+                        sgx += g as f64 * (e as f64 - mu) * iv;
+                    }
+                    (sg, sgx)
+                });
+                // gx = a·(gz − Σgz/M − x̂·Σ(gz·x̂)/M) with a = w·inv, as a·gz + k0 + kx·x.
+                let coef: Vec<(f32, f32, f32)> = (0..c)
+                    .map(|ch| {
+                        let a = wb[ch] as f64 * inv[ch];
+                        let mu = stats.mean[ch] as f64;
+                        let (sg, sgx) = sums[ch];
+                        let kx = a * inv[ch] * sgx / m;
+                        (a as f32, (-a * sg / m + kx * mu) as f32, -kx as f32)
+                    })
+                    .collect();
+                let mut gx = vec![0f32; x.len()];
+                gx.par_chunks_mut(l.max(1)).enumerate().for_each(|(r, o)| {
+                    let (a, k0, kx) = coef[r % c];
+                    let off = r * l;
+                    for ((o, &g), &e) in o.iter_mut().zip(&gz[off..off + l]).zip(&x[off..off + l]) {
+                        *o = a * g + k0 + kx * e;
+                    }
+                });
+                let mut gwb: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
+                gwb.extend(sums.iter().map(|s| s.0 as f32));
+                Ok((gx, gwb, gz))
+            })
         })?;
         let dev = x.device();
-        Ok((
-            Some(Tensor::from_vec(gx, x.shape(), dev)?),
-            Some(Tensor::from_vec(gw, c, dev)?),
-            Some(Tensor::from_vec(gb, c, dev)?),
-        ))
+        Ok([
+            Tensor::from_vec(gx, x.shape(), dev)?,
+            Tensor::from_vec(gwb, wb.shape(), dev)?,
+            Tensor::from_vec(gz, x.shape(), dev)?,
+        ])
+    }
+}
+
+impl CustomOp2 for BnTrainOp {
+    fn name(&self) -> &'static str {
+        "batch-norm-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, "batch_norm x")?;
+        let wb = slice(s2, l2, "batch_norm affine")?;
+        self.fwd(x, l1, wb, None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wb: &Tensor,
+        y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let [gx, gwb, _] = self.grads(x, wb, y, gy)?;
+        Ok((Some(gx), Some(gwb)))
+    }
+}
+
+impl CustomOp3 for BnTrainOp {
+    fn name(&self) -> &'static str {
+        "batch-norm-train-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, "batch_norm x")?;
+        let wb = slice(s2, l2, "batch_norm affine")?;
+        let r = slice(s3, l3, "batch_norm residual")?;
+        self.fwd(x, l1, wb, Some(r))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wb: &Tensor,
+        _r: &Tensor,
+        y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let [gx, gwb, gr] = self.grads(x, wb, y, gy)?;
+        Ok((Some(gx), Some(gwb), Some(gr)))
     }
 }
 
 /// Training-mode BatchNorm of `x [N, C, L]` with affine `weight`, `bias` (`[C]`), normalising
-/// with the biased batch variance. Returns the output and the batch statistics.
+/// with the biased batch variance, then `+ residual` (same shape as `x`) and a ReLU when asked.
+/// Returns the output and the batch statistics.
 pub fn batch_norm_train(
     x: &Tensor,
     weight: &Tensor,
     bias: &Tensor,
     eps: f64,
+    residual: Option<&Tensor>,
+    relu: bool,
 ) -> Result<(Tensor, BnStats)> {
     let stats = Arc::new(Mutex::new(None));
     let op = BnTrainOp {
         eps,
+        relu,
         stats: stats.clone(),
     };
-    let y = x
-        .contiguous()?
-        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)?;
+    let wb = Tensor::stack(&[weight, bias], 0)?;
+    let x = x.contiguous()?;
+    let y = match residual {
+        Some(r) => x.apply_op3(&wb, &r.reshape(x.shape())?.contiguous()?, op)?,
+        None => x.apply_op2(&wb, op)?,
+    };
     let st = match stats.lock() {
         Ok(s) => s.clone(),
         Err(_) => None,
@@ -1071,7 +1161,9 @@ mod tests {
 
     #[test]
     fn gcn_block_matches_candle() {
-        for (c_in, c_out, stride, residual, n) in [(3, 8, 1, false, 3), (8, 12, 2, true, 2)] {
+        for (c_in, c_out, stride, residual, n) in
+            [(3, 8, 1, false, 3), (8, 8, 1, true, 2), (8, 12, 2, true, 2)]
+        {
             let v = Layout::bimacs().num_nodes();
             check(
                 &format!("gcn block {c_in}->{c_out} s{stride}"),
