@@ -243,7 +243,7 @@ impl Encoder {
     /// `a` is the partition `[3, V, V]`; `widths` the three stage widths (64, 128, 256 at full size).
     pub fn new(in_channels: usize, widths: [usize; 3], a: &Tensor, vb: VarBuilder) -> Result<Self> {
         let v = a.dim(1)?;
-        let data_bn = BatchNorm::new(in_channels * v, 1.0, vb.pp("data_bn"))?;
+        let data_bn = BatchNorm::new(in_channels * v, 1.0, vb.pp("data_bn"))?.pinning_untrained();
         let blocks = block_spec(in_channels, widths)
             .into_iter()
             .enumerate()

@@ -1278,7 +1278,13 @@ impl FastEpgcn {
         let a = layout.partition();
         let p = Params { vars };
         let cin = cfg.in_channels;
-        let (sc, sh) = p.bn("encoder.data_bn", cin * v)?;
+        let (mut sc, mut sh) = p.bn("encoder.data_bn", cin * v)?;
+        super::input_norm::pin_untrained(
+            &mut sc,
+            &mut sh,
+            &p.get("encoder.data_bn.running_var", &[cin * v])?,
+            &p.get("encoder.data_bn.bias", &[cin * v])?,
+        );
         let data_bn = (
             sc.iter().map(|&x| x as f32).collect(),
             sh.iter().map(|&x| x as f32).collect(),

@@ -8,6 +8,7 @@
 pub mod decoder;
 pub mod encoder;
 pub mod fast;
+pub mod input_norm;
 pub mod nn;
 pub mod runner;
 

@@ -37,6 +37,8 @@ pub struct BatchNorm {
     running_mean: Var,
     running_var: Var,
     channels: usize,
+    /// Eval mode pins channels without training variance (the input BN only).
+    pin_untrained: bool,
 }
 
 impl BatchNorm {
@@ -52,7 +54,15 @@ impl BatchNorm {
             running_mean: Var::from_tensor(&rm)?,
             running_var: Var::from_tensor(&rv)?,
             channels,
+            pin_untrained: false,
         })
+    }
+
+    /// In eval mode, channels that never varied in training output their bias whatever the
+    /// input (see [`super::input_norm`]).
+    pub fn pinning_untrained(mut self) -> Self {
+        self.pin_untrained = true;
+        self
     }
 
     /// Normalises `x` (`[N, C, ...]`).
@@ -66,9 +76,7 @@ impl BatchNorm {
         let x3 = x.reshape((n, c, l))?;
         let y = match mode {
             Mode::Eval => {
-                let scale =
-                    (self.weight.as_ref() / (self.running_var.as_tensor() + BN_EPS)?.sqrt()?)?;
-                let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
+                let (scale, shift) = self.eval_affine()?;
                 x3.broadcast_mul(&scale.reshape((1, c, 1))?)?
                     .broadcast_add(&shift.reshape((1, c, 1))?)?
             }
@@ -105,6 +113,14 @@ impl BatchNorm {
     pub fn eval_affine(&self) -> Result<(Tensor, Tensor)> {
         let scale = (self.weight.as_ref() / (self.running_var.as_tensor() + BN_EPS)?.sqrt()?)?;
         let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
+        if self.pin_untrained {
+            return super::input_norm::pin_untrained_tensors(
+                &scale,
+                &shift,
+                self.running_var.as_tensor(),
+                &self.bias,
+            );
+        }
         Ok((scale, shift))
     }
 }
