@@ -46,8 +46,12 @@ pipeline:
 
 novelty:
   # Score that is thresholded: max_softmax (1 - max softmax probability, the paper's),
-  # max_logit (-max logit) or energy (-logsumexp of the logits). Leave it out to use the
-  # score the model's threshold was calibrated for.
+  # max_logit (-max logit), energy (-logsumexp of the logits), mahalanobis (squared
+  # Mahalanobis distance of the frame's decoder feature to the nearest class mean) or knn
+  # (distance of the normalised feature to its 10th nearest stored training feature). The
+  # last two need feature statistics in the model file (`owas calibrate`; `owas info` lists
+  # what a model carries). Leave it out to use the model's default score, chosen on
+  # validation; a score the model has a calibrated threshold for needs no threshold here.
   # score: max_softmax
   # Threshold override: a frame is novel iff its score > threshold. Leave it out to use the
   # threshold calibrated on validation frames and stored in the model file; a model without

@@ -4,7 +4,9 @@
 //! [`ModelMeta`] (architecture, layout, output classes, novel classes, calibrated novelty
 //! threshold, training provenance). Tensors use the reference implementation's names, so the
 //! weights can be read by any safetensors tool. Extra tensors (optimizer state in training
-//! checkpoints) live under the `train.` prefix and are ignored when a model is loaded.
+//! checkpoints) live under the `train.` prefix and are ignored when a model is loaded. The
+//! feature statistics of the feature-based novelty scores ([`crate::novelty`]) live under the
+//! `novelty.` prefix, described by [`ModelMeta::feature_stats`].
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -15,12 +17,14 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::model::{Config, Model};
-use crate::openworld::NoveltyDetector;
+use crate::novelty::{FeatureStats, FeatureStatsInfo, ScoreSelection};
+use crate::openworld::{NoveltyDetector, ScoreKind};
 
 /// Value of the `format` metadata key of every owas model file.
 pub const FORMAT: &str = "owas-model";
-/// Version of the metadata schema.
-pub const VERSION: u32 = 1;
+/// Version of the metadata schema (2 added the feature statistics, the per-score thresholds
+/// and the score selection; version-1 files read as files without them).
+pub const VERSION: u32 = 2;
 
 /// Everything about a model that is not a weight.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,9 +35,20 @@ pub struct ModelMeta {
     /// Classes held out of training (names), detected as novel at test time.
     #[serde(default)]
     pub novel_classes: Vec<String>,
-    /// Novelty detector calibrated on validation ID frames, when calibrated.
+    /// Novelty detector calibrated on validation ID frames, when calibrated: the model's
+    /// default score and its threshold.
     #[serde(default)]
     pub novelty: Option<NoveltyDetector>,
+    /// A calibrated threshold for each score the model offers (same target recall), so that
+    /// the runtime config may pick any of them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub thresholds: Vec<NoveltyDetector>,
+    /// The feature statistics stored as `novelty.*` tensors, when present.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feature_stats: Option<FeatureStatsInfo>,
+    /// How the default score was chosen on validation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub score_selection: Option<ScoreSelection>,
     /// Target ID recall the threshold was calibrated for.
     #[serde(default)]
     pub calibration_recall: Option<f64>,
@@ -49,6 +64,9 @@ impl ModelMeta {
             model,
             novel_classes: Vec::new(),
             novelty: None,
+            thresholds: Vec::new(),
+            feature_stats: None,
+            score_selection: None,
             calibration_recall: None,
             training: None,
         }
@@ -57,6 +75,15 @@ impl ModelMeta {
     /// The layout this model is for.
     pub fn layout(&self) -> Result<Layout> {
         Layout::by_name(&self.model.layout)
+    }
+
+    /// The calibrated detector for `kind`: the default one or one of [`ModelMeta::thresholds`].
+    pub fn detector_for(&self, kind: ScoreKind) -> Option<NoveltyDetector> {
+        self.novelty
+            .iter()
+            .chain(&self.thresholds)
+            .find(|d| d.kind == kind)
+            .cloned()
     }
 }
 
@@ -69,6 +96,23 @@ pub fn save(
     meta: &ModelMeta,
     extra: &[(String, Tensor)],
 ) -> Result<()> {
+    save_with_stats(path, model, meta, None, extra)
+}
+
+/// [`save`] with the feature statistics; `meta.feature_stats` must be set exactly when
+/// `stats` is given.
+pub fn save_with_stats(
+    path: &Path,
+    model: &Model,
+    meta: &ModelMeta,
+    stats: Option<&FeatureStats>,
+    extra: &[(String, Tensor)],
+) -> Result<()> {
+    if meta.feature_stats.is_some() != stats.is_some() {
+        return Err(Error::Other(
+            "model metadata and feature statistics disagree on whether there are statistics".into(),
+        ));
+    }
     let mut tensors: Vec<(String, Tensor)> = model
         .named_vars()
         .into_iter()
@@ -81,6 +125,9 @@ pub fn save(
             )));
         }
         tensors.push((n.clone(), t.clone()));
+    }
+    if let Some(st) = stats {
+        tensors.extend(st.tensors()?);
     }
     let mut md = HashMap::new();
     md.insert("format".to_string(), FORMAT.to_string());
@@ -177,6 +224,8 @@ pub struct Loaded {
     pub model: Model,
     pub meta: ModelMeta,
     pub extra: HashMap<String, Tensor>,
+    /// Feature statistics, when the file has them.
+    pub stats: Option<FeatureStats>,
 }
 
 /// Loads a model file onto `device`.
@@ -205,12 +254,42 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
             format!("{} tensors missing, e.g. `{}`", missing.len(), missing[0]),
         ));
     }
+    let stats = match &meta.feature_stats {
+        Some(info) => Some(
+            FeatureStats::from_tensors(&tensors, info.knn_k)
+                .map_err(|e| not_a_model(path, e.to_string()))?,
+        ),
+        None => None,
+    };
+    if let (Some(s), Some(info)) = (&stats, &meta.feature_stats) {
+        if s.dim() != meta.model.feat_dim()
+            || info.dim != s.dim()
+            || s.num_classes() > meta.model.num_classes()
+        {
+            return Err(not_a_model(
+                path,
+                format!(
+                    "feature statistics of dimension {} for {} classes do not fit the model \
+                     ({} feature channels, {} classes)",
+                    s.dim(),
+                    s.num_classes(),
+                    meta.model.feat_dim(),
+                    meta.model.num_classes()
+                ),
+            ));
+        }
+    }
     for (name, t) in tensors {
         if name.starts_with("train.") {
             extra.insert(name, t.to_device(device)?);
         }
     }
-    Ok(Loaded { model, meta, extra })
+    Ok(Loaded {
+        model,
+        meta,
+        extra,
+        stats,
+    })
 }
 
 /// Loads a model and checks that it was made for `layout`.

@@ -23,7 +23,8 @@ use crate::stream::PipelineConfig;
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NoveltyConfig {
-    /// Score to threshold; `None` = the kind the model's threshold was calibrated for
+    /// Score to threshold: `max_softmax`, `max_logit`, `energy`, `mahalanobis` or `knn` (the
+    /// last two need the model's feature statistics). `None` = the model's default score
     /// (`max_softmax` for a model without calibration).
     pub score: Option<ScoreKind>,
     /// Threshold override (novel iff score > threshold); `None` = the model's calibrated one.
@@ -141,12 +142,20 @@ impl RuntimeConfig {
                 Ok(NoveltyDetector { kind, threshold })
             }
             (None, Some(cal)) => match self.novelty.score {
-                Some(kind) if kind != cal.kind => Err(Error::Config(format!(
-                    "novelty.score is {kind:?}, but the threshold in {} was calibrated for \
-                     {:?}; set novelty.threshold for {kind:?} or drop novelty.score",
-                    model_path.display(),
-                    cal.kind
-                ))),
+                Some(kind) if kind != cal.kind => meta.detector_for(kind).ok_or_else(|| {
+                    let offered: Vec<&str> = std::iter::once(cal)
+                        .chain(&meta.thresholds)
+                        .map(|d| d.kind.name())
+                        .collect();
+                    Error::Config(format!(
+                        "novelty.score is {}, but {} has calibrated thresholds only for {}; \
+                         set novelty.threshold for {} or pick one of those",
+                        kind.name(),
+                        model_path.display(),
+                        offered.join(", "),
+                        kind.name()
+                    ))
+                }),
                 _ => Ok(cal.clone()),
             },
             (None, None) => Err(Error::Config(format!(

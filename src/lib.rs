@@ -16,6 +16,7 @@ pub mod loss;
 pub mod metrics;
 pub mod model;
 pub mod msg;
+pub mod novelty;
 pub mod openworld;
 pub mod plot;
 pub mod replay;

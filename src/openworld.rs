@@ -34,6 +34,40 @@ pub enum ScoreKind {
     MaxLogit,
     /// `− logsumexp(logits)` (the negative free energy, Liu et al. 2020).
     Energy,
+    /// Squared Mahalanobis distance of the frame's feature to the nearest class mean under the
+    /// shared covariance (Lee et al. 2018); needs the model's feature statistics.
+    Mahalanobis,
+    /// Distance of the frame's L2-normalised feature to its k-th nearest stored training
+    /// feature (Sun et al. 2022); needs the model's feature statistics.
+    Knn,
+}
+
+impl ScoreKind {
+    /// Every score, logit-based ones first.
+    pub const ALL: [ScoreKind; 5] = [
+        ScoreKind::MaxSoftmax,
+        ScoreKind::MaxLogit,
+        ScoreKind::Energy,
+        ScoreKind::Mahalanobis,
+        ScoreKind::Knn,
+    ];
+
+    /// Whether the score reads the frame's features (and so the model's feature statistics)
+    /// rather than its logits.
+    pub fn needs_features(self) -> bool {
+        matches!(self, ScoreKind::Mahalanobis | ScoreKind::Knn)
+    }
+
+    /// The name used in configs and model files.
+    pub fn name(self) -> &'static str {
+        match self {
+            ScoreKind::MaxSoftmax => "max_softmax",
+            ScoreKind::MaxLogit => "max_logit",
+            ScoreKind::Energy => "energy",
+            ScoreKind::Mahalanobis => "mahalanobis",
+            ScoreKind::Knn => "knn",
+        }
+    }
 }
 
 /// The open-world reading of one frame's logits.
@@ -48,6 +82,10 @@ pub struct FrameScore {
 }
 
 /// Scores one frame's logits over the known classes.
+///
+/// Feature-based kinds ([`ScoreKind::needs_features`]) cannot be computed from logits: they
+/// give a NaN novelty here, which calibration refuses; [`crate::novelty::Novelty::score`]
+/// computes every kind.
 ///
 /// NaN logits never win the arg-max. An empty logit slice (no known classes) yields class 0,
 /// confidence 0 and the largest novelty the kind can give (1 for `MaxSoftmax`, +∞ otherwise),
@@ -85,6 +123,7 @@ pub fn score_frame(logits: &[f32], kind: ScoreKind) -> FrameScore {
         ScoreKind::MaxSoftmax => 1.0 - p_max,
         ScoreKind::MaxLogit => -m,
         ScoreKind::Energy => -(m + sum.ln()),
+        ScoreKind::Mahalanobis | ScoreKind::Knn => f64::NAN,
     };
     FrameScore {
         class,

@@ -47,6 +47,7 @@ use crate::model::fast::FastEpgcn;
 use crate::model::runner::{batch_input, Runner};
 use crate::model::Epgcn;
 use crate::msg::FrameLabel;
+use crate::novelty::{FeatureStats, Novelty};
 use crate::openworld::{ClusterConfig, NoveltyDetector};
 use crate::stream::{
     actions_message, DecidedFrame, Pipeline, RejectCounts, SegmentBuilder, StreamInput,
@@ -74,6 +75,8 @@ pub struct Runtime {
     pub detector: NoveltyDetector,
     /// Clusterer settings in effect (`m` resolved).
     pub cluster: ClusterConfig,
+    /// The model's feature statistics, when it has them.
+    pub stats: Option<Arc<FeatureStats>>,
     net: Epgcn,
     fast: Option<Arc<FastEpgcn>>,
     device: Device,
@@ -125,6 +128,9 @@ impl Runtime {
         let layout = meta.layout()?;
         let classes = class_sets(&layout, &meta)?;
         let detector = config.detector(&meta, &path)?;
+        let stats = loaded.stats.map(Arc::new);
+        // Refuses a feature score for a model without statistics before anything runs.
+        Novelty::new(detector.clone(), stats.clone())?;
         let cluster = config.cluster_for(&classes);
         let fast = match config.engine {
             Engine::Fast => Some(Arc::new(FastEpgcn::from_model(&loaded.model)?)),
@@ -149,6 +155,7 @@ impl Runtime {
             classes,
             detector,
             cluster,
+            stats,
             net: loaded.model.net,
             fast,
             device,
@@ -171,11 +178,11 @@ impl Runtime {
 
     /// A fresh pipeline around this model (weights are shared, not copied).
     pub fn pipeline(&self) -> Result<Pipeline> {
-        Pipeline::new(
+        Pipeline::with_novelty(
             &self.layout,
             self.window_model(),
             self.class_names.clone(),
-            self.detector.clone(),
+            Novelty::new(self.detector.clone(), self.stats.clone())?,
             &self.cluster,
             &self.config.pipeline,
         )
@@ -201,6 +208,8 @@ pub struct ReplayOptions {
     /// Keep each frame's feature vector (for ACC_OOD and the t-SNE plot; only for labelled
     /// frames).
     pub keep_features: bool,
+    /// Keep each labelled frame's logits (for calibration).
+    pub keep_logits: bool,
     /// Show a progress bar on stderr (hidden when stderr is not a terminal).
     pub progress: bool,
 }
@@ -244,6 +253,8 @@ pub struct SequenceResult {
     /// Feature vectors of the labelled frames when kept (`[n, feat_dim]`, in frame order;
     /// unlabelled frames have none), else empty.
     pub features: Vec<f32>,
+    /// Logits of the labelled frames when kept (`[n, K]`, like `features`), else empty.
+    pub logits: Vec<f32>,
     /// Closed segments published.
     pub segments: usize,
     /// `/owas/actions` messages published.
@@ -525,6 +536,7 @@ pub fn replay_bag(
         split,
         frames: Vec::new(),
         features: Vec::new(),
+        logits: Vec::new(),
         segments: 0,
         action_messages: 0,
         rejects: RejectCounts::default(),
@@ -537,6 +549,7 @@ pub fn replay_bag(
     // Features of all frames until the labels are matched at the end; only then is it known
     // which frames are labelled.
     let mut feats: Vec<Vec<f32>> = Vec::new();
+    let mut logit_rows: Vec<Vec<f32>> = Vec::new();
     let mut first_index: Option<u64> = None;
     let mut last_log = 0u64;
 
@@ -544,7 +557,8 @@ pub fn replay_bag(
                     log_ns: u64,
                     out: &mut Option<Output>,
                     res: &mut SequenceResult,
-                    feats: &mut Vec<Vec<f32>>|
+                    feats: &mut Vec<Vec<f32>>,
+                    logit_rows: &mut Vec<Vec<f32>>|
      -> Result<()> {
         if decided.is_empty() {
             return Ok(());
@@ -566,6 +580,9 @@ pub fn replay_bag(
             res.frames.push(row_of(&d, first));
             if opts.keep_features {
                 feats.push(d.feat);
+            }
+            if opts.keep_logits {
+                logit_rows.push(d.logits);
             }
         }
         Ok(())
@@ -611,7 +628,7 @@ pub fn replay_bag(
                 Vec::new()
             }
         };
-        emit(decided, t, &mut out, &mut res, &mut feats)?;
+        emit(decided, t, &mut out, &mut res, &mut feats, &mut logit_rows)?;
     }
     res.out_of_order_messages = ordered.late;
     if res.out_of_order_messages > 0 {
@@ -622,7 +639,14 @@ pub fn replay_bag(
         );
     }
     let decided = pipeline.flush()?;
-    emit(decided, last_log, &mut out, &mut res, &mut feats)?;
+    emit(
+        decided,
+        last_log,
+        &mut out,
+        &mut res,
+        &mut feats,
+        &mut logit_rows,
+    )?;
     res.rejects = pipeline.rejects().clone();
     // The window and the sync restart for the next bag; nothing is pending after the flush.
     let rest = pipeline.new_stream()?;
@@ -646,6 +670,13 @@ pub fn replay_bag(
         for (f, v) in res.frames.iter().zip(&feats) {
             if f.truth >= 0 {
                 res.features.extend_from_slice(v);
+            }
+        }
+    }
+    if opts.keep_logits && res.has_truth() {
+        for (f, v) in res.frames.iter().zip(&logit_rows) {
+            if f.truth >= 0 {
+                res.logits.extend_from_slice(v);
             }
         }
     }

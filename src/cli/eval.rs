@@ -84,6 +84,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let opts = ReplayOptions {
         out_dir: None,
         keep_features: true,
+        keep_logits: false,
         progress: true,
     };
     let results = replay_bags(&rt, &bags, &opts)?;

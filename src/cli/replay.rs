@@ -64,6 +64,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let opts = ReplayOptions {
         out_dir: Some(args.out.clone()),
         keep_features: true,
+        keep_logits: false,
         progress: true,
     };
     let results = replay_bags(&rt, &bags, &opts)?;

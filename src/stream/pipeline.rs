@@ -20,8 +20,9 @@
 //! last inference on the current window and decides every frame still pending, whatever its
 //! context.
 //!
-//! A decision reads the frame's column of logits with [`score_frame`] under the detector's
-//! score kind; known frames get the model class (label id = index among the known classes),
+//! A decision reads the frame's columns of logits and features with [`Novelty::score`] under
+//! the detector's score kind (logit scores, or feature scores against the model's feature
+//! statistics); known frames get the model class (label id = index among the known classes),
 //! novel frames get a pseudo-class from the [`StreamingClusterer`] fed with their feature
 //! column, in frame order (label id = number of known classes + pseudo-class, name
 //! `novel-<j>`). Everything is a function of the input messages and the seeds, so the same
@@ -34,7 +35,8 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::msg::{ActionSegmentation, FrameAction, Header, Objects, Skeleton};
-use crate::openworld::{score_frame, ClusterConfig, NoveltyDetector, StreamingClusterer};
+use crate::novelty::Novelty;
+use crate::openworld::{ClusterConfig, NoveltyDetector, StreamingClusterer};
 
 use super::sync::{Frame, FrameAssembler, RejectCounts, StreamInput, SyncConfig};
 
@@ -130,7 +132,7 @@ pub struct Pipeline {
     assembler: FrameAssembler,
     model: Box<dyn WindowModel + Send>,
     class_names: Vec<String>,
-    detector: NoveltyDetector,
+    novelty: Novelty,
     clusterer: StreamingClusterer,
     num_nodes: usize,
     window: VecDeque<Frame>,
@@ -144,7 +146,7 @@ pub struct Pipeline {
 
 impl Pipeline {
     /// A pipeline for `layout` around `model`, whose known classes are named `class_names`
-    /// (in model order).
+    /// (in model order), with a logit-based novelty score.
     pub fn new(
         layout: &Layout,
         model: Box<dyn WindowModel + Send>,
@@ -153,7 +155,29 @@ impl Pipeline {
         cluster: &ClusterConfig,
         cfg: &PipelineConfig,
     ) -> Result<Self> {
+        let novelty = Novelty::new(detector, None)?;
+        Self::with_novelty(layout, model, class_names, novelty, cluster, cfg)
+    }
+
+    /// [`Pipeline::new`] with any novelty rule, feature-based ones included.
+    pub fn with_novelty(
+        layout: &Layout,
+        model: Box<dyn WindowModel + Send>,
+        class_names: Vec<String>,
+        novelty: Novelty,
+        cluster: &ClusterConfig,
+        cfg: &PipelineConfig,
+    ) -> Result<Self> {
         cfg.validate()?;
+        if let Some(st) = novelty.stats() {
+            if st.dim() != model.feat_dim() {
+                return Err(Error::Config(format!(
+                    "feature statistics of dimension {} for a model with {} feature channels",
+                    st.dim(),
+                    model.feat_dim()
+                )));
+            }
+        }
         if class_names.len() != model.num_classes() {
             return Err(Error::Config(format!(
                 "{} class names for a model with {} classes",
@@ -174,7 +198,7 @@ impl Pipeline {
             cfg: cfg.clone(),
             model,
             class_names,
-            detector,
+            novelty,
             next_decide: 0,
             since_inference: 0,
             stats: PipelineStats::default(),
@@ -357,8 +381,8 @@ impl Pipeline {
             let logits: Vec<f32> = (0..k).map(|c| y.logits[c * t_pad + col]).collect();
             let feat: Vec<f32> = (0..cd).map(|c| y.feat[c * t_pad + col]).collect();
             let stamp = self.window[col].stamp;
-            let s = score_frame(&logits, self.detector.kind);
-            let action = if self.detector.is_novel(&s) {
+            let s = self.novelty.score(&logits, &feat);
+            let action = if self.novelty.is_novel(&s) {
                 let j = self.clusterer.assign(&feat);
                 FrameAction {
                     stamp,

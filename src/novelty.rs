@@ -1,0 +1,806 @@
+//! Novelty scores on the decoder features, and their calibration.
+//!
+//! [`FeatureStats`] holds eval-mode statistics of `feat` (the decoder map averaged over
+//! nodes) measured at the frame positions the online [`crate::stream::Pipeline`] decides:
+//! per-class means, the whitening map of the shared (pooled within-class) covariance, and a
+//! bounded, evenly spaced subsample of L2-normalised training features for k-NN. A model file
+//! stores them as `novelty.*` tensors and describes them in [`FeatureStatsInfo`].
+//!
+//! [`Novelty`] is the one scoring rule every consumer (node, replay, evaluation) goes through:
+//! a [`NoveltyDetector`] (score kind and threshold) plus the statistics the kind needs.
+//!
+//! [`calibrate`] fits the statistics on training frames, calibrates a threshold for every score
+//! on validation in-distribution frames, and picks the default score on validation. Validation
+//! has no novel classes, so the choice uses *held-out known classes*: for each known class h,
+//! h is removed from what the scores know (its logit from the softmax / energy, its mean and
+//! scatter from the Mahalanobis statistics, its samples from the k-NN bank) and the score's
+//! AUROC of telling h's validation frames from the others' is measured. The network itself
+//! saw h in training, which favours no score family over another: each loses exactly its own
+//! knowledge of h. The default is the fallback score (the paper's `max_softmax` unless
+//! configured otherwise) unless another score's mean AUROC beats it by at least
+//! [`SELECTION_MARGIN`] points.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::openworld::{score_frame, FrameScore, NoveltyDetector, ScoreKind};
+
+/// Neighbour whose distance is the k-NN score, when nothing else is configured.
+pub const DEFAULT_KNN_K: usize = 10;
+/// Training features kept for k-NN at most.
+pub const DEFAULT_BANK_SIZE: usize = 2048;
+/// Ridge added to the shared covariance, relative to its mean diagonal: decoder features pass
+/// a ReLU, so some channels are (nearly) constant and the plain estimate is singular.
+pub const DEFAULT_RIDGE: f64 = 1e-3;
+/// AUROC points by which a score must beat the fallback to become the default.
+pub const SELECTION_MARGIN: f64 = 2.0;
+/// Validation frames the held-out-class selection scores at most (evenly spaced).
+pub const SELECTION_MAX_FRAMES: usize = 8000;
+
+const MEANS: &str = "novelty.means";
+const WHITEN: &str = "novelty.whiten";
+const BANK: &str = "novelty.bank";
+
+/// Whether a tensor name belongs to the feature statistics.
+pub fn is_stats_tensor(name: &str) -> bool {
+    name.starts_with("novelty.")
+}
+
+/// Feature statistics for the feature-based scores (see the module docs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureStats {
+    dim: usize,
+    /// Class means `[K, D]`.
+    means: Vec<f32>,
+    /// `L⁻¹` for the Cholesky factor `L` of the shared covariance, `[D, D]` row-major.
+    whiten: Vec<f32>,
+    /// Whitened class means `[K, D]`.
+    wmeans: Vec<f32>,
+    /// Unit-norm training features `[M, D]`.
+    bank: Vec<f32>,
+    knn_k: usize,
+}
+
+impl FeatureStats {
+    /// Feature dimension D.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Number of class means.
+    pub fn num_classes(&self) -> usize {
+        self.means.len() / self.dim
+    }
+
+    /// Stored k-NN features.
+    pub fn bank_len(&self) -> usize {
+        self.bank.len() / self.dim
+    }
+
+    /// The k of the k-NN score.
+    pub fn knn_k(&self) -> usize {
+        self.knn_k
+    }
+
+    /// Class means `[K, D]`, row-major.
+    pub fn means(&self) -> &[f32] {
+        &self.means
+    }
+
+    fn whitened(&self, feat: &[f32]) -> Vec<f64> {
+        let d = self.dim;
+        (0..d)
+            .map(|i| {
+                // L⁻¹ is lower triangular.
+                self.whiten[i * d..i * d + i + 1]
+                    .iter()
+                    .zip(feat)
+                    .map(|(&w, &x)| w as f64 * x as f64)
+                    .sum()
+            })
+            .collect()
+    }
+
+    /// Squared Mahalanobis distance to the nearest class mean; NaN for a feature of the
+    /// wrong length.
+    pub fn mahalanobis(&self, feat: &[f32]) -> f32 {
+        if feat.len() != self.dim {
+            return f32::NAN;
+        }
+        let z = self.whitened(feat);
+        self.wmeans
+            .chunks_exact(self.dim)
+            .map(|m| {
+                z.iter()
+                    .zip(m)
+                    .map(|(&a, &b)| (a - b as f64).powi(2))
+                    .sum::<f64>()
+            })
+            .fold(f64::INFINITY, f64::min) as f32
+    }
+
+    /// Euclidean distance of the unit-norm feature to its k-th nearest bank feature; NaN for
+    /// a feature of the wrong length.
+    pub fn knn(&self, feat: &[f32]) -> f32 {
+        if feat.len() != self.dim || self.bank.is_empty() {
+            return f32::NAN;
+        }
+        let z = unit(feat);
+        let mut d: Vec<f32> = self
+            .bank
+            .chunks_exact(self.dim)
+            .map(|b| z.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>())
+            .collect();
+        let k = self.knn_k.clamp(1, d.len()) - 1;
+        let (_, kth, _) = d.select_nth_unstable_by(k, f32::total_cmp);
+        kth.max(0.0).sqrt()
+    }
+
+    /// The statistics as named tensors for a model file.
+    pub fn tensors(&self) -> Result<Vec<(String, Tensor)>> {
+        let (k, d, m) = (self.num_classes(), self.dim, self.bank_len());
+        let dev = Device::Cpu;
+        Ok(vec![
+            (
+                MEANS.into(),
+                Tensor::from_vec(self.means.clone(), (k, d), &dev)?,
+            ),
+            (
+                WHITEN.into(),
+                Tensor::from_vec(self.whiten.clone(), (d, d), &dev)?,
+            ),
+            (
+                BANK.into(),
+                Tensor::from_vec(self.bank.clone(), (m, d), &dev)?,
+            ),
+        ])
+    }
+
+    /// Reads the statistics back from a model file's tensors.
+    pub fn from_tensors(tensors: &HashMap<String, Tensor>, knn_k: usize) -> Result<Self> {
+        let get = |name: &str| -> Result<Tensor> {
+            tensors
+                .get(name)
+                .cloned()
+                .ok_or_else(|| Error::Input(format!("feature statistics: no tensor `{name}`")))
+        };
+        let (means, whiten, bank) = (get(MEANS)?, get(WHITEN)?, get(BANK)?);
+        let (k, d) = means.dims2()?;
+        let (m, d2) = bank.dims2()?;
+        if whiten.dims2()? != (d, d) || d2 != d || d == 0 || k == 0 {
+            return Err(Error::Input(format!(
+                "feature statistics of inconsistent shapes: means {:?}, whiten {:?}, bank {:?}",
+                means.dims(),
+                whiten.dims(),
+                bank.dims()
+            )));
+        }
+        let flat = |t: Tensor| -> Result<Vec<f32>> {
+            Ok(t.to_dtype(candle_core::DType::F32)?
+                .flatten_all()?
+                .to_vec1::<f32>()?)
+        };
+        let (means, whiten, bank) = (flat(means)?, flat(whiten)?, flat(bank)?);
+        if means
+            .iter()
+            .chain(&whiten)
+            .chain(&bank)
+            .any(|v| !v.is_finite())
+        {
+            return Err(Error::Input("non-finite feature statistics".into()));
+        }
+        let _ = m;
+        Ok(Self::assemble(d, means, whiten, bank, knn_k))
+    }
+
+    fn assemble(
+        dim: usize,
+        means: Vec<f32>,
+        whiten: Vec<f32>,
+        bank: Vec<f32>,
+        knn_k: usize,
+    ) -> Self {
+        let mut s = FeatureStats {
+            dim,
+            means,
+            whiten,
+            wmeans: Vec::new(),
+            bank,
+            knn_k: knn_k.max(1),
+        };
+        s.wmeans = s
+            .means
+            .chunks_exact(dim)
+            .flat_map(|m| s.whitened(m).into_iter().map(|v| v as f32))
+            .collect();
+        s
+    }
+}
+
+fn unit(x: &[f32]) -> Vec<f32> {
+    let n = x.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if n > 0.0 {
+        x.iter().map(|v| v / n).collect()
+    } else {
+        vec![0.0; x.len()]
+    }
+}
+
+/// What a model file says about its feature statistics (metadata next to the tensors).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeatureStatsInfo {
+    /// Feature dimension.
+    pub dim: usize,
+    /// Training frames per class behind the means and the covariance (model class order).
+    pub frames_per_class: Vec<usize>,
+    /// Training features stored for k-NN.
+    pub bank: usize,
+    /// The k of the k-NN score.
+    pub knn_k: usize,
+    /// Ridge on the shared covariance, relative to its mean diagonal.
+    pub ridge: f64,
+    /// Pipeline window, hop and lookahead whose decided frames were measured.
+    pub window: usize,
+    pub hop: usize,
+    pub lookahead: usize,
+}
+
+/// Held-out-class validation figure of one score.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScoreAuroc {
+    pub score: ScoreKind,
+    /// Mean over held-out classes of the AUROC (percent) of telling the held-out class's
+    /// validation frames from the other classes' frames.
+    pub auroc: f64,
+}
+
+/// How the default score was chosen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScoreSelection {
+    /// The score chosen as default.
+    pub chosen: ScoreKind,
+    /// The score kept unless another beats it by `margin`.
+    pub fallback: ScoreKind,
+    /// AUROC points needed to replace the fallback.
+    pub margin: f64,
+    /// Classes held out one at a time (model class indices).
+    pub held_out: Vec<usize>,
+    /// Validation frames scored per held-out class.
+    pub frames: usize,
+    /// Every score's figure.
+    pub aurocs: Vec<ScoreAuroc>,
+}
+
+/// The scoring rule in effect: a detector and the feature statistics its score may need.
+#[derive(Debug, Clone)]
+pub struct Novelty {
+    detector: NoveltyDetector,
+    stats: Option<Arc<FeatureStats>>,
+}
+
+impl Novelty {
+    /// A rule for `detector`; a feature-based score without statistics is an error.
+    pub fn new(detector: NoveltyDetector, stats: Option<Arc<FeatureStats>>) -> Result<Self> {
+        if detector.kind.needs_features() && stats.is_none() {
+            return Err(Error::Config(format!(
+                "novelty score `{}` needs feature statistics, and the model has none (add them \
+                 with `owas calibrate`)",
+                detector.kind.name()
+            )));
+        }
+        Ok(Novelty { detector, stats })
+    }
+
+    /// The detector (score kind and threshold).
+    pub fn detector(&self) -> &NoveltyDetector {
+        &self.detector
+    }
+
+    /// The feature statistics, when the model has them.
+    pub fn stats(&self) -> Option<&FeatureStats> {
+        self.stats.as_deref()
+    }
+
+    /// Scores one frame: class and confidence from the logits, novelty by the detector's kind.
+    pub fn score(&self, logits: &[f32], feat: &[f32]) -> FrameScore {
+        score_with(self.detector.kind, logits, feat, self.stats.as_deref())
+    }
+
+    /// Whether the frame counts as novel.
+    pub fn is_novel(&self, s: &FrameScore) -> bool {
+        self.detector.is_novel(s)
+    }
+}
+
+/// Scores one frame under `kind`; a feature score without statistics gives NaN novelty.
+pub fn score_with(
+    kind: ScoreKind,
+    logits: &[f32],
+    feat: &[f32],
+    stats: Option<&FeatureStats>,
+) -> FrameScore {
+    let mut s = score_frame(logits, kind);
+    match (kind, stats) {
+        (ScoreKind::Mahalanobis, Some(st)) => s.novelty = st.mahalanobis(feat),
+        (ScoreKind::Knn, Some(st)) => s.novelty = st.knn(feat),
+        (k, None) if k.needs_features() => s.novelty = f32::NAN,
+        _ => {}
+    }
+    s
+}
+
+/// Labelled frames for calibration: features `[n, D]`, logits `[n, K]`, model classes.
+#[derive(Debug, Clone, Default)]
+pub struct Frames {
+    pub feats: Vec<f32>,
+    pub logits: Vec<f32>,
+    pub labels: Vec<usize>,
+}
+
+impl Frames {
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+
+    /// True without frames.
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+
+    fn check(&self, dim: usize, k: usize, what: &str) -> Result<()> {
+        let n = self.len();
+        if self.feats.len() != n * dim || self.logits.len() != n * k {
+            return Err(Error::Input(format!(
+                "{what}: {} feature values and {} logits for {n} frames of dimension {dim} and \
+                 {k} classes",
+                self.feats.len(),
+                self.logits.len()
+            )));
+        }
+        if let Some(y) = self.labels.iter().find(|&&y| y >= k) {
+            return Err(Error::Input(format!("{what}: class {y} of {k}")));
+        }
+        if self
+            .feats
+            .iter()
+            .chain(&self.logits)
+            .any(|v| !v.is_finite())
+        {
+            return Err(Error::Input(format!("{what}: non-finite feature or logit")));
+        }
+        Ok(())
+    }
+}
+
+/// Settings of [`calibrate`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationOptions {
+    /// Share of validation ID frames every threshold keeps known.
+    pub target_id_recall: f64,
+    /// Default score unless another separates held-out classes clearly better.
+    pub fallback: ScoreKind,
+    /// k-NN bank size at most.
+    pub bank: usize,
+    /// The k of the k-NN score.
+    pub knn_k: usize,
+    /// Covariance ridge (relative).
+    pub ridge: f64,
+}
+
+impl Default for CalibrationOptions {
+    fn default() -> Self {
+        CalibrationOptions {
+            target_id_recall: crate::openworld::DEFAULT_TARGET_ID_RECALL,
+            fallback: ScoreKind::MaxSoftmax,
+            bank: DEFAULT_BANK_SIZE,
+            knn_k: DEFAULT_KNN_K,
+            ridge: DEFAULT_RIDGE,
+        }
+    }
+}
+
+/// What [`calibrate`] produced.
+#[derive(Debug, Clone)]
+pub struct Calibration {
+    pub stats: FeatureStats,
+    /// Per-class training frame counts, bank size, k and ridge (the pipeline regime is left
+    /// for the caller to fill in).
+    pub info: FeatureStatsInfo,
+    /// A threshold for every score at the target recall.
+    pub thresholds: Vec<NoveltyDetector>,
+    pub selection: ScoreSelection,
+    /// The default detector: the chosen score with its threshold.
+    pub default: NoveltyDetector,
+}
+
+/// Per-class moments of training features, from which statistics without any one class
+/// follow without another pass over the data.
+struct Moments {
+    dim: usize,
+    counts: Vec<usize>,
+    sums: Vec<Vec<f64>>,
+    /// Σ f fᵀ per class.
+    outer: Vec<DMatrix<f64>>,
+}
+
+impl Moments {
+    fn new(frames: &Frames, k: usize, dim: usize) -> Self {
+        let mut by_class: Vec<Vec<usize>> = vec![Vec::new(); k];
+        for (i, &y) in frames.labels.iter().enumerate() {
+            by_class[y].push(i);
+        }
+        let mut m = Moments {
+            dim,
+            counts: by_class.iter().map(Vec::len).collect(),
+            sums: Vec::with_capacity(k),
+            outer: Vec::with_capacity(k),
+        };
+        for idx in &by_class {
+            let x = DMatrix::<f64>::from_fn(idx.len(), dim, |r, c| {
+                frames.feats[idx[r] * dim + c] as f64
+            });
+            m.sums
+                .push((0..dim).map(|c| x.column(c).iter().sum()).collect());
+            m.outer.push(x.transpose() * &x);
+        }
+        m
+    }
+
+    /// Means of the kept classes and the whitening map of their pooled covariance.
+    fn fit(&self, keep: &[usize], ridge: f64) -> Result<(Vec<f32>, Vec<f32>)> {
+        let d = self.dim;
+        let mut scatter = DMatrix::<f64>::zeros(d, d);
+        let mut means = Vec::with_capacity(keep.len() * d);
+        let mut n = 0usize;
+        for &c in keep {
+            let nc = self.counts[c];
+            if nc == 0 {
+                return Err(Error::Input(format!("no training frame of class {c}")));
+            }
+            let mu: Vec<f64> = self.sums[c].iter().map(|s| s / nc as f64).collect();
+            let mu_v = nalgebra::DVector::from_vec(mu.clone());
+            scatter += &self.outer[c] - (&mu_v * mu_v.transpose()) * nc as f64;
+            means.extend(mu.iter().map(|&v| v as f32));
+            n += nc;
+        }
+        let dof = n.saturating_sub(keep.len()).max(1) as f64;
+        let mut cov = scatter / dof;
+        let mean_diag = cov.diagonal().iter().sum::<f64>() / d as f64;
+        // A floor keeps an all-constant feature map (a dead model) invertible too.
+        let lambda = ridge * mean_diag.max(0.0) + 1e-12;
+        for i in 0..d {
+            cov[(i, i)] += lambda;
+        }
+        let chol = cov.cholesky().ok_or_else(|| {
+            Error::Other("shared feature covariance is not positive definite".into())
+        })?;
+        let l_inv = chol
+            .l()
+            .solve_lower_triangular(&DMatrix::<f64>::identity(d, d))
+            .ok_or_else(|| Error::Other("singular Cholesky factor".into()))?;
+        let whiten = (0..d)
+            .flat_map(|r| (0..d).map(move |c| (r, c)))
+            .map(|(r, c)| l_inv[(r, c)] as f32)
+            .collect();
+        Ok((means, whiten))
+    }
+}
+
+/// Evenly spaced unit-norm training features with their classes, at most `max` of them.
+fn bank_of(frames: &Frames, dim: usize, max: usize) -> (Vec<f32>, Vec<usize>) {
+    let n = frames.len();
+    let m = n.min(max.max(1));
+    let mut bank = Vec::with_capacity(m * dim);
+    let mut labels = Vec::with_capacity(m);
+    for j in 0..m {
+        let i = j * n / m;
+        bank.extend(unit(&frames.feats[i * dim..(i + 1) * dim]));
+        labels.push(frames.labels[i]);
+    }
+    (bank, labels)
+}
+
+/// Fits the statistics on `train`, calibrates a threshold per score on `val` and picks the
+/// default score (see the module docs). Both sets are frames as the pipeline decides them.
+pub fn calibrate(
+    train: &Frames,
+    val: &Frames,
+    dim: usize,
+    k: usize,
+    opts: &CalibrationOptions,
+) -> Result<Calibration> {
+    train.check(dim, k, "training frames")?;
+    val.check(dim, k, "validation frames")?;
+    if train.is_empty() || val.is_empty() {
+        return Err(Error::Input(format!(
+            "calibration needs training and validation frames ({} and {})",
+            train.len(),
+            val.len()
+        )));
+    }
+    let moments = Moments::new(train, k, dim);
+    let present: Vec<usize> = (0..k).filter(|&c| moments.counts[c] > 0).collect();
+    if present.len() < k {
+        tracing::warn!(
+            missing = k - present.len(),
+            "some classes have no training frame: the feature scores measure distance to the others"
+        );
+    }
+    let (means, whiten) = moments.fit(&present, opts.ridge)?;
+    let (bank, bank_labels) = bank_of(train, dim, opts.bank);
+    let stats = FeatureStats::assemble(dim, means, whiten, bank.clone(), opts.knn_k);
+
+    // Thresholds on every validation ID frame, full statistics.
+    let mut thresholds = Vec::new();
+    for kind in ScoreKind::ALL {
+        let scores: Vec<f32> = (0..val.len())
+            .map(|i| {
+                score_with(
+                    kind,
+                    &val.logits[i * k..(i + 1) * k],
+                    &val.feats[i * dim..(i + 1) * dim],
+                    Some(&stats),
+                )
+                .novelty
+            })
+            .collect();
+        thresholds.push(NoveltyDetector::calibrate(
+            kind,
+            &scores,
+            opts.target_id_recall,
+        )?);
+    }
+
+    let selection = select(&moments, &present, val, &bank, &bank_labels, dim, k, opts)?;
+    let default = thresholds
+        .iter()
+        .find(|d| d.kind == selection.chosen)
+        .cloned()
+        .ok_or_else(|| Error::Other("chosen score has no threshold".into()))?;
+    let info = FeatureStatsInfo {
+        dim,
+        frames_per_class: moments.counts.clone(),
+        bank: stats.bank_len(),
+        knn_k: stats.knn_k(),
+        ridge: opts.ridge,
+        window: 0,
+        hop: 0,
+        lookahead: 0,
+    };
+    Ok(Calibration {
+        stats,
+        info,
+        thresholds,
+        selection,
+        default,
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn select(
+    moments: &Moments,
+    present: &[usize],
+    val: &Frames,
+    bank: &[f32],
+    bank_labels: &[usize],
+    dim: usize,
+    k: usize,
+    opts: &CalibrationOptions,
+) -> Result<ScoreSelection> {
+    let n = val.len();
+    let m = n.min(SELECTION_MAX_FRAMES);
+    let rows: Vec<usize> = (0..m).map(|j| j * n / m).collect();
+    let mut sums = vec![0f64; ScoreKind::ALL.len()];
+    let mut held_out = Vec::new();
+    for &h in present {
+        let pos: Vec<bool> = rows.iter().map(|&i| val.labels[i] == h).collect();
+        let npos = pos.iter().filter(|&&p| p).count();
+        if npos == 0 || npos == pos.len() || present.len() < 2 {
+            continue;
+        }
+        let keep: Vec<usize> = present.iter().copied().filter(|&c| c != h).collect();
+        let (means, whiten) = moments.fit(&keep, opts.ridge)?;
+        let (b, _): (Vec<&[f32]>, Vec<usize>) = bank
+            .chunks_exact(dim)
+            .zip(bank_labels)
+            .filter(|(_, &y)| y != h)
+            .map(|(row, &y)| (row, y))
+            .unzip();
+        if b.is_empty() {
+            continue;
+        }
+        let stats = FeatureStats::assemble(dim, means, whiten, b.concat(), opts.knn_k);
+        let logit_keep: Vec<usize> = (0..k).filter(|&c| c != h).collect();
+        for (s, kind) in ScoreKind::ALL.into_iter().enumerate() {
+            let scores: Vec<f32> = rows
+                .iter()
+                .map(|&i| {
+                    let row = &val.logits[i * k..(i + 1) * k];
+                    let lg: Vec<f32> = logit_keep.iter().map(|&c| row[c]).collect();
+                    score_with(kind, &lg, &val.feats[i * dim..(i + 1) * dim], Some(&stats)).novelty
+                })
+                .collect();
+            sums[s] += crate::metrics::auroc(&pos, &scores)?;
+        }
+        held_out.push(h);
+    }
+    let aurocs: Vec<ScoreAuroc> = ScoreKind::ALL
+        .into_iter()
+        .zip(&sums)
+        .map(|(score, &s)| ScoreAuroc {
+            score,
+            auroc: if held_out.is_empty() {
+                f64::NAN
+            } else {
+                s / held_out.len() as f64
+            },
+        })
+        .collect();
+    let of = |kind: ScoreKind| {
+        aurocs
+            .iter()
+            .find(|a| a.score == kind)
+            .map_or(f64::NAN, |a| a.auroc)
+    };
+    let base = of(opts.fallback);
+    let best = aurocs
+        .iter()
+        .filter(|a| a.auroc.is_finite())
+        .max_by(|a, b| a.auroc.total_cmp(&b.auroc));
+    let chosen = match best {
+        Some(b) if b.score != opts.fallback && b.auroc >= base + SELECTION_MARGIN => b.score,
+        _ => opts.fallback,
+    };
+    tracing::info!(
+        chosen = chosen.name(),
+        held_out = held_out.len(),
+        "novelty score chosen on validation: {}",
+        aurocs
+            .iter()
+            .map(|a| format!("{} {:.2}", a.score.name(), a.auroc))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(ScoreSelection {
+        chosen,
+        fallback: opts.fallback,
+        margin: SELECTION_MARGIN,
+        held_out,
+        frames: m,
+        aurocs,
+    })
+}
+
+/// Labelled frames of bags as the runtime's pipeline decides them, with model classes
+/// (unlabelled and novel-class frames left out).
+pub fn decided_frames(rt: &crate::replay::Runtime, bags: &[std::path::PathBuf]) -> Result<Frames> {
+    let opts = crate::replay::ReplayOptions {
+        out_dir: None,
+        keep_features: true,
+        keep_logits: true,
+        progress: false,
+    };
+    let k = rt.class_names.len();
+    let dim = rt.meta.model.feat_dim();
+    let mut out = Frames::default();
+    for r in crate::replay::replay_bags(rt, bags, &opts)? {
+        let labelled = r.frames.iter().filter(|f| f.truth >= 0);
+        for (j, f) in labelled.enumerate() {
+            let Some(c) = rt.classes.known.iter().position(|&c| c as i64 == f.truth) else {
+                continue;
+            };
+            out.feats
+                .extend_from_slice(&r.features[j * dim..(j + 1) * dim]);
+            out.logits.extend_from_slice(&r.logits[j * k..(j + 1) * k]);
+            out.labels.push(c);
+        }
+    }
+    Ok(out)
+}
+
+/// Adds feature statistics, per-score thresholds and the chosen default score to the model
+/// at `model`, measured through the pipeline of `config` on `train` and `val` bags, and writes
+/// the result to `out` (which may be `model`). The weights are not changed.
+pub fn calibrate_model_file(
+    model: &Path,
+    out: &Path,
+    train: &[std::path::PathBuf],
+    val: &[std::path::PathBuf],
+    config: &crate::config::RuntimeConfig,
+    opts: &CalibrationOptions,
+) -> Result<Calibration> {
+    let mut cfg = config.clone();
+    // Collection flags nothing novel: 1 − max softmax never exceeds 1.
+    cfg.novelty.score = Some(ScoreKind::MaxSoftmax);
+    cfg.novelty.threshold = Some(1.0);
+    let rt = crate::replay::Runtime::load(&cfg, Some(model))?;
+    let train_frames = decided_frames(&rt, train)?;
+    let val_frames = decided_frames(&rt, val)?;
+    tracing::info!(
+        train = train_frames.len(),
+        val = val_frames.len(),
+        "decided frames for the feature statistics"
+    );
+    let k = rt.class_names.len();
+    let dim = rt.meta.model.feat_dim();
+    let mut cal = calibrate(&train_frames, &val_frames, dim, k, opts)?;
+    cal.info.window = cfg.pipeline.window;
+    cal.info.hop = cfg.pipeline.hop;
+    cal.info.lookahead = cfg.pipeline.lookahead;
+    let loaded = crate::checkpoint::load(model, &Device::Cpu)?;
+    let mut meta = loaded.meta;
+    meta.feature_stats = Some(cal.info.clone());
+    meta.thresholds = cal.thresholds.clone();
+    meta.score_selection = Some(cal.selection.clone());
+    meta.novelty = Some(cal.default.clone());
+    meta.calibration_recall = Some(opts.target_id_recall);
+    let extra: Vec<(String, Tensor)> = loaded.extra.into_iter().collect();
+    crate::checkpoint::save_with_stats(out, &loaded.model, &meta, Some(&cal.stats), &extra)?;
+    Ok(cal)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two well separated Gaussian classes in 3-D.
+    fn frames(n: usize, seed: u64) -> Frames {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let g = Normal::new(0.0f32, 1.0).unwrap();
+        let mut f = Frames::default();
+        for i in 0..n {
+            let c = i % 2;
+            let mu = if c == 0 {
+                [5.0, 0.0, 0.0]
+            } else {
+                [0.0, 5.0, 0.0]
+            };
+            for m in mu {
+                f.feats.push(m + g.sample(&mut rng));
+            }
+            f.logits
+                .extend(if c == 0 { [3.0, -3.0] } else { [-3.0, 3.0] });
+            f.labels.push(c);
+        }
+        f
+    }
+
+    #[test]
+    fn mahalanobis_and_knn_grow_away_from_the_data() {
+        let train = frames(400, 1);
+        let val = frames(200, 2);
+        let cal = calibrate(&train, &val, 3, 2, &CalibrationOptions::default()).unwrap();
+        let s = &cal.stats;
+        let near = s.mahalanobis(&[5.0, 0.0, 0.0]);
+        let far = s.mahalanobis(&[5.0, 0.0, 9.0]);
+        assert!(near < 1.0 && far > 50.0, "{near} {far}");
+        assert!(s.knn(&[5.0, 0.1, 0.0]) < s.knn(&[0.0, 0.0, 5.0]));
+        assert_eq!(cal.thresholds.len(), ScoreKind::ALL.len());
+        // Round trip through tensors.
+        let t: HashMap<String, Tensor> = s.tensors().unwrap().into_iter().collect();
+        let back = FeatureStats::from_tensors(&t, s.knn_k()).unwrap();
+        assert_eq!(&back, s);
+        assert!(s.mahalanobis(&[1.0]).is_nan());
+    }
+
+    #[test]
+    fn feature_score_without_statistics_is_refused() {
+        let d = NoveltyDetector {
+            kind: ScoreKind::Knn,
+            threshold: 0.5,
+        };
+        assert!(Novelty::new(d, None).is_err());
+    }
+}
