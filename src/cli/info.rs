@@ -61,14 +61,48 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("novel classes: {}", meta.novel_classes.join(", "));
     match &meta.novelty {
         Some(d) => println!(
-            "novelty:       {:?} > {:.4} is novel{}",
-            d.kind,
+            "novelty:       {} > {:.4} is novel (default){}",
+            d.kind.name(),
             d.threshold,
             meta.calibration_recall
                 .map(|r| format!(" (calibrated for {:.0}% ID recall)", 100.0 * r))
                 .unwrap_or_default()
         ),
         None => println!("novelty:       not calibrated"),
+    }
+    for d in meta
+        .thresholds
+        .iter()
+        .filter(|d| Some(d.kind) != meta.novelty.as_ref().map(|n| n.kind))
+    {
+        println!("               also {} > {:.4}", d.kind.name(), d.threshold);
+    }
+    match &meta.feature_stats {
+        Some(f) => println!(
+            "feature stats: {} classes ({} training frames), shared covariance over {} \
+             channels, k-NN bank {} (k = {}); decided frames of window {}, hop {}, lookahead {}",
+            f.frames_per_class.len(),
+            f.frames_per_class.iter().sum::<usize>(),
+            f.dim,
+            f.bank,
+            f.knn_k,
+            f.window,
+            f.hop,
+            f.lookahead
+        ),
+        None => println!("feature stats: none (max_softmax, max_logit and energy only)"),
+    }
+    if let Some(sel) = &meta.score_selection {
+        println!(
+            "score choice:  {} on validation, {} held-out classes: {}",
+            sel.chosen.name(),
+            sel.held_out.len(),
+            sel.aurocs
+                .iter()
+                .map(|a| format!("{} {:.2}", a.score.name(), a.auroc))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
     }
     if let Some(t) = &meta.training {
         if let (Some(e), Some(a)) = (t.get("epoch"), t.get("val_acc")) {

@@ -1,6 +1,7 @@
 //! The `owas` command line. One file per subcommand; each has `Args` and `run`.
 
 pub mod bench;
+pub mod calibrate;
 pub mod eval;
 pub mod import;
 pub mod info;
@@ -32,6 +33,8 @@ pub enum Command {
     Train(train::Args),
     /// Run the online pipeline over bags and write outputs (and a report with ground truth).
     Replay(replay::Args),
+    /// Add feature statistics, per-score thresholds and a default score to a model file.
+    Calibrate(calibrate::Args),
     /// The paper's evaluation protocol: closed-set, open-set and OOD tests.
     Eval(eval::Args),
     /// Run the ROS 2 node.
@@ -48,6 +51,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Import(a) => import::run(a),
         Command::Train(a) => train::run(a),
         Command::Replay(a) => replay::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Node(a) => node::run(a),
         Command::Bench(a) => bench::run(a),
