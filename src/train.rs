@@ -152,9 +152,20 @@ impl Default for AugmentConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrationConfig {
+    /// The default score; with `feature_stats`, the fallback that stays default unless
+    /// another score separates held-out validation classes clearly better.
     pub score: ScoreKind,
     /// Fraction of validation ID frames that must stay known.
     pub target_id_recall: f64,
+    /// Measure the decoder-feature statistics of the best model through the online pipeline
+    /// (training bags), calibrate every score and choose the default one on validation
+    /// ([`crate::novelty`]).
+    #[serde(default = "d_true")]
+    pub feature_stats: bool,
+}
+
+fn d_true() -> bool {
+    true
 }
 
 impl Default for CalibrationConfig {
@@ -162,6 +173,7 @@ impl Default for CalibrationConfig {
         Self {
             score: ScoreKind::MaxSoftmax,
             target_id_recall: 0.95,
+            feature_stats: true,
         }
     }
 }
@@ -228,6 +240,9 @@ impl TrainConfig {
             }
         }
         self.model_config()?.validate()?;
+        if self.calibration.score.needs_features() && !self.calibration.feature_stats {
+            return bad("calibration.score needs calibration.feature_stats: true");
+        }
         if self.loss.temporal_clustering {
             let d = match self.loss.tc_on {
                 TcOn::Decoder => self.model_config()?.feat_dim(),
@@ -840,7 +855,7 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         .ok_or_else(|| Error::Other("no epoch was run".into()))?;
     // Calibrate the novelty threshold on validation ID frames with the best model.
     let mut threshold = None;
-    if end_epoch == cfg.optim.epochs {
+    if end_epoch == cfg.optim.epochs && !cfg.calibration.score.needs_features() {
         let loaded = checkpoint::load(&best_path, device)?;
         let (_, id_logits) = validate(&loaded.model, &val, v)?;
         let scores: Vec<f32> = id_logits
@@ -858,6 +873,24 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         checkpoint::save(&best_path, &loaded.model, &meta, &[])?;
         tracing::info!(threshold = det.threshold, kind = ?det.kind, frames = scores.len(), "calibrated novelty threshold");
         threshold = Some(det);
+    }
+    if end_epoch == cfg.optim.epochs && cfg.calibration.feature_stats {
+        let mut rc = crate::config::RuntimeConfig::default();
+        rc.pipeline.sync = cfg.data.sync.clone();
+        let opts = crate::novelty::CalibrationOptions {
+            target_id_recall: cfg.calibration.target_id_recall,
+            fallback: cfg.calibration.score,
+            ..Default::default()
+        };
+        let cal = crate::novelty::calibrate_model_file(
+            &best_path,
+            &best_path,
+            &train_bags,
+            &val_bags,
+            &rc,
+            &opts,
+        )?;
+        threshold = Some(cal.default);
     }
     Ok(TrainSummary {
         best: best_path,

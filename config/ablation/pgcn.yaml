@@ -70,7 +70,14 @@ augment:
   shift: 50.0
 
 calibration:
-  # Novelty score: max_softmax (1 - max probability), max_logit or energy.
+  # Default novelty score: max_softmax (1 - max probability), max_logit, energy,
+  # mahalanobis or knn (feature scores). With feature_stats it is the fallback: another
+  # score becomes the default only if it separates held-out validation classes by at least
+  # 2 AUROC points more (see README, "Novelty scores").
   score: max_softmax
   # Share of validation in-distribution frames that must stay "known".
   target_id_recall: 0.95
+  # After training, measure the decoder-feature statistics of the best model through the
+  # online pipeline on the training bags (class means, shared covariance, k-NN bank),
+  # calibrate a threshold for every score and choose the default one on validation.
+  feature_stats: true
