@@ -113,8 +113,15 @@ fn tiny_run_learns_drops_novel_windows_and_calibrates() {
     let meta = checkpoint::read_meta(&s.best).unwrap();
     assert_eq!(meta.model.classes.len(), 11);
     assert_eq!(meta.novel_classes, vec!["screw", "drink", "wipe"]);
-    let det = meta.novelty.expect("threshold calibrated");
-    assert!(det.threshold > 0.0 && det.threshold < 1.0);
+    let det = meta.novelty.clone().expect("threshold calibrated");
+    // The default score is chosen on validation; max_softmax's threshold is a probability
+    // gap, the others are unbounded but finite.
+    let softmax = meta
+        .detector_for(owas::openworld::ScoreKind::MaxSoftmax)
+        .expect("max_softmax threshold");
+    assert!(softmax.threshold > 0.0 && softmax.threshold < 1.0);
+    assert!(det.threshold.is_finite());
+    assert_eq!(Some(det.kind), meta.score_selection.map(|s| s.chosen));
     assert!(dir.join("run/curves.png").exists() && dir.join("run/metrics.jsonl").exists());
     let lines = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 5);
