@@ -172,7 +172,7 @@ impl FeatureStats {
         };
         let (means, whiten, bank) = (get(MEANS)?, get(WHITEN)?, get(BANK)?);
         let (k, d) = means.dims2()?;
-        let (m, d2) = bank.dims2()?;
+        let (_, d2) = bank.dims2()?;
         if whiten.dims2()? != (d, d) || d2 != d || d == 0 || k == 0 {
             return Err(Error::Input(format!(
                 "feature statistics of inconsistent shapes: means {:?}, whiten {:?}, bank {:?}",
@@ -195,7 +195,6 @@ impl FeatureStats {
         {
             return Err(Error::Input("non-finite feature statistics".into()));
         }
-        let _ = m;
         Ok(Self::assemble(d, means, whiten, bank, knn_k))
     }
 
