@@ -101,9 +101,16 @@ impl AdaptiveGraphConv {
         let ce = self.ce;
         // att_k = θ_kᵀ φ_k contracting channels and time: a matmul with a transposed view of
         // θ_k as [C'·T, V], so that θ is never permuted into a copy.
-        let th = self.theta.forward(x)?.reshape((n, k, ce * t, v))?;
-        let ph = self.phi.forward(x)?.reshape((n, k, ce * t, v))?;
-        let att = (th.transpose(2, 3)?.matmul(&ph)? / (ce * t) as f64)?;
+        let th = self.theta.forward(x)?;
+        let ph = self.phi.forward(x)?;
+        let scale = 1.0 / (ce * t) as f64;
+        let att = if super::ops::available(x) {
+            super::ops::graph_attention(&th, &ph, k, scale)?
+        } else {
+            let th = th.reshape((n, k, ce * t, v))?;
+            let ph = ph.reshape((n, k, ce * t, v))?;
+            (th.transpose(2, 3)?.matmul(&ph)? * scale)?
+        };
         let att = super::nn::sigmoid(&att.broadcast_mul(&self.s.reshape((1, k, 1, 1))?)?)?;
         let adj = att.broadcast_add(&(&self.a + &self.pa)?.unsqueeze(0)?)?; // [N, K, V, V]
         let w = self.w.reshape((self.c_out, k * self.c_in))?;

@@ -92,9 +92,11 @@ impl BatchNorm {
                 x3.broadcast_mul(&scale.reshape((1, c, 1))?)?
                     .broadcast_add(&shift.reshape((1, c, 1))?)?
             }
-            Mode::Train if super::ops::available(&x3) => {
+            Mode::Train if super::ops::available(x) => {
+                // The op takes `[N, C, ...]` as it is: a reshape would add a node whose
+                // gradient candle accumulates into a fresh zero tensor.
                 let (y, st) = super::ops::batch_norm_train(
-                    &x3,
+                    x,
                     &self.weight,
                     &self.bias,
                     BN_EPS,
@@ -104,7 +106,7 @@ impl BatchNorm {
                 let dev = x3.device();
                 let (mean, var) = (Tensor::new(st.mean, dev)?, Tensor::new(st.var, dev)?);
                 self.update_running((n * l) as f64, mean, var)?;
-                return y.reshape(dims);
+                return Ok(y);
             }
             Mode::Train => {
                 let count = (n * l) as f64;

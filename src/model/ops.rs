@@ -738,6 +738,138 @@ pub fn graph_conv(x: &Tensor, adj: &Tensor, w: &Tensor, b: &Tensor) -> Result<Te
 }
 
 // ------------------------------------------------------------------------------------------
+// adaptive graph attention θᵀφ
+
+/// `att[n, k] = scale · θ_kᵀ φ_k`, contracting channels and time, with `θ`, `φ` as
+/// `[N, K·C', T, V]` maps (subset-major channels) and the output `[N, K, V, V]`.
+struct GraphAttentionOp {
+    k: usize,
+    scale: f32,
+}
+
+impl GraphAttentionOp {
+    /// `(N, rows per subset = C'·T, V)`.
+    fn dims(&self, d: &[usize]) -> Result<(usize, usize, usize)> {
+        match d {
+            &[n, kc, t, v] if kc % self.k == 0 => Ok((n, kc / self.k * t, v)),
+            _ => bail!(
+                "graph_attention: expected [N, {}·C', T, V], got {d:?}",
+                self.k
+            ),
+        }
+    }
+}
+
+impl CustomOp2 for GraphAttentionOp {
+    fn name(&self) -> &'static str {
+        "graph-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let th = slice(s1, l1, "graph_attention theta")?;
+        let ph = slice(s2, l2, "graph_attention phi")?;
+        if l1.dims() != l2.dims() {
+            bail!(
+                "graph_attention: theta {:?} and phi {:?} differ",
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        let (n, r, v) = self.dims(l1.dims())?;
+        let (k, vv) = (self.k, v * v);
+        let mut att = vec![0f32; n * k * vv];
+        let par = inner_par(n * k);
+        per_sample(&mut att, n * k, |i, o| {
+            let base = i * r * v;
+            mm(
+                par,
+                (v, v, r),
+                o,
+                rm(0, v),
+                false,
+                th,
+                View {
+                    off: base,
+                    rs: 1,
+                    cs: v,
+                },
+                ph,
+                rm(base, v),
+            );
+            o.iter_mut().for_each(|e| *e *= self.scale);
+        });
+        Ok((CpuStorage::F32(att), Shape::from((n, k, v, v))))
+    }
+
+    fn bwd(
+        &self,
+        th: &Tensor,
+        ph: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, r, v) = self.dims(th.dims())?;
+        let vv = v * v;
+        let par = inner_par(n * self.k);
+        let (gth, gph) = with_data3(th, ph, g, "graph_attention backward", |th, ph, g| {
+            // gθ_k = s·φ_k gᵀ and gφ_k = s·θ_k g, per sample and subset.
+            let mut gth = vec![0f32; th.len()];
+            let mut gph = vec![0f32; ph.len()];
+            gth.par_chunks_mut(r * v)
+                .zip(gph.par_chunks_mut(r * v))
+                .enumerate()
+                .for_each(|(i, (gt, gp))| {
+                    let base = i * r * v;
+                    let gv = View {
+                        off: i * vv,
+                        rs: 1,
+                        cs: v,
+                    };
+                    mm(par, (r, v, v), gt, rm(0, v), false, ph, rm(base, v), g, gv);
+                    mm(
+                        par,
+                        (r, v, v),
+                        gp,
+                        rm(0, v),
+                        false,
+                        th,
+                        rm(base, v),
+                        g,
+                        rm(i * vv, v),
+                    );
+                    gt.iter_mut().for_each(|e| *e *= self.scale);
+                    gp.iter_mut().for_each(|e| *e *= self.scale);
+                });
+            Ok((gth, gph))
+        })?;
+        let dev = th.device();
+        Ok((
+            Some(Tensor::from_vec(gth, th.shape(), dev)?),
+            Some(Tensor::from_vec(gph, ph.shape(), dev)?),
+        ))
+    }
+}
+
+/// The adaptive graph conv's attention logits before the sigmoid: for `θ`, `φ` of shape
+/// `[N, K·C', T, V]`, `att[n, k, u, w] = scale · Σ_{c, t} θ[n, k·C' + c, t, u] φ[n, k·C' + c, t, w]`,
+/// `[N, K, V, V]`.
+pub fn graph_attention(th: &Tensor, ph: &Tensor, k: usize, scale: f64) -> Result<Tensor> {
+    th.contiguous()?.apply_op2(
+        &ph.contiguous()?,
+        GraphAttentionOp {
+            k,
+            scale: scale as f32,
+        },
+    )
+}
+
+// ------------------------------------------------------------------------------------------
 // training-mode BatchNorm
 
 /// Batch statistics of one training-mode BatchNorm: per-channel mean and biased variance.
@@ -759,10 +891,11 @@ struct BnTrainOp {
     stats: Arc<Mutex<Option<BnStats>>>,
 }
 
+/// `(N, C, L)` of a `[N, C, ...]` shape, `L` the product of the trailing dimensions.
 fn bn_dims(d: &[usize]) -> Result<(usize, usize, usize)> {
     match d {
-        &[n, c, l] => Ok((n, c, l)),
-        _ => bail!("batch_norm_train: expected [N, C, L], got {d:?}"),
+        [n, c, rest @ ..] => Ok((*n, *c, rest.iter().product())),
+        _ => bail!("batch_norm_train: expected [N, C, ...], got {d:?}"),
     }
 }
 
@@ -988,7 +1121,7 @@ impl CustomOp3 for BnTrainOp {
     }
 }
 
-/// Training-mode BatchNorm of `x [N, C, L]` with affine `weight`, `bias` (`[C]`), normalising
+/// Training-mode BatchNorm of `x [N, C, ...]` with affine `weight`, `bias` (`[C]`), normalising
 /// with the biased batch variance, then `+ residual` (same shape as `x`) and a ReLU when asked.
 /// Returns the output and the batch statistics.
 pub fn batch_norm_train(
@@ -1008,7 +1141,12 @@ pub fn batch_norm_train(
     let wb = Tensor::stack(&[weight, bias], 0)?;
     let x = x.contiguous()?;
     let y = match residual {
-        Some(r) => x.apply_op3(&wb, &r.reshape(x.shape())?.contiguous()?, op)?,
+        Some(r) if r.dims() == x.dims() => x.apply_op3(&wb, &r.contiguous()?, op)?,
+        Some(r) => bail!(
+            "batch_norm_train: residual {:?} for input {:?}",
+            r.dims(),
+            x.dims()
+        ),
         None => x.apply_op2(&wb, op)?,
     };
     let st = match stats.lock() {
