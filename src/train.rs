@@ -637,6 +637,98 @@ fn init_model(cfg: &TrainConfig, device: &Device) -> Result<Model> {
     Model::init_seeded(&cfg.model_config()?, device, cfg.seed)
 }
 
+/// Wall time of one training epoch, as [`run`] trains it (data loading excluded, no validation).
+#[derive(Debug, Clone)]
+pub struct EpochTiming {
+    /// Training windows in the epoch.
+    pub windows: usize,
+    /// Batches run (all of the epoch's unless capped).
+    pub batches: usize,
+    /// Batches in the whole epoch.
+    pub batches_per_epoch: usize,
+    /// Seconds for the batches run.
+    pub seconds: f64,
+    /// Summed phase times of those batches.
+    pub times: StepTimes,
+}
+
+impl EpochTiming {
+    /// Seconds for the whole epoch, extrapolated from the batches run.
+    pub fn epoch_seconds(&self) -> f64 {
+        self.seconds * self.batches_per_epoch as f64 / self.batches.max(1) as f64
+    }
+}
+
+/// Times the first epoch of `cfg` from a fresh model, through the trainer's own batch step;
+/// `max_batches` caps the batches run (the full epoch is then extrapolated).
+pub fn time_epoch(
+    cfg: &TrainConfig,
+    device: &Device,
+    max_batches: Option<usize>,
+) -> Result<EpochTiming> {
+    cfg.validate()?;
+    let layout = Layout::by_name(&cfg.layout)?;
+    let v = layout.num_nodes();
+    let known = cfg.known_classes()?;
+    let train_bags = find_bags(&cfg.data.train)?;
+    if train_bags.is_empty() {
+        return Err(Error::Input(format!(
+            "no training bags under {:?}",
+            cfg.data.train
+        )));
+    }
+    let train = load_sequences(&train_bags, &layout, &known, &cfg.data.sync)?;
+    let (windows, _) = cut_windows(&train, cfg.data.window, cfg.data.stride);
+    let mcfg = cfg.model_config()?;
+    let feat_dim = match cfg.loss.tc_on {
+        TcOn::Decoder => mcfg.feat_dim(),
+        TcOn::G4 => cfg.model.encoder_widths[0],
+    };
+    let model = init_model(cfg, device)?;
+    let mut tc = TemporalClustering::new(known.len(), feat_dim, cfg.loss.tc, device)?;
+    let mut sgd = Sgd::new(
+        model.trainable(),
+        cfg.optim.momentum,
+        cfg.optim.weight_decay,
+        cfg.optim.nesterov,
+    );
+    let beta = Beta::new(cfg.loss.mixup_alpha, cfg.loss.mixup_alpha)
+        .map_err(|e| Error::Config(format!("loss.mixup_alpha: {e}")))?;
+    let mut rng = epoch_rng(cfg.seed, 0);
+    let mut order = windows.clone();
+    order.shuffle(&mut rng);
+    let batches_per_epoch = order.len().div_ceil(cfg.optim.batch_size);
+    let cap = max_batches
+        .unwrap_or(batches_per_epoch)
+        .min(batches_per_epoch);
+    let mut times = StepTimes::default();
+    let t0 = Instant::now();
+    for batch in order.chunks(cfg.optim.batch_size).take(cap) {
+        let st = train_step(
+            cfg,
+            &model,
+            &mut tc,
+            &mut sgd,
+            batch,
+            &train,
+            v,
+            cfg.optim.lr,
+            &beta,
+            &mut rng,
+        )?;
+        times.forward += st.times.forward;
+        times.backward += st.times.backward;
+        times.optimiser += st.times.optimiser;
+    }
+    Ok(EpochTiming {
+        windows: order.len(),
+        batches: cap,
+        batches_per_epoch,
+        seconds: t0.elapsed().as_secs_f64(),
+        times,
+    })
+}
+
 /// Trains as configured. See the module docs for the recipe.
 pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<TrainSummary> {
     cfg.validate()?;

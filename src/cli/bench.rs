@@ -84,6 +84,13 @@ pub struct TrainArgs {
     /// Timed steps (after one warm-up step).
     #[arg(long, default_value_t = 3)]
     pub runs: usize,
+    /// Also time one epoch of this training config (data as it names; the small-width recipe
+    /// on the synthetic benchmark is `config/train_bimacs_small.yaml`).
+    #[arg(long)]
+    pub epoch_config: Option<std::path::PathBuf>,
+    /// Run at most this many batches of that epoch and extrapolate to the whole epoch.
+    #[arg(long)]
+    pub epoch_batches: Option<usize>,
 }
 
 /// The reference model in a Python process, answering one JSON request per line.
@@ -491,6 +498,33 @@ fn train_bench(
         row["owas_over_pytorch"] = json!(o.median / p.median);
     }
     report.push(row);
+    if let Some(path) = &ta.epoch_config {
+        let cfg = crate::train::TrainConfig::from_file(path)?;
+        eprintln!("training epoch of {}", path.display());
+        let e = crate::train::time_epoch(&cfg, &candle_core::Device::Cpu, ta.epoch_batches)?;
+        println!(
+            "training epoch {} (widths {:?}, batch {}): {} windows, {} batches; {:.0} s for {} batches, {:.1} min per epoch",
+            path.display(),
+            cfg.model.encoder_widths,
+            cfg.optim.batch_size,
+            e.windows,
+            e.batches_per_epoch,
+            e.seconds,
+            e.batches,
+            e.epoch_seconds() / 60.0
+        );
+        println!(
+            "  phases           forward {:.0} %  backward {:.0} %  optimiser {:.0} %  (rest: batch assembly)",
+            100.0 * e.times.forward / e.seconds.max(1e-12),
+            100.0 * e.times.backward / e.seconds.max(1e-12),
+            100.0 * e.times.optimiser / e.seconds.max(1e-12)
+        );
+        report.push(
+            json!({"kind": "train_epoch", "config": path, "windows": e.windows,
+            "batches_per_epoch": e.batches_per_epoch, "batches_run": e.batches,
+            "seconds": e.seconds, "epoch_seconds": e.epoch_seconds()}),
+        );
+    }
     Ok(())
 }
 
@@ -557,7 +591,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 gb,
                 &mut report,
             )?;
-            train_bench(&TrainArgs { runs: 3 }, &mut torch, &mut report)?;
+            train_bench(
+                &TrainArgs {
+                    runs: 3,
+                    epoch_config: None,
+                    epoch_batches: None,
+                },
+                &mut torch,
+                &mut report,
+            )?;
         }
         None => forward_bench(
             &[(DecoderKind::Teu, 26), (DecoderKind::Teu, 50)],

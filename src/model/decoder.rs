@@ -130,15 +130,14 @@ impl Teu {
         let b = self.conv_b.forward_t(&i_d, mode)?;
         // C = softmax over the coarse time axis, per channel and node, gating B.
         let cmap = (softmax(&a, 2)? * &b)?; // [N, c, Tq, V]
-        let i_u = Tensor::cat(
-            &[
-                taps.g4.clone(),
-                resize_t(&taps.g7, t)?,
-                resize_t(&taps.g10, t)?,
-            ],
-            1,
-        )?;
-        let d = self.conv_d.forward_t(&i_u, mode)?; // [N, c, T, V]
+                                            // D = BN(conv_d([G4, G7↑, G10↑])): a 1×1 conv commutes with nearest upsampling, so
+                                            // each tap's share runs at the tap's own frame rate and is upsampled after.
+        let conv = &self.conv_d.conv;
+        let w = [taps.g4.dim(1)?, taps.g7.dim(1)?];
+        let d = (conv.forward_columns(&taps.g4, 0)?
+            + resize_t(&conv.forward_columns(&taps.g7, w[0])?, t)?)?;
+        let d = (d + resize_t(&conv.forward_columns(&taps.g10, w[0] + w[1])?, t)?)?;
+        let d = self.conv_d.bn.forward_t(&d, mode)?; // [N, c, T, V]
         let dt = self
             .conv_dt
             .forward_t(&d.broadcast_add(&b.mean_keepdim(2)?)?, mode)?;
@@ -191,23 +190,39 @@ impl Tpp {
 
     /// `[N, C, T, V] → [N, C/4, T, V]`.
     pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let (n, _c, t, v) = x.dims4()?;
-        let mut feats = vec![x.clone()];
-        for (&b, (conv, bn)) in self.bins.iter().zip(&self.branches) {
-            // Adaptive average pooling with PyTorch's bin edges.
-            let pooled = (0..b)
-                .map(|i| {
-                    let start = i * t / b;
-                    let end = ((i + 1) * t).div_ceil(b);
-                    x.narrow(2, start, end - start)?.mean_keepdim(2)
-                })
-                .collect::<Result<Vec<_>>>()?;
-            let pooled = Tensor::cat(&pooled, 2)?; // [N, C, b, V]
-            let p = conv.forward(&pooled)?; // [N, c/4, b]
-            let p = bn.forward_t(&p, mode)?.relu()?;
-            let up = resize_t(&p.unsqueeze(3)?, t)?; // [N, c/4, T, 1]
-            feats.push(up.broadcast_as((n, self.c_out, t, v))?.contiguous()?);
+        let (n, c, t, v) = x.dims4()?;
+        // Adaptive average pooling with PyTorch's bin edges, every bin of every branch as one
+        // matmul with a [bins, T] averaging matrix.
+        let total: usize = self.bins.iter().sum();
+        let mut pool = vec![0f32; total * t];
+        let mut row = 0;
+        for &b in &self.bins {
+            for i in 0..b {
+                let start = i * t / b;
+                let end = ((i + 1) * t).div_ceil(b);
+                for tt in start..end {
+                    pool[row * t + tt] = 1.0 / (end - start) as f32;
+                }
+                row += 1;
+            }
         }
-        self.fuse.forward_t(&Tensor::cat(&feats, 1)?, mode)
+        let pool = Tensor::from_vec(pool, (total, t), x.device())?.to_dtype(x.dtype())?;
+        let pooled = pool
+            .broadcast_matmul(&x.reshape((n * c, t, v))?)?
+            .reshape((n, c, total, v))?;
+        let mut ups = Vec::with_capacity(self.bins.len());
+        let mut off = 0;
+        for (&b, (conv, bn)) in self.bins.iter().zip(&self.branches) {
+            let p = conv.forward(&pooled.narrow(2, off, b)?)?; // [N, c/4, b]
+            off += b;
+            let p = bn.forward_t(&p, mode)?.relu()?;
+            ups.push(resize_t(&p.unsqueeze(3)?, t)?); // [N, c/4, T, 1]
+        }
+        // The fusion conv over [x, up_1..up_4] is its x share plus its share of the branches,
+        // which are constant over nodes: that share runs on [N, ·, T, 1] and is broadcast.
+        let conv = &self.fuse.conv;
+        let branches = conv.forward_columns(&Tensor::cat(&ups, 1)?, c)?;
+        let y = conv.forward_columns(x, 0)?.broadcast_add(&branches)?;
+        self.fuse.bn.forward_act(&y, None, true, mode)
     }
 }

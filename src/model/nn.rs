@@ -258,6 +258,33 @@ impl TimeConv {
     pub fn c_out(&self) -> usize {
         self.c_out
     }
+
+    /// The conv restricted to input channels `c0..c0 + x.dim(1)`, without bias: the share of
+    /// those channels in the output. A conv over concatenated inputs is the sum of these
+    /// shares, which lets callers skip materialising broadcast or upsampled inputs.
+    pub fn forward_columns(&self, x: &Tensor, c0: usize) -> Result<Tensor> {
+        if self.depthwise {
+            candle_core::bail!("forward_columns: not for depthwise convs")
+        }
+        let c = x.dim(1)?;
+        if c0 + c > self.c_in {
+            candle_core::bail!(
+                "forward_columns: channels {c0}..{} of {}",
+                c0 + c,
+                self.c_in
+            )
+        }
+        let part = Self {
+            weight: self.weight.narrow(1, c0, c)?,
+            bias: None,
+            c_in: c,
+            c_out: self.c_out,
+            k: self.k,
+            stride: self.stride,
+            depthwise: false,
+        };
+        part.forward(x)
+    }
 }
 
 /// Selects every `stride`-th frame starting at `start`, `len` frames: `[N, C, T, V]`.
