@@ -28,6 +28,10 @@ pub struct Args {
     /// Time the PyTorch reference in the same run, interleaved, and print owas/PyTorch ratios.
     #[arg(long, global = true)]
     pub with_pytorch: bool,
+    /// Run PyTorch with `OMP_WAIT_POLICY=PASSIVE` (its better figure on a loaded machine)
+    /// instead of its own defaults.
+    #[arg(long, global = true)]
+    pub torch_passive: bool,
     /// Interleaved rounds per forward configuration.
     #[arg(long, global = true, default_value_t = 3)]
     pub rounds: usize,
@@ -113,26 +117,27 @@ mod tempfile_path {
 }
 
 impl Torch {
-    fn start(python: &Path, reference: &Path) -> anyhow::Result<Self> {
+    /// Starts the reference; `passive` sets `OMP_WAIT_POLICY=PASSIVE` for it, otherwise it runs
+    /// at its own defaults (or whatever the caller's environment sets).
+    fn start(python: &Path, reference: &Path, passive: bool) -> anyhow::Result<Self> {
         let script =
             std::env::temp_dir().join(format!("owas-torch-bench-{}.py", std::process::id()));
         std::fs::write(&script, TORCH_SCRIPT)
             .with_context(|| format!("writing {}", script.display()))?;
         let guard = tempfile_path::TempScript(script.clone());
-        let mut child = Command::new(python)
-            .arg(&script)
+        let mut cmd = Command::new(python);
+        cmd.arg(&script)
             .arg(reference)
             .env("OMP_NUM_THREADS", "2")
-            // Spinning OpenMP workers lose badly on a shared, oversubscribed machine (measured
-            // 420 ms vs 163 ms for the EPGCN forward at load 4 on 2 cores); passive waiting
-            // gives PyTorch its better figure there. A value set by the caller wins.
-            .env(
-                "OMP_WAIT_POLICY",
-                std::env::var("OMP_WAIT_POLICY").unwrap_or_else(|_| "PASSIVE".into()),
-            )
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(Stdio::inherit());
+        if passive {
+            // Spinning OpenMP workers lose badly on a shared, oversubscribed machine (measured
+            // 420 ms vs 163 ms for the EPGCN forward at load 4 on 2 cores).
+            cmd.env("OMP_WAIT_POLICY", "PASSIVE");
+        }
+        let mut child = cmd
             .spawn()
             .with_context(|| format!("starting {}", python.display()))?;
         let stdin = child
@@ -537,7 +542,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut torch = if args.with_pytorch {
         let py = find_python(&args)?;
         let refdir = find_reference(&args)?;
-        Some(Torch::start(&py, &refdir)?)
+        Some(Torch::start(&py, &refdir, args.torch_passive)?)
     } else {
         None
     };
