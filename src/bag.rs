@@ -3,17 +3,30 @@
 //!
 //! [`write_take`] / [`read_take`] store a whole [`Take`]; [`BagWriter`] / [`BagReader`] stream
 //! any of the project's messages. The reader runs mcap's sans-io linear reader over a `File`, so
-//! its memory is bounded by one chunk, not by the bag. Damage (truncation, corrupt bytes) ends
-//! the stream with [`Error::BagDamaged`], which names the byte offset and the record; every
-//! complete message before the damage is yielded first.
+//! its memory is bounded by one chunk, not by the bag.
+//!
+//! # Damage
+//! A damaged bag (truncated, corrupt bytes) costs only its damaged part. Each damaged region is
+//! reported once as [`Error::BagDamaged`], naming the byte offset and the record, and reading
+//! goes on: every complete message before the damage is yielded, a bad chunk is skipped, and
+//! where the record framing is lost the reader looks for the next well-formed chunk; a summary
+//! that survives supplies the schemas, channels and message count. [`BagReader::salvage`]
+//! sums it up ([`Salvage`], [`BagHealth`]); [`read_take_salvaged`] reads a take that way, and
+//! [`repair`] writes what can be read into a new, valid bag.
 
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::fs::File;
 use std::io::{BufWriter, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use mcap::records::{op, ChunkHeader, MessageHeader, Metadata, Record};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use serde::{Deserialize, Serialize};
+
+mod repair;
+
+pub use repair::{inspect, repair, BagInfo, RepairSummary, TopicInfo};
 
 use crate::data::{Split, Take};
 use crate::error::{Error, Result};
@@ -203,29 +216,297 @@ pub struct BagMessage {
     pub msg: Decoded,
 }
 
-#[derive(Debug, Clone)]
-struct ChannelInfo {
-    topic: String,
-    schema: String,
-    encoding: String,
+/// A schema as stored in a bag.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SchemaDef {
+    /// Schema id in the bag it was read from.
+    pub id: u16,
+    /// Type name, e.g. `owas_msgs/msg/Skeleton`.
+    pub name: String,
+    /// Schema encoding, e.g. `ros2msg`.
+    pub encoding: String,
+    /// Schema text.
+    pub data: Vec<u8>,
 }
 
-/// Streams the messages of a bag in file order, with memory bounded by one chunk.
+/// A channel as stored in a bag.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChannelDef {
+    /// Channel id in the bag it was read from.
+    pub id: u16,
+    /// Topic name.
+    pub topic: String,
+    /// Message encoding, e.g. `cdr`.
+    pub message_encoding: String,
+    /// Channel metadata (rosbag2 keeps the QoS profiles here).
+    pub metadata: BTreeMap<String, String>,
+    /// The channel's schema; `None` for a schemaless channel.
+    pub schema: Option<Arc<SchemaDef>>,
+}
+
+impl ChannelDef {
+    /// The schema (type) name, empty without a schema.
+    pub fn schema_name(&self) -> &str {
+        self.schema.as_ref().map_or("", |s| s.name.as_str())
+    }
+}
+
+/// One message as stored, payload not decoded (see [`BagReader::next_raw`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawMessage {
+    /// The message's channel.
+    pub channel: Arc<ChannelDef>,
+    /// Sequence number as written.
+    pub sequence: u32,
+    /// MCAP log time in nanoseconds.
+    pub log_time_ns: u64,
+    /// MCAP publish time in nanoseconds.
+    pub publish_time_ns: u64,
+    /// The serialised payload.
+    pub data: Vec<u8>,
+}
+
+/// One damaged region of a bag: where reading stopped, why, and where it went on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Damage {
+    /// Byte offset of the damaged record.
+    pub offset: u64,
+    /// Which record, e.g. `chunk record #3, after message #812`.
+    pub record: String,
+    /// What is wrong with it.
+    pub reason: String,
+    /// Byte offset where reading resumed after it; `None` when nothing after it was readable.
+    pub resumed_at: Option<u64>,
+    /// Messages known to be lost in this region (`Some(0)` for damage that holds no messages,
+    /// e.g. in the summary); `None` when unknown.
+    pub messages_lost: Option<u64>,
+}
+
+impl std::fmt::Display for Damage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "byte offset {} ({}): {}",
+            self.offset, self.record, self.reason
+        )?;
+        match self.resumed_at {
+            Some(at) => write!(f, "; resumed at byte offset {at}"),
+            None => write!(f, "; nothing readable after it"),
+        }
+    }
+}
+
+/// What a [`BagReader`] made of a bag so far: the damage it found and the messages it still
+/// read around it.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Salvage {
+    /// Damaged regions in file order; empty for an intact bag.
+    pub damage: Vec<Damage>,
+    /// Messages read (including the ones whose payload did not decode).
+    pub messages_read: u64,
+    /// Messages whose payload did not decode, or whose channel is unknown.
+    pub messages_undecodable: u64,
+    /// Message count from the bag's statistics record, when one was read.
+    pub messages_expected: Option<u64>,
+}
+
+impl Salvage {
+    /// Whether any region of the bag was damaged.
+    pub fn is_damaged(&self) -> bool {
+        !self.damage.is_empty()
+    }
+
+    /// Messages read whose payload could be used.
+    pub fn messages_usable(&self) -> u64 {
+        self.messages_read.saturating_sub(self.messages_undecodable)
+    }
+
+    /// Messages lost to the damage: from the statistics record when the bag's summary
+    /// survived (messages read but unusable count as lost), else the sum over the regions
+    /// when each is known; `None` when unknown.
+    pub fn messages_lost(&self) -> Option<u64> {
+        if self.damage.is_empty() {
+            return Some(0);
+        }
+        if let Some(e) = self.messages_expected {
+            return Some(e.saturating_sub(self.messages_usable()));
+        }
+        self.damage.iter().map(|d| d.messages_lost).sum()
+    }
+
+    /// The bag's status: ok, salvaged (something was read around the damage) or unreadable.
+    pub fn health(&self) -> BagHealth {
+        let status = if self.damage.is_empty() {
+            BagStatus::Ok
+        } else if self.messages_usable() == 0 {
+            BagStatus::Unreadable
+        } else {
+            BagStatus::Salvaged
+        };
+        BagHealth {
+            reason: (status == BagStatus::Unreadable)
+                .then(|| self.damage.first().map(Damage::to_string))
+                .flatten(),
+            status,
+            messages_salvaged: self.messages_usable(),
+            messages_lost: self.messages_lost(),
+            damage: self.damage.clone(),
+        }
+    }
+}
+
+/// Whether a bag was read in full, salvaged around damage, or not read at all.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BagStatus {
+    /// Read in full.
+    #[default]
+    Ok,
+    /// Damaged; the readable messages around the damage were used.
+    Salvaged,
+    /// Nothing could be read.
+    Unreadable,
+}
+
+impl BagStatus {
+    /// `ok`, `salvaged` or `unreadable`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BagStatus::Ok => "ok",
+            BagStatus::Salvaged => "salvaged",
+            BagStatus::Unreadable => "unreadable",
+        }
+    }
+}
+
+/// A bag's status with its counts, as reports carry it.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BagHealth {
+    /// ok, salvaged or unreadable.
+    pub status: BagStatus,
+    /// Messages read from the bag whose payload could be used.
+    pub messages_salvaged: u64,
+    /// Messages lost to damage; `None` when unknown (e.g. a truncated bag without summary).
+    pub messages_lost: Option<u64>,
+    /// The damaged regions.
+    pub damage: Vec<Damage>,
+    /// Why an unreadable bag could not be read.
+    pub reason: Option<String>,
+}
+
+impl BagHealth {
+    /// An unreadable bag, e.g. one that cannot be opened.
+    pub fn unreadable(reason: String) -> Self {
+        BagHealth {
+            status: BagStatus::Unreadable,
+            reason: Some(reason),
+            ..BagHealth::default()
+        }
+    }
+
+    /// One line: `ok`, `salvaged: N messages read, M lost (first damage)`, or
+    /// `unreadable: reason`.
+    pub fn describe(&self) -> String {
+        match self.status {
+            BagStatus::Ok => "ok".to_string(),
+            BagStatus::Salvaged => {
+                let lost = self
+                    .messages_lost
+                    .map_or("an unknown number".to_string(), |n| n.to_string());
+                let first = self
+                    .damage
+                    .first()
+                    .map(Damage::to_string)
+                    .unwrap_or_default();
+                let more = match self.damage.len() {
+                    0 | 1 => String::new(),
+                    n => format!(" and {} more damaged regions", n - 1),
+                };
+                format!(
+                    "salvaged: {} messages read, {lost} lost; damaged at {first}{more}",
+                    self.messages_salvaged
+                )
+            }
+            BagStatus::Unreadable => format!(
+                "unreadable: {}",
+                self.reason.as_deref().unwrap_or("no readable message")
+            ),
+        }
+    }
+
+    /// Logs the damage of `bag` once, as one warning; nothing for an intact bag.
+    pub fn log(&self, bag: &Path) {
+        if self.status != BagStatus::Ok {
+            tracing::warn!("bag {} is damaged: {}", bag.display(), self.describe());
+        }
+    }
+}
+
+/// How the records of a bag are laid out, as counted while reading it.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct BagLayout {
+    /// Profile from the header record (`ros2` for rosbag2).
+    pub profile: Option<String>,
+    /// Writing library from the header record.
+    pub library: Option<String>,
+    /// Chunk records read.
+    pub chunks: u64,
+    /// Compression of the chunks read (empty name = uncompressed).
+    pub compression: BTreeSet<String>,
+    /// Message index records seen.
+    pub message_indexes: u64,
+    /// Metadata records seen.
+    pub metadata_records: u64,
+    /// Attachment records seen (not read).
+    pub attachments: u64,
+    /// Whether the data section's end record was reached.
+    pub data_end: bool,
+    /// Chunk index records seen in the summary.
+    pub chunk_indexes: u64,
+    /// Whether the footer record was reached.
+    pub footer: bool,
+}
+
+/// A queued item: a message with its number and the offset of its top-level record, or an
+/// error.
+enum Pending {
+    Message {
+        at: u64,
+        number: u64,
+        raw: RawMessage,
+    },
+    Error(Error),
+}
+
+/// Streams the messages of a bag in file order, with memory bounded by one chunk, and reads
+/// around damage.
 ///
-/// Yields `Err` once for damage and then ends; a single message whose payload does not decode
-/// as its schema's type is reported as an `Err` item and reading goes on.
+/// Damage (truncation, corrupt bytes, a bad chunk) is yielded as one `Err`
+/// ([`Error::BagDamaged`]) per damaged region, and reading resynchronises: after a bad chunk
+/// whose framing is intact it goes on with the next record; where the framing itself is gone
+/// it looks for the next well-formed chunk record. When the bag's summary survives, its
+/// schemas, channels and statistics are used, so messages in later chunks are still decoded
+/// and the messages lost are counted. A single message whose payload does not decode as its
+/// schema's type is also an `Err` item (its record name starts with `message #`). Every
+/// message yielded was written intact: chunks are CRC-checked before any of their messages
+/// are released. [`BagReader::salvage`] says what was found.
 pub struct BagReader<R = File> {
     path: PathBuf,
     file: R,
     reader: LinearReader,
     /// File offset of the next top-level record the linear reader will yield.
     offset: u64,
-    schemas: HashMap<u16, String>,
-    channels: HashMap<u16, ChannelInfo>,
+    schemas: HashMap<u16, Arc<SchemaDef>>,
+    channels: HashMap<u16, Arc<ChannelDef>>,
     metadata: BTreeMap<String, BTreeMap<String, String>>,
-    pending: VecDeque<Result<BagMessage>>,
+    pending: VecDeque<Pending>,
     messages: u64,
-    chunks: u64,
+    salvage: Salvage,
+    layout: BagLayout,
+    /// Whether the summary has been looked up through the footer (done once, on damage).
+    summary_loaded: bool,
+    /// Offset of the summary section, when the footer names one.
+    summary_start: Option<u64>,
     done: bool,
 }
 
@@ -238,25 +519,35 @@ impl BagReader<File> {
     }
 }
 
+fn linear_reader(resumed: bool) -> LinearReader {
+    // A resumed reader starts in the middle of the file: no start magic, and the data
+    // section CRC, computed from the start, cannot match.
+    let opts = LinearReaderOptions::default()
+        .with_emit_chunks(true)
+        .with_validate_data_section_crc(!resumed)
+        .with_skip_start_magic(resumed)
+        .with_record_length_limit(RECORD_LIMIT);
+    LinearReader::new_with_options(opts)
+}
+
 impl<R: Read + Seek> BagReader<R> {
     /// Reads a bag from any seekable byte source positioned at its start; `name` is used in
     /// errors. Like [`BagReader::open`], it reads ahead to the first message.
     pub fn from_reader(file: R, path: &Path) -> Self {
-        let opts = LinearReaderOptions::default()
-            .with_emit_chunks(true)
-            .with_validate_data_section_crc(true)
-            .with_record_length_limit(RECORD_LIMIT);
         let mut r = BagReader {
             path: path.to_path_buf(),
             file,
-            reader: LinearReader::new_with_options(opts),
+            reader: linear_reader(false),
             offset: mcap::MAGIC.len() as u64,
             schemas: HashMap::new(),
             channels: HashMap::new(),
             metadata: BTreeMap::new(),
             pending: VecDeque::new(),
             messages: 0,
-            chunks: 0,
+            salvage: Salvage::default(),
+            layout: BagLayout::default(),
+            summary_loaded: false,
+            summary_start: None,
             done: false,
         };
         while r.pending.is_empty() && !r.done {
@@ -270,6 +561,11 @@ impl<R: Read + Seek> BagReader<R> {
         self.metadata.get(name)
     }
 
+    /// Every metadata record seen so far, by name.
+    pub fn all_metadata(&self) -> &BTreeMap<String, BTreeMap<String, String>> {
+        &self.metadata
+    }
+
     /// The `owas` metadata record seen so far (see [`write_take`]).
     pub fn owas_metadata(&self) -> Option<&BTreeMap<String, String>> {
         self.metadata(OWAS_METADATA)
@@ -278,6 +574,37 @@ impl<R: Read + Seek> BagReader<R> {
     /// Number of messages yielded or queued so far.
     pub fn messages_read(&self) -> u64 {
         self.messages
+    }
+
+    /// The damage found so far and the messages read around it; complete once the reader
+    /// has ended.
+    pub fn salvage(&self) -> Salvage {
+        let mut s = self.salvage.clone();
+        s.messages_read = self.messages;
+        s
+    }
+
+    /// The record layout counted so far.
+    pub fn layout(&self) -> &BagLayout {
+        &self.layout
+    }
+
+    /// The channels known so far, by id.
+    pub fn channels(&self) -> &HashMap<u16, Arc<ChannelDef>> {
+        &self.channels
+    }
+
+    /// The next message without decoding its payload; damage is an `Err` item, as for
+    /// [`Iterator::next`]. Payloads that would not decode are returned as they are.
+    pub fn next_raw(&mut self) -> Option<Result<RawMessage>> {
+        loop {
+            match self.pending.pop_front() {
+                Some(Pending::Message { raw, .. }) => return Some(Ok(raw)),
+                Some(Pending::Error(e)) => return Some(Err(e)),
+                None if self.done => return None,
+                None => self.step(),
+            }
+        }
     }
 
     /// Advances the linear reader by one top-level record, queueing what it yields.
@@ -293,13 +620,26 @@ impl<R: Read + Seek> BagReader<R> {
                     return;
                 }
                 Some(Err(mcap::McapError::BadMagic)) => {
-                    let err = self.damage(0, "start magic", "not an MCAP file".to_string());
-                    self.fail(err);
+                    self.damage(0, "start magic", "not an MCAP file".to_string(), None);
+                    self.resync_scan(1);
+                    return;
+                }
+                Some(Err(mcap::McapError::BadDataCrc { .. })) if self.salvage.is_damaged() => {
+                    // Expected after damage already reported: its bytes are in the CRC.
+                    self.restart(self.offset);
+                    return;
+                }
+                Some(Err(e @ mcap::McapError::BadDataCrc { .. })) => {
+                    // Every chunk passed its own CRC, so the messages read are intact; the
+                    // corrupt bytes are in records outside the chunks.
+                    self.damage(self.offset, "data end record", e.to_string(), Some(0));
+                    self.restart(self.offset);
                     return;
                 }
                 Some(Err(e)) => {
-                    let err = self.damage(self.offset, "top-level record", e.to_string());
-                    self.fail(err);
+                    let at = self.offset;
+                    self.damage(at, "top-level record", e.to_string(), None);
+                    self.resync_scan(at + 1);
                     return;
                 }
                 Some(Ok(ev)) => ev,
@@ -311,8 +651,9 @@ impl<R: Read + Seek> BagReader<R> {
                         Ok(n) => self.reader.notify_read(n),
                         Err(e) => {
                             self.reader.notify_read(0);
-                            let err = Error::io(&self.path, e);
-                            self.fail(err);
+                            let at = self.offset;
+                            self.damage(at, "read", format!("I/O error: {e}"), None);
+                            self.done = true;
                             return;
                         }
                     }
@@ -320,6 +661,14 @@ impl<R: Read + Seek> BagReader<R> {
                 LinearReadEvent::Record { data, opcode } => {
                     let at = self.offset;
                     self.offset += 9 + data.len() as u64;
+                    if opcode < 0x80 && !known_opcode(opcode) {
+                        // Not a record type of the format: the framing is lost here.
+                        let what = record_name(opcode);
+                        self.damage(at, &what, "unknown record type".to_string(), None);
+                        self.resync_scan(at + 1);
+                        return;
+                    }
+                    count_layout(&mut self.layout, &mut self.salvage, opcode, data);
                     if !needed(opcode) {
                         return;
                     }
@@ -327,12 +676,23 @@ impl<R: Read + Seek> BagReader<R> {
                     let rec = match mcap::parse_record(opcode, data) {
                         Ok(rec) => rec.into_owned(),
                         Err(e) => {
-                            let err = self.damage(at, &record_name(opcode), e.to_string());
-                            self.fail(err);
+                            let what = record_name(opcode);
+                            self.damage(at, &what, e.to_string(), None);
+                            if opcode == op::CHUNK {
+                                // A chunk whose fields disagree with its length: the length
+                                // itself may be what is corrupt.
+                                self.resync_scan(at + 1);
+                            } else {
+                                self.resumed_in_place();
+                            }
                             return;
                         }
                     };
+                    let before = self.salvage.damage.len();
                     self.handle_top(at, rec);
+                    if self.salvage.damage.len() > before {
+                        self.resumed_in_place();
+                    }
                     return;
                 }
             }
@@ -342,12 +702,13 @@ impl<R: Read + Seek> BagReader<R> {
     fn handle_top(&mut self, at: u64, rec: Record<'static>) {
         match rec {
             Record::Chunk { header, data } => {
-                self.chunks += 1;
+                self.layout.chunks += 1;
+                self.layout.compression.insert(header.compression.clone());
                 self.read_chunk(at, header, &data, false);
             }
             other => {
-                if let Err(err) = self.handle_record(at, other) {
-                    self.fail(err);
+                if let Err(d) = self.handle_record(at, other) {
+                    self.damage(at, &d.0, d.1, None);
                 }
             }
         }
@@ -364,14 +725,13 @@ impl<R: Read + Seek> BagReader<R> {
     /// lengths inside a chunk and allocates whatever a corrupt one claims; here every buffer is
     /// bounded by the chunk's declared size, itself capped at `RECORD_LIMIT`.
     fn read_chunk(&mut self, at: u64, header: ChunkHeader, data: &[u8], partial: bool) {
-        let what = format!("chunk record #{}", self.chunks);
+        let what = format!("chunk record #{}", self.layout.chunks);
         if header.uncompressed_size > RECORD_LIMIT as u64 {
             let reason = format!(
                 "chunk claims {} uncompressed bytes (limit {RECORD_LIMIT})",
                 header.uncompressed_size
             );
-            let err = self.damage(at, &what, reason);
-            self.fail(err);
+            self.damage(at, &what, reason, None);
             return;
         }
         let size = header.uncompressed_size as usize;
@@ -399,12 +759,8 @@ impl<R: Read + Seek> BagReader<R> {
                 None
             };
             if let Some(reason) = problem {
-                let err = self.damage(
-                    at,
-                    &format!("{what}, after message #{}", self.messages),
-                    reason,
-                );
-                self.fail(err);
+                let place = format!("{what}, after message #{}", self.messages);
+                self.damage(at, &place, reason, None);
                 return;
             }
         }
@@ -414,18 +770,18 @@ impl<R: Read + Seek> BagReader<R> {
         let mut i = 0usize;
         while pos < records.len() {
             let rest = &records[pos..];
-            let step: Result<usize> = match inner_record(rest) {
+            let step: Result<usize, (String, String)> = match inner_record(rest) {
                 Ok((opcode, body)) if !needed(opcode) => Ok(9 + body.len()),
                 Ok((opcode, body)) => match mcap::parse_record(opcode, body) {
                     Ok(rec) => self.handle_record(at, rec).map(|()| 9 + body.len()),
-                    Err(e) => {
-                        let place = format!(
+                    Err(e) => Err((
+                        format!(
                             "{what}, inner {}, after message #{}",
                             record_name(opcode),
                             self.messages
-                        );
-                        Err(self.damage(at, &place, e.to_string()))
-                    }
+                        ),
+                        e.to_string(),
+                    )),
                 },
                 Err(reason) => {
                     let reason = if partial {
@@ -438,11 +794,13 @@ impl<R: Read + Seek> BagReader<R> {
                     } else {
                         reason
                     };
-                    let place = format!(
-                        "{what}, inner record #{i}, after message #{}",
-                        self.messages
-                    );
-                    Err(self.damage(at, &place, reason))
+                    Err((
+                        format!(
+                            "{what}, inner record #{i}, after message #{}",
+                            self.messages
+                        ),
+                        reason,
+                    ))
                 }
             };
             match step {
@@ -450,8 +808,9 @@ impl<R: Read + Seek> BagReader<R> {
                     pos += n;
                     i += 1;
                 }
-                Err(err) => {
-                    self.fail(err);
+                Err((place, reason)) => {
+                    // The rest of the chunk cannot be framed; the next chunk may still be read.
+                    self.damage(at, &place, reason, None);
                     return;
                 }
             }
@@ -461,7 +820,9 @@ impl<R: Read + Seek> BagReader<R> {
     }
 
     /// The linear reader hit the end of the file inside the record that starts at `self.offset`.
-    /// If that record is a chunk, the messages it fully contains are still recovered.
+    /// If that record is a chunk, the messages it fully contains are still recovered. A record
+    /// length that was corrupted to point past the end looks the same, so the rest of the file
+    /// is then searched for a later chunk.
     fn salvage_truncated(&mut self) {
         let at = self.offset;
         let mut rest = Vec::new();
@@ -471,16 +832,16 @@ impl<R: Read + Seek> BagReader<R> {
                 .read_to_end(&mut rest)
         });
         if let Err(e) = read {
-            let err = Error::io(&self.path, e);
-            self.fail(err);
+            self.damage(at, "read", format!("I/O error: {e}"), None);
+            self.done = true;
             return;
         }
         if rest.is_empty() {
             if let Ok(len) = self.file.seek(SeekFrom::End(0)) {
                 if len < mcap::MAGIC.len() as u64 {
                     let reason = format!("file is {len} bytes, shorter than the MCAP magic");
-                    let err = self.damage(0, "start magic", reason);
-                    self.fail(err);
+                    self.damage(0, "start magic", reason, None);
+                    self.done = true;
                     return;
                 }
             }
@@ -488,9 +849,13 @@ impl<R: Read + Seek> BagReader<R> {
         let opcode = rest.first().copied();
         if opcode == Some(op::CHUNK) {
             if let Some((header, body)) = parse_partial_chunk(&rest[9.min(rest.len())..]) {
-                self.chunks += 1;
+                let before = self.salvage.damage.len();
+                self.layout.chunks += 1;
+                self.layout.compression.insert(header.compression.clone());
                 self.read_chunk(at, header, body, true);
-                if self.done {
+                if self.salvage.damage.len() > before {
+                    // The chunk's own report says where inside it the file ends.
+                    self.resync_scan(at + 1);
                     return;
                 }
             }
@@ -499,7 +864,9 @@ impl<R: Read + Seek> BagReader<R> {
             Some(op) => record_name(op),
             None => "end of file".to_string(),
         };
-        let err = self.damage(
+        // Past the data section no message can be lost.
+        let lost = self.layout.data_end.then_some(0);
+        self.damage(
             at,
             &what,
             format!(
@@ -507,25 +874,123 @@ impl<R: Read + Seek> BagReader<R> {
                 rest.len(),
                 self.messages
             ),
+            lost,
         );
-        self.fail(err);
+        self.resync_scan(at + 1);
     }
 
-    fn handle_record(&mut self, at: u64, rec: Record<'_>) -> Result<()> {
+    /// Marks the last damage as followed by the next record: its framing was intact.
+    fn resumed_in_place(&mut self) {
+        let next = self.offset;
+        if let Some(d) = self.salvage.damage.last_mut() {
+            d.resumed_at.get_or_insert(next);
+        }
+    }
+
+    /// Starts a fresh linear reader at `offset`, a record boundary.
+    fn restart(&mut self, offset: u64) {
+        match self.file.seek(SeekFrom::Start(offset)) {
+            Ok(_) => {
+                self.reader = linear_reader(true);
+                self.offset = offset;
+                if let Some(d) = self.salvage.damage.last_mut() {
+                    if d.resumed_at.is_none() && d.offset < offset {
+                        d.resumed_at = Some(offset);
+                    }
+                }
+            }
+            Err(e) => {
+                let reason = format!("I/O error: {e}");
+                self.damage(offset, "read", reason, None);
+                self.done = true;
+            }
+        }
+    }
+
+    /// After damage that destroyed the record framing: goes on at the next well-formed chunk
+    /// at or after `from`, else at the summary when the footer survives, else ends.
+    fn resync_scan(&mut self, from: u64) {
+        self.load_summary();
+        let next = match find_chunk(&mut self.file, from) {
+            Ok(n) => n,
+            Err(e) => {
+                tracing::debug!(bag = %self.path.display(), "searching for a chunk: {e}");
+                None
+            }
+        };
+        let summary = self.summary_start.filter(|&s| s >= from);
+        match next.or(summary) {
+            Some(at) => self.restart(at),
+            None => self.done = true,
+        }
+    }
+
+    /// Reads the summary through the footer, once: schemas and channels that the damage may
+    /// have taken with it, and the statistics record's message count. A summary that does
+    /// not parse is ignored.
+    fn load_summary(&mut self) {
+        if self.summary_loaded {
+            return;
+        }
+        self.summary_loaded = true;
+        let pos = self.file.stream_position().ok();
+        let summary = read_summary(&mut self.file);
+        if let Some(pos) = pos {
+            // The linear reader continues from where it was fed.
+            if self.file.seek(SeekFrom::Start(pos)).is_err() {
+                self.done = true;
+            }
+        }
+        let Some((start, records)) = summary else {
+            return;
+        };
+        self.summary_start = Some(start);
+        let mut pos = 0usize;
+        while let Ok((opcode, body)) = inner_record(&records[pos..]) {
+            pos += 9 + body.len();
+            match opcode {
+                op::SCHEMA | op::CHANNEL => {
+                    if let Ok(rec) = mcap::parse_record(opcode, body) {
+                        let known = match &rec {
+                            Record::Schema { header, .. } => self.schemas.contains_key(&header.id),
+                            Record::Channel(ch) => self.channels.contains_key(&ch.id),
+                            _ => true,
+                        };
+                        if !known {
+                            let _ = self.handle_record(start, rec);
+                        }
+                    }
+                }
+                op::STATISTICS => count_layout(&mut self.layout, &mut self.salvage, opcode, body),
+                _ => {}
+            }
+            if pos >= records.len() {
+                break;
+            }
+        }
+    }
+
+    /// Handles one parsed record; `Err((record, reason))` for damage in it.
+    fn handle_record(&mut self, at: u64, rec: Record<'_>) -> Result<(), (String, String)> {
         match rec {
-            Record::Schema { header, .. } => {
-                self.schemas.insert(header.id, header.name);
+            Record::Schema { header, data } => {
+                let def = SchemaDef {
+                    id: header.id,
+                    name: header.name,
+                    encoding: header.encoding,
+                    data: data.into_owned(),
+                };
+                self.schemas.insert(def.id, Arc::new(def));
             }
             Record::Channel(ch) => {
                 let schema = if ch.schema_id == 0 {
-                    String::new()
+                    None
                 } else {
                     match self.schemas.get(&ch.schema_id) {
-                        Some(s) => s.clone(),
+                        Some(s) => Some(s.clone()),
                         None => {
-                            return Err(self.damage(
-                                at,
-                                "channel",
+                            return Err((
+                                "channel record".to_string(),
                                 format!(
                                     "channel {} names unknown schema {}",
                                     ch.topic, ch.schema_id
@@ -534,38 +999,36 @@ impl<R: Read + Seek> BagReader<R> {
                         }
                     }
                 };
-                self.channels.insert(
-                    ch.id,
-                    ChannelInfo {
-                        topic: ch.topic,
-                        schema,
-                        encoding: ch.message_encoding,
-                    },
-                );
+                let def = ChannelDef {
+                    id: ch.id,
+                    topic: ch.topic,
+                    message_encoding: ch.message_encoding,
+                    metadata: ch.metadata,
+                    schema,
+                };
+                self.channels.insert(def.id, Arc::new(def));
             }
             Record::Message { header, data } => {
-                let Some(ch) = self.channels.get(&header.channel_id) else {
-                    return Err(self.damage(
-                        at,
-                        "message",
-                        format!("message names unknown channel {}", header.channel_id),
-                    ));
-                };
                 self.messages += 1;
-                let item = decode_payload(&ch.schema, &ch.encoding, &data)
-                    .map(|msg| BagMessage {
-                        topic: ch.topic.clone(),
-                        log_time_ns: header.log_time,
-                        msg,
-                    })
-                    .map_err(|e| {
-                        self.damage(
-                            at,
-                            &format!("message #{} on {}", self.messages, ch.topic),
-                            e.to_string(),
-                        )
-                    });
-                self.pending.push_back(item);
+                let number = self.messages;
+                let Some(ch) = self.channels.get(&header.channel_id) else {
+                    self.salvage.messages_undecodable += 1;
+                    let err = self.damage_error(
+                        at,
+                        &format!("message #{number} on unknown channel {}", header.channel_id),
+                        "its channel record is missing".to_string(),
+                    );
+                    self.pending.push_back(Pending::Error(err));
+                    return Ok(());
+                };
+                let raw = RawMessage {
+                    channel: ch.clone(),
+                    sequence: header.sequence,
+                    log_time_ns: header.log_time,
+                    publish_time_ns: header.publish_time,
+                    data: data.into_owned(),
+                };
+                self.pending.push_back(Pending::Message { at, number, raw });
             }
             Record::Metadata(md) => {
                 self.metadata.insert(md.name, md.metadata);
@@ -575,7 +1038,7 @@ impl<R: Read + Seek> BagReader<R> {
         Ok(())
     }
 
-    fn damage(&self, offset: u64, record: &str, reason: String) -> Error {
+    fn damage_error(&self, offset: u64, record: &str, reason: String) -> Error {
         Error::BagDamaged {
             path: self.path.clone(),
             offset,
@@ -584,10 +1047,21 @@ impl<R: Read + Seek> BagReader<R> {
         }
     }
 
-    fn fail(&mut self, err: Error) {
-        tracing::warn!("{err}");
-        self.pending.push_back(Err(err));
-        self.done = true;
+    /// Records a damaged region and queues its error; reading goes on where the caller says.
+    fn damage(&mut self, offset: u64, record: &str, reason: String, lost: Option<u64>) {
+        let err = self.damage_error(offset, record, reason.clone());
+        tracing::debug!("{err}");
+        self.salvage.damage.push(Damage {
+            offset,
+            record: record.to_string(),
+            reason,
+            resumed_at: None,
+            messages_lost: lost,
+        });
+        self.pending.push_back(Pending::Error(err));
+        if !self.summary_loaded {
+            self.load_summary();
+        }
     }
 }
 
@@ -596,15 +1070,152 @@ impl<R: Read + Seek> Iterator for BagReader<R> {
 
     fn next(&mut self) -> Option<Self::Item> {
         loop {
-            if let Some(item) = self.pending.pop_front() {
-                return Some(item);
+            match self.pending.pop_front() {
+                Some(Pending::Message { at, number, raw }) => {
+                    let ch = &raw.channel;
+                    let item = decode_payload(ch.schema_name(), &ch.message_encoding, &raw.data)
+                        .map(|msg| BagMessage {
+                            topic: ch.topic.clone(),
+                            log_time_ns: raw.log_time_ns,
+                            msg,
+                        })
+                        .map_err(|e| {
+                            self.salvage.messages_undecodable += 1;
+                            self.damage_error(
+                                at,
+                                &format!("message #{number} on {}", ch.topic),
+                                e.to_string(),
+                            )
+                        });
+                    return Some(item);
+                }
+                Some(Pending::Error(e)) => return Some(Err(e)),
+                None if self.done => return None,
+                None => self.step(),
             }
-            if self.done {
-                return None;
-            }
-            self.step();
         }
     }
+}
+
+/// Counts records that the stream does not otherwise use, from their raw bytes (mcap's
+/// parser panics on some malformed ones).
+fn count_layout(layout: &mut BagLayout, salvage: &mut Salvage, opcode: u8, data: &[u8]) {
+    match opcode {
+        op::HEADER => {
+            if let Some((profile, library)) = parse_header(data) {
+                layout.profile = Some(profile);
+                layout.library = Some(library);
+            }
+        }
+        op::MESSAGE_INDEX => layout.message_indexes += 1,
+        op::METADATA => layout.metadata_records += 1,
+        op::ATTACHMENT => layout.attachments += 1,
+        op::DATA_END => layout.data_end = true,
+        op::CHUNK_INDEX => layout.chunk_indexes += 1,
+        op::FOOTER => layout.footer = true,
+        op::STATISTICS => {
+            if let Some(n) = data.get(..8).and_then(|b| b.try_into().ok()) {
+                salvage.messages_expected = Some(u64::from_le_bytes(n));
+            }
+        }
+        _ => {}
+    }
+}
+
+/// Profile and library of a header record body.
+fn parse_header(data: &[u8]) -> Option<(String, String)> {
+    let mut pos = 0usize;
+    let mut string = || -> Option<String> {
+        let len = u32::from_le_bytes(data.get(pos..pos + 4)?.try_into().ok()?) as usize;
+        let s = data.get(pos + 4..(pos + 4).checked_add(len)?)?;
+        pos += 4 + len;
+        Some(String::from_utf8_lossy(s).into_owned())
+    };
+    let profile = string()?;
+    let library = string()?;
+    Some((profile, library))
+}
+
+/// Whether `head` (bytes from a candidate record start at `at`) begins a chunk record whose
+/// fields agree with each other and with the file size. Random bytes pass this with a
+/// probability far below one in 2^60; a false hit would still fail the chunk's CRC.
+fn plausible_chunk(head: &[u8], at: u64, file_len: u64) -> bool {
+    if head.first() != Some(&op::CHUNK) {
+        return false;
+    }
+    let Some(len) = head
+        .get(1..9)
+        .and_then(|b| b.try_into().ok())
+        .map(u64::from_le_bytes)
+    else {
+        return false;
+    };
+    if len > RECORD_LIMIT as u64 || at.saturating_add(9).saturating_add(len) > file_len {
+        return false;
+    }
+    let Some((h, _)) = parse_partial_chunk(&head[9..]) else {
+        return false;
+    };
+    let fixed = 40 + h.compression.len() as u64;
+    matches!(h.compression.as_str(), "" | "zstd" | "lz4")
+        && h.uncompressed_size <= RECORD_LIMIT as u64
+        && h.message_start_time <= h.message_end_time
+        && fixed.checked_add(h.compressed_size) == Some(len)
+}
+
+/// Offset of the first plausible chunk record at or after `from`, reading the file in
+/// bounded blocks.
+fn find_chunk<R: Read + Seek>(file: &mut R, from: u64) -> std::io::Result<Option<u64>> {
+    // Longest chunk header looked at: opcode, length, fixed fields, a 4-byte compression name.
+    const HEAD: usize = 9 + 40 + 4;
+    let file_len = file.seek(SeekFrom::End(0))?;
+    let mut start = from;
+    let mut buf = Vec::with_capacity(READ_STEP + HEAD);
+    while start < file_len {
+        file.seek(SeekFrom::Start(start))?;
+        buf.clear();
+        (&mut *file)
+            .take((READ_STEP + HEAD) as u64)
+            .read_to_end(&mut buf)?;
+        let at_end = start + buf.len() as u64 >= file_len;
+        let limit = if at_end {
+            buf.len()
+        } else {
+            buf.len().saturating_sub(HEAD)
+        };
+        for i in 0..limit {
+            if buf[i] == op::CHUNK && plausible_chunk(&buf[i..], start + i as u64, file_len) {
+                return Ok(Some(start + i as u64));
+            }
+        }
+        if at_end || limit == 0 {
+            break;
+        }
+        start += limit as u64;
+    }
+    Ok(None)
+}
+
+/// The summary section found through an intact footer: its start offset and its records.
+fn read_summary<R: Read + Seek>(file: &mut R) -> Option<(u64, Vec<u8>)> {
+    const FOOTER: u64 = 9 + 20;
+    let magic = mcap::MAGIC.len() as u64;
+    let file_len = file.seek(SeekFrom::End(0)).ok()?;
+    let footer_at = file_len.checked_sub(FOOTER + magic)?;
+    file.seek(SeekFrom::Start(footer_at)).ok()?;
+    let mut tail = [0u8; (9 + 20 + 8) as usize];
+    file.read_exact(&mut tail).ok()?;
+    if tail[29..] != *mcap::MAGIC || tail[0] != op::FOOTER || tail[1..9] != 20u64.to_le_bytes() {
+        return None;
+    }
+    let start = u64::from_le_bytes(tail[9..17].try_into().ok()?);
+    if start < magic || start >= footer_at || footer_at - start > RECORD_LIMIT as u64 {
+        return None;
+    }
+    file.seek(SeekFrom::Start(start)).ok()?;
+    let mut records = vec![0u8; (footer_at - start) as usize];
+    file.read_exact(&mut records).ok()?;
+    Some((start, records))
 }
 
 fn decode_payload(schema: &str, encoding: &str, data: &[u8]) -> Result<Decoded> {
@@ -623,6 +1234,11 @@ fn decode_payload(schema: &str, encoding: &str, data: &[u8]) -> Result<Decoded> 
             schema: schema.to_string(),
         },
     })
+}
+
+/// Whether `opcode` is a record type of MCAP v1 (private records, 0x80 and up, aside).
+fn known_opcode(opcode: u8) -> bool {
+    (op::HEADER..=op::DATA_END).contains(&opcode)
 }
 
 /// Whether the reader needs to parse records of this kind. Indexes, statistics, attachments and
@@ -811,15 +1427,56 @@ pub fn read_take(path: &Path) -> Result<Take> {
     let mut reader = BagReader::open(path)?;
     let mut take = Take::default();
     for item in reader.by_ref() {
-        let m = item?;
-        match (m.topic.as_str(), m.msg) {
-            (SKELETON_TOPIC, Decoded::Skeleton(s)) => take.skeletons.push(s),
-            (OBJECTS_TOPIC, Decoded::Objects(o)) => take.objects.push(o),
-            (LABELS_TOPIC, Decoded::Label(l)) => take.labels.push(l),
-            (topic, msg) => tracing::debug!(topic, ?msg, "ignoring message not part of a take"),
+        add_to_take(&mut take, item?);
+    }
+    take_from_metadata(path, reader.owas_metadata(), take)
+}
+
+/// Reads a take from a bag that may be damaged: every readable message around the damage is
+/// kept, undecodable messages are skipped, and what was found comes back with the take. An
+/// error only when nothing usable is left: the bag cannot be opened, or its `owas` metadata
+/// record is missing or incomplete.
+pub fn read_take_salvaged(path: &Path) -> Result<(Take, Salvage)> {
+    let mut reader = BagReader::open(path)?;
+    let mut take = Take::default();
+    for item in reader.by_ref() {
+        match item {
+            Ok(m) => add_to_take(&mut take, m),
+            Err(e) => tracing::debug!("{e}"),
         }
     }
-    let Some(md) = reader.owas_metadata() else {
+    let salvage = reader.salvage();
+    let take = take_from_metadata(path, reader.owas_metadata(), take).map_err(|e| {
+        match salvage.damage.first() {
+            // The metadata went with the damage: say so rather than only that it is missing.
+            Some(d) if reader.owas_metadata().is_none() => Error::BagDamaged {
+                path: path.to_path_buf(),
+                offset: d.offset,
+                record: d.record.clone(),
+                reason: d.reason.clone(),
+            },
+            _ => e,
+        }
+    })?;
+    Ok((take, salvage))
+}
+
+fn add_to_take(take: &mut Take, m: BagMessage) {
+    match (m.topic.as_str(), m.msg) {
+        (SKELETON_TOPIC, Decoded::Skeleton(s)) => take.skeletons.push(s),
+        (OBJECTS_TOPIC, Decoded::Objects(o)) => take.objects.push(o),
+        (LABELS_TOPIC, Decoded::Label(l)) => take.labels.push(l),
+        (topic, msg) => tracing::debug!(topic, ?msg, "ignoring message not part of a take"),
+    }
+}
+
+/// Fills the take's name, layout, split, subject and extra keys from its `owas` metadata.
+fn take_from_metadata(
+    path: &Path,
+    md: Option<&BTreeMap<String, String>>,
+    mut take: Take,
+) -> Result<Take> {
+    let Some(md) = md else {
         return Err(bag_err(
             path,
             format!("no `{OWAS_METADATA}` metadata record"),

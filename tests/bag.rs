@@ -432,19 +432,22 @@ fn corrupt_bag_yields_messages_before_damage_and_names_the_chunk() {
     std::fs::write(&q, &bad).unwrap();
     let mut saw_crc = false;
     let mut first_ok = 0;
+    let mut after = Vec::new();
     for item in BagReader::open(&q).expect("open") {
         match item {
             Ok(_) if !saw_crc => first_ok += 1,
-            Ok(_) => panic!("message after the chunk error"),
+            Ok(m) => after.push(m),
             Err(Error::BagDamaged { offset, reason, .. }) if reason.contains("CRC") => {
                 assert_eq!(offset, at);
                 saw_crc = true;
             }
-            Err(_) => {}
+            Err(e) => panic!("unexpected {e}"),
         }
     }
     assert!(saw_crc, "chunk CRC mismatch not reported");
-    assert!(first_ok >= ch[0].2 && first_ok < full.len());
+    // None of the bad chunk's messages is released; reading goes on with the next chunk.
+    assert_eq!(first_ok, ch[0].2);
+    assert_eq!(after, full[ch[0].2 + ch[1].2..].to_vec());
 }
 
 #[test]
@@ -503,4 +506,336 @@ fn fuzz_found_inputs_are_reported_not_fatal() {
         );
     }
     assert!(n >= 3, "fuzz fixtures missing: {n}");
+}
+
+/// Messages whose whole record lies before `cut` in the uncompressed chunk at `at`.
+fn complete_before(bytes: &[u8], at: u64, cut: usize) -> usize {
+    let at = at as usize;
+    let name_len = u32::from_le_bytes(bytes[at + 9 + 28..at + 9 + 32].try_into().unwrap());
+    assert_eq!(name_len, 0, "an uncompressed chunk");
+    let mut pos = at + 9 + 40;
+    let clen = u64::from_le_bytes(bytes[at + 9 + 32..at + 9 + 40].try_into().unwrap()) as usize;
+    let end = pos + clen;
+    let mut n = 0;
+    while pos + 9 <= end {
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        if pos + 9 + len > cut {
+            break;
+        }
+        if bytes[pos] == 0x05 {
+            n += 1;
+        }
+        pos += 9 + len;
+    }
+    n
+}
+
+/// Reads a bag to the end: the messages, the damage errors, and the reader's account.
+fn salvage_all(p: &std::path::Path) -> (Vec<BagMessage>, Vec<Error>, bag::Salvage) {
+    let mut r = BagReader::open(p).expect("open");
+    let mut ok = Vec::new();
+    let mut errs = Vec::new();
+    for item in r.by_ref() {
+        match item {
+            Ok(m) => ok.push(m),
+            Err(e) => errs.push(e),
+        }
+    }
+    let s = r.salvage();
+    (ok, errs, s)
+}
+
+fn write_cut(name: &str, bytes: &[u8], cut: usize) -> PathBuf {
+    let q = tmp(name);
+    std::fs::write(&q, &bytes[..cut]).unwrap();
+    q
+}
+
+#[test]
+fn truncation_salvages_every_message_written_before_the_cut() {
+    for zstd in [false, true] {
+        let p = tmp(&format!("salv-full-{zstd}.mcap"));
+        bag::write_take_with(&p, &sample_take(120), &small_chunks(zstd)).expect("write");
+        let full = all_messages(&p);
+        let bytes = std::fs::read(&p).unwrap();
+        let ch = chunks(&bytes);
+        assert!(ch.len() >= 4);
+        assert_eq!(full.len(), ch.iter().map(|c| c.2).sum::<usize>());
+
+        // Inside a chunk, at several points.
+        for (k, frac) in [(0usize, 3u64), (2, 2), (3, 5)] {
+            let (at, len, _) = ch[k];
+            let cut = (at + len - len / frac) as usize;
+            let q = write_cut(&format!("salv-in-{zstd}-{k}.mcap"), &bytes, cut);
+            let before: usize = ch[..k].iter().map(|c| c.2).sum();
+            // zstd decodes whole blocks only, and a chunk this small is one block; an
+            // uncompressed chunk yields every record that is complete before the cut.
+            let inside = if zstd {
+                0
+            } else {
+                complete_before(&bytes, at, cut)
+            };
+            let (ok, errs, s) = salvage_all(&q);
+            assert_eq!(
+                ok.len(),
+                before + inside,
+                "cut at {cut} in chunk {k} ({zstd})"
+            );
+            assert_eq!(&ok[..], &full[..ok.len()]);
+            assert_eq!(errs.len(), 1, "one damage: {:?}", errs.first());
+            assert_eq!(s.damage.len(), 1);
+            assert_eq!(s.damage[0].offset, at);
+            assert_eq!(s.damage[0].resumed_at, None);
+            assert_eq!(s.messages_read, ok.len() as u64);
+            assert_eq!(s.messages_lost(), None, "no summary: the loss is unknown");
+            let h = s.health();
+            if ok.is_empty() {
+                assert_eq!(h.status, bag::BagStatus::Unreadable);
+            } else {
+                assert_eq!(h.status, bag::BagStatus::Salvaged);
+            }
+        }
+
+        // Between chunks: at the start of the fourth chunk.
+        let cut = ch[3].0 as usize;
+        let q = write_cut(&format!("salv-between-{zstd}.mcap"), &bytes, cut);
+        let (ok, errs, s) = salvage_all(&q);
+        assert_eq!(ok.len(), ch[..3].iter().map(|c| c.2).sum::<usize>());
+        assert_eq!(&ok[..], &full[..ok.len()]);
+        assert_eq!(errs.len(), 1);
+        assert_eq!(s.damage[0].offset, cut as u64);
+
+        // Inside the summary: every message was written before it.
+        let summary = top_records(&bytes)
+            .into_iter()
+            .find(|r| r.1 == 0x0f)
+            .map(|r| r.0 + r.2)
+            .expect("data end record");
+        let q = write_cut(
+            &format!("salv-summary-{zstd}.mcap"),
+            &bytes,
+            (summary + 30) as usize,
+        );
+        let (ok, errs, s) = salvage_all(&q);
+        assert_eq!(ok, full);
+        assert_eq!(errs.len(), 1);
+        assert_eq!(s.messages_lost(), Some(0));
+        assert_eq!(s.health().status, bag::BagStatus::Salvaged);
+
+        // The footer gone (and the end magic with it).
+        let footer = top_records(&bytes)
+            .into_iter()
+            .find(|r| r.1 == 0x02)
+            .expect("footer")
+            .0;
+        let q = write_cut(
+            &format!("salv-nofooter-{zstd}.mcap"),
+            &bytes,
+            footer as usize,
+        );
+        let (ok, _, s) = salvage_all(&q);
+        assert_eq!(ok, full);
+        assert!(s.is_damaged());
+        assert_eq!(s.messages_lost(), Some(0));
+    }
+}
+
+#[test]
+fn empty_file_is_unreadable_not_fatal() {
+    let q = tmp("empty.mcap");
+    std::fs::write(&q, b"").unwrap();
+    let (ok, errs, s) = salvage_all(&q);
+    assert!(ok.is_empty());
+    assert_eq!(errs.len(), 1);
+    assert!(matches!(&errs[0], Error::BagDamaged { offset: 0, .. }));
+    let h = s.health();
+    assert_eq!(h.status, bag::BagStatus::Unreadable);
+    assert!(h
+        .reason
+        .is_some_and(|r| r.contains("shorter than the MCAP magic")));
+}
+
+#[test]
+fn bit_flips_in_one_chunk_cost_only_that_chunk() {
+    let p = tmp("flip-src.mcap");
+    bag::write_take_with(&p, &sample_take(120), &small_chunks(true)).expect("write");
+    let full = all_messages(&p);
+    let bytes = std::fs::read(&p).unwrap();
+    let ch = chunks(&bytes);
+    assert!(ch.len() >= 4);
+    // The first chunk also holds the schema and channel records: after it is lost, the
+    // summary's copies let the later chunks decode.
+    for k in [0usize, 2] {
+        let (at, len, n) = ch[k];
+        let mut bad = bytes.clone();
+        for i in (60..len - 4).step_by(97) {
+            bad[(at + i) as usize] ^= 0x10;
+        }
+        let q = tmp(&format!("flip-{k}.mcap"));
+        std::fs::write(&q, &bad).unwrap();
+        let (ok, errs, s) = salvage_all(&q);
+        let before: usize = ch[..k].iter().map(|c| c.2).sum();
+        let mut want = full[..before].to_vec();
+        want.extend_from_slice(&full[before + n..]);
+        assert_eq!(ok.len(), full.len() - n, "chunk {k}: {:?}", errs.first());
+        assert_eq!(ok, want);
+        assert_eq!(errs.len(), 1, "{:?}", errs.first());
+        assert_eq!(s.damage[0].offset, at);
+        assert_eq!(s.damage[0].resumed_at, Some(at + len));
+        assert_eq!(s.messages_undecodable, 0);
+        // The statistics record survives, so the loss is known exactly.
+        assert_eq!(s.messages_expected, Some(full.len() as u64));
+        assert_eq!(s.messages_lost(), Some(n as u64));
+    }
+
+    // A corrupt record length loses the framing: the reader finds the next chunk.
+    let (at, _, n) = ch[1];
+    let mut bad = bytes.clone();
+    bad[at as usize + 1..at as usize + 9].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    let q = tmp("flip-len.mcap");
+    std::fs::write(&q, &bad).unwrap();
+    let (ok, errs, s) = salvage_all(&q);
+    let mut want = full[..ch[0].2].to_vec();
+    want.extend_from_slice(&full[ch[0].2 + n..]);
+    assert_eq!(ok, want, "{:?}", errs.first());
+    assert_eq!(s.damage.len(), 1);
+    assert_eq!(s.damage[0].resumed_at, Some(ch[2].0));
+    assert_eq!(s.messages_lost(), Some(n as u64));
+
+    // Two damaged chunks, and the file cut short as well.
+    let mut bad = bytes.clone();
+    for k in [1usize, 3] {
+        let (at, len, _) = ch[k];
+        bad[(at + len / 2) as usize] ^= 0xff;
+    }
+    let cut = ch[ch.len() - 1].0 as usize + 20;
+    let q = tmp("flip-two-cut.mcap");
+    std::fs::write(&q, &bad[..cut]).unwrap();
+    let (ok, errs, s) = salvage_all(&q);
+    let keep: Vec<usize> = (0..ch.len() - 1).filter(|k| *k != 1 && *k != 3).collect();
+    let mut want = Vec::new();
+    let mut start = 0;
+    for (k, c) in ch.iter().enumerate() {
+        if keep.contains(&k) {
+            want.extend_from_slice(&full[start..start + c.2]);
+        }
+        start += c.2;
+    }
+    assert_eq!(ok, want, "{:?}", errs.first());
+    assert_eq!(s.damage.len(), 3);
+    assert_eq!(s.messages_lost(), None);
+}
+
+#[test]
+fn read_take_salvaged_keeps_what_is_readable() {
+    let p = tmp("take-salv-src.mcap");
+    let take = sample_take(120);
+    bag::write_take_with(&p, &take, &small_chunks(false)).expect("write");
+    let bytes = std::fs::read(&p).unwrap();
+    let ch = chunks(&bytes);
+    let q = write_cut("take-salv.mcap", &bytes, ch[2].0 as usize);
+    assert!(
+        bag::read_take(&q).is_err(),
+        "the strict reader refuses damage"
+    );
+    let (got, s) = bag::read_take_salvaged(&q).expect("salvaged");
+    assert_eq!(got.name, take.name);
+    assert_eq!(got.split, take.split);
+    let n = got.skeletons.len() + got.objects.len() + got.labels.len();
+    assert_eq!(n, ch[..2].iter().map(|c| c.2).sum::<usize>());
+    assert_eq!(got.skeletons[..], take.skeletons[..got.skeletons.len()]);
+    assert_eq!(s.health().status, bag::BagStatus::Salvaged);
+    // Nothing readable at all.
+    let e = write_cut("take-salv-empty.mcap", &bytes, 3);
+    assert!(bag::read_take_salvaged(&e).is_err());
+}
+
+#[test]
+fn repair_writes_a_valid_bag_of_the_salvaged_messages() {
+    let p = tmp("repair-src.mcap");
+    let take = sample_take(120);
+    bag::write_take_with(&p, &take, &small_chunks(true)).expect("write");
+    let full = all_messages(&p);
+    let bytes = std::fs::read(&p).unwrap();
+    let ch = chunks(&bytes);
+    // A bad second chunk and a file cut inside the fourth.
+    let mut bad = bytes.clone();
+    bad[(ch[1].0 + ch[1].1 / 2) as usize] ^= 0x40;
+    let cut = (ch[3].0 + ch[3].1 / 2) as usize;
+    let q = tmp("repair-in.mcap");
+    std::fs::write(&q, &bad[..cut]).unwrap();
+    let (salvaged, _, _) = salvage_all(&q);
+    let mut want = full[..ch[0].2].to_vec();
+    want.extend_from_slice(&full[ch[0].2 + ch[1].2..ch[0].2 + ch[1].2 + ch[2].2]);
+    assert_eq!(salvaged, want);
+
+    let out = tmp("repair-out.mcap");
+    let r = bag::repair(&q, &out).expect("repair");
+    assert_eq!(r.messages_written, want.len() as u64);
+    assert_eq!(r.salvage.damage.len(), 2);
+    assert!(
+        bag::repair(&out, &out).is_err(),
+        "refuses to overwrite its input"
+    );
+
+    // Our reader: intact, same messages, same take metadata.
+    let (back, errs, s) = salvage_all(&out);
+    assert!(errs.is_empty(), "{errs:?}");
+    assert!(!s.is_damaged());
+    assert_eq!(back, want);
+    assert_eq!(s.messages_expected, Some(want.len() as u64));
+    let t = bag::read_take(&out).expect("a take");
+    assert_eq!(t.name, take.name);
+    assert_eq!(t.meta, take.meta);
+
+    // mcap's own readers: summary with chunk indexes and statistics, and every message.
+    let rb = std::fs::read(&out).unwrap();
+    let summary = mcap::Summary::read(&rb).expect("summary").expect("present");
+    assert!(!summary.chunk_indexes.is_empty());
+    let stats = summary.stats.clone().expect("statistics");
+    assert_eq!(stats.message_count, want.len() as u64);
+    assert_eq!(stats.channel_count, 3);
+    let mut n = 0;
+    for m in mcap::MessageStream::new(&rb).expect("stream") {
+        let m = m.expect("message");
+        assert_eq!(m.channel.topic, want[n].topic);
+        assert_eq!(m.log_time, want[n].log_time_ns);
+        n += 1;
+    }
+    assert_eq!(n, want.len());
+    let indexed: usize = summary
+        .chunk_indexes
+        .iter()
+        .map(|ci| {
+            summary
+                .read_message_indexes(&rb, ci)
+                .expect("message indexes")
+                .values()
+                .map(Vec::len)
+                .sum::<usize>()
+        })
+        .sum();
+    assert_eq!(indexed, want.len());
+
+    // bag info describes the damaged input.
+    let info = bag::inspect(&q).expect("info");
+    assert_eq!(info.messages, want.len() as u64);
+    assert_eq!(
+        info.topics.iter().map(|t| t.messages).sum::<u64>(),
+        want.len() as u64
+    );
+    assert_eq!(info.topics.len(), 3);
+    assert_eq!(
+        info.time_range,
+        Some((
+            want.iter().map(|m| m.log_time_ns).min().unwrap(),
+            want.iter().map(|m| m.log_time_ns).max().unwrap()
+        ))
+    );
+    assert_eq!(info.salvage.damage.len(), 2);
+    assert_eq!(info.layout.profile.as_deref(), Some("ros2"));
+    assert!(info.layout.compression.contains("zstd"));
+    let clean = bag::inspect(&out).expect("info");
+    assert!(!clean.salvage.is_damaged());
+    assert!(clean.layout.footer && clean.layout.data_end && clean.layout.chunk_indexes > 0);
 }
