@@ -21,8 +21,11 @@
 //! outputs.
 //!
 //! # Damage
-//! A message that does not decode is skipped and counted; a truncated or corrupt bag is an
-//! error naming the bag and the byte offset (no partial output bag is left behind).
+//! A message that does not decode is skipped and counted. A truncated or corrupt bag costs
+//! only its damaged part: every message the reader salvages around the damage is replayed
+//! (and copied to the output bag) like any other, the damage is logged once per bag and kept
+//! in [`SequenceResult::health`], and the next bag is replayed as usual. A bag from which
+//! nothing can be read is reported as unreadable and gets no output bag.
 
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap};
@@ -33,8 +36,8 @@ use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::bag::{
-    BagMessage, BagReader, BagWriter, Decoded, ACTIONS_TOPIC, LABELS_TOPIC, OBJECTS_TOPIC,
-    OWAS_METADATA, SEGMENTS_TOPIC, SKELETON_TOPIC,
+    BagHealth, BagMessage, BagReader, BagStatus, BagWriter, Decoded, ACTIONS_TOPIC, LABELS_TOPIC,
+    OBJECTS_TOPIC, OWAS_METADATA, SEGMENTS_TOPIC, SKELETON_TOPIC,
 };
 use crate::checkpoint::{self, ModelMeta};
 use crate::config::Engine;
@@ -258,9 +261,36 @@ pub struct SequenceResult {
     pub out_of_order_messages: u64,
     /// Ground-truth label messages seen.
     pub label_messages: usize,
+    /// Whether the bag was read in full, salvaged around damage, or unreadable.
+    pub health: BagHealth,
 }
 
 impl SequenceResult {
+    fn empty(name: String, bag: &Path, split: Option<Split>) -> Self {
+        SequenceResult {
+            name,
+            bag: bag.to_path_buf(),
+            output_bag: None,
+            split,
+            frames: Vec::new(),
+            features: Vec::new(),
+            segments: 0,
+            action_messages: 0,
+            rejects: RejectCounts::default(),
+            undecodable_messages: 0,
+            other_messages: 0,
+            out_of_order_messages: 0,
+            label_messages: 0,
+            health: BagHealth::default(),
+        }
+    }
+
+    /// Whether the sequence may end early or have a gap: its bag was damaged and messages
+    /// were lost or may have been.
+    pub fn cut_short(&self) -> bool {
+        self.health.status != BagStatus::Ok && self.health.messages_lost != Some(0)
+    }
+
     /// Whether the bag carried ground truth.
     pub fn has_truth(&self) -> bool {
         self.label_messages > 0
@@ -353,17 +383,18 @@ impl LogOrder {
         self.slots[slot].take()
     }
 
-    /// The next message in log-time order; a damaged bag is an `Err`.
-    fn next(&mut self) -> Result<Option<Ordered>> {
+    /// The next message in log-time order. Damage to the bag is not an error here: the
+    /// reader goes on after it and keeps the account ([`BagReader::salvage`]).
+    fn next(&mut self) -> Option<Ordered> {
         while !self.done && self.heap.len() < REORDER_WINDOW {
             match self.reader.next() {
                 None => self.done = true,
                 Some(Ok(m)) => self.hold(m),
-                Some(Err(e)) if is_message_error(&e) => return Ok(Some(Ordered::Undecodable(e))),
-                Some(Err(e)) => return Err(e),
+                Some(Err(e)) if is_message_error(&e) => return Some(Ordered::Undecodable(e)),
+                Some(Err(e)) => tracing::debug!("{e}"),
             }
         }
-        Ok(self.pop().map(Ordered::Message))
+        self.pop().map(Ordered::Message)
     }
 }
 
@@ -463,7 +494,20 @@ pub fn replay_bag(
     bag: &Path,
     opts: &ReplayOptions,
 ) -> Result<SequenceResult> {
-    let reader = BagReader::open(bag)?;
+    let stem = || {
+        bag.file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let reader = match BagReader::open(bag) {
+        Ok(r) => r,
+        Err(e) => {
+            let mut res = SequenceResult::empty(stem(), bag, None);
+            res.health = BagHealth::unreadable(e.to_string());
+            res.health.log(bag);
+            return Ok(res);
+        }
+    };
     let meta = reader.owas_metadata().cloned().unwrap_or_default();
     if let Some(l) = meta.get("layout") {
         if l != &rt.layout.name {
@@ -479,11 +523,7 @@ pub fn replay_bag(
         .get("name")
         .filter(|n| !n.is_empty())
         .cloned()
-        .unwrap_or_else(|| {
-            bag.file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default()
-        });
+        .unwrap_or_else(stem);
     let split = meta.get("split").and_then(|s| Split::parse(s));
 
     let mut guard = TmpGuard(None);
@@ -518,21 +558,7 @@ pub fn replay_bag(
 
     let frame_id = rt.config.frame_id.as_str();
     let mut segs = SegmentBuilder::new(frame_id);
-    let mut res = SequenceResult {
-        name: name.clone(),
-        bag: bag.to_path_buf(),
-        output_bag: None,
-        split,
-        frames: Vec::new(),
-        features: Vec::new(),
-        segments: 0,
-        action_messages: 0,
-        rejects: RejectCounts::default(),
-        undecodable_messages: 0,
-        other_messages: 0,
-        out_of_order_messages: 0,
-        label_messages: 0,
-    };
+    let mut res = SequenceResult::empty(name.clone(), bag, split);
     let mut labels: Vec<FrameLabel> = Vec::new();
     // Features of all frames until the labels are matched at the end; only then is it known
     // which frames are labelled.
@@ -572,7 +598,7 @@ pub fn replay_bag(
     };
 
     let mut ordered = LogOrder::new(reader);
-    while let Some(item) = ordered.next()? {
+    while let Some(item) = ordered.next() {
         let m = match item {
             Ordered::Message(m) => m,
             Ordered::Undecodable(e) => {
@@ -614,6 +640,8 @@ pub fn replay_bag(
         emit(decided, t, &mut out, &mut res, &mut feats)?;
     }
     res.out_of_order_messages = ordered.late;
+    res.health = ordered.reader.salvage().health();
+    res.health.log(bag);
     if res.out_of_order_messages > 0 {
         tracing::warn!(
             bag = %bag.display(),
@@ -649,7 +677,8 @@ pub fn replay_bag(
             }
         }
     }
-    if let Some(o) = out {
+    // An unreadable bag gives no output bag (the guard removes the partial one).
+    if let Some(o) = out.filter(|_| res.health.status != BagStatus::Unreadable) {
         res.output_bag = Some(o.commit()?);
         guard.0 = None;
     }
@@ -739,17 +768,29 @@ pub fn replay_bags(
 }
 
 /// The test-split bags among `bags` (by the `split` key of their `owas` metadata); all of them
-/// when none says its split.
+/// when none says its split. A bag whose metadata cannot be read (it cannot be opened, or the
+/// damage took its metadata) is kept, so that the evaluation reports it.
 pub fn test_bags(bags: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut with_split = 0usize;
     let mut test = Vec::new();
     for b in bags {
-        let r = BagReader::open(b)?;
-        if let Some(s) = r.owas_metadata().and_then(|m| m.get("split")) {
-            with_split += 1;
-            if Split::parse(s) == Some(Split::Test) {
+        let r = match BagReader::open(b) {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::debug!("{e}");
                 test.push(b.clone());
+                continue;
             }
+        };
+        match r.owas_metadata().and_then(|m| m.get("split")) {
+            Some(s) => {
+                with_split += 1;
+                if Split::parse(s) == Some(Split::Test) {
+                    test.push(b.clone());
+                }
+            }
+            None if r.salvage().is_damaged() => test.push(b.clone()),
+            None => {}
         }
     }
     if with_split == 0 {

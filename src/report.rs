@@ -14,6 +14,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
+use crate::bag::{BagHealth, BagStatus};
 use crate::error::{Error, Result};
 use crate::metrics::{self, EvalConfig, Report, SequenceRecords, TABLE_HEADER, UNKNOWN};
 use crate::openworld::{ClusterConfig, NoveltyDetector};
@@ -72,6 +73,13 @@ pub struct SequenceSummary {
     pub other_messages: u64,
     /// Messages fed out of log-time order.
     pub out_of_order_messages: u64,
+    /// The bag's status: ok, salvaged (with counts and the damage) or unreadable (why).
+    #[serde(default)]
+    pub bag_status: BagHealth,
+    /// The bag was damaged and messages were or may have been lost: the sequence may end
+    /// early or have a gap. Its frames are scored like any others.
+    #[serde(default)]
+    pub cut_short: bool,
 }
 
 /// Sums over all sequences.
@@ -95,6 +103,25 @@ pub struct Totals {
     pub undecodable_messages: u64,
     /// Messages of other topics or types.
     pub other_messages: u64,
+    /// Bags read in full.
+    #[serde(default)]
+    pub bags_ok: usize,
+    /// Damaged bags whose readable messages were used.
+    #[serde(default)]
+    pub bags_salvaged: usize,
+    /// Bags from which nothing could be read.
+    #[serde(default)]
+    pub bags_unreadable: usize,
+}
+
+impl Totals {
+    /// `3 ok, 1 salvaged, 0 unreadable`.
+    pub fn bag_counts(&self) -> String {
+        format!(
+            "{} ok, {} salvaged, {} unreadable",
+            self.bags_ok, self.bags_salvaged, self.bags_unreadable
+        )
+    }
 }
 
 /// Frame counts of truth classes (rows) against predictions (columns).
@@ -185,6 +212,11 @@ pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
         totals.rejects.add(&r.rejects);
         totals.undecodable_messages += r.undecodable_messages;
         totals.other_messages += r.other_messages;
+        match r.health.status {
+            BagStatus::Ok => totals.bags_ok += 1,
+            BagStatus::Salvaged => totals.bags_salvaged += 1,
+            BagStatus::Unreadable => totals.bags_unreadable += 1,
+        }
         sequences.push(SequenceSummary {
             name: r.name.clone(),
             bag: r.bag.display().to_string(),
@@ -204,6 +236,8 @@ pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
             undecodable_messages: r.undecodable_messages,
             other_messages: r.other_messages,
             out_of_order_messages: r.out_of_order_messages,
+            bag_status: r.health.clone(),
+            cut_short: r.cut_short(),
         });
     }
     let with_truth: Vec<&SequenceResult> = results.iter().filter(|r| r.has_truth()).collect();
@@ -345,9 +379,10 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
     let t = &report.totals;
     let _ = writeln!(
         s,
-        "- {} sequences, {} frames ({} labelled, {} flagged novel), {} segments\n",
+        "- {} sequences, {} frames ({} labelled, {} flagged novel), {} segments",
         t.bags, t.frames, t.labelled_frames, t.flagged_frames, t.segments
     );
+    let _ = writeln!(s, "- bags: {}\n", t.bag_counts());
     match &report.metrics {
         Some(r) => {
             let _ = writeln!(s, "## Table I row (paper's protocol)\n");
@@ -398,14 +433,20 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
     let _ = writeln!(s, "## Sequences\n");
     let _ = writeln!(
         s,
-        "| sequence | split | frames | labelled | flagged | segments | ACC_open | rejected skeletons | undecodable |"
+        "| sequence | bag | split | frames | labelled | flagged | segments | ACC_open | rejected skeletons | undecodable |"
     );
-    let _ = writeln!(s, "|{}", " --- |".repeat(9));
+    let _ = writeln!(s, "|{}", " --- |".repeat(10));
     for q in &report.sequences {
+        let name = if q.cut_short {
+            format!("{} (cut short)", q.name)
+        } else {
+            q.name.clone()
+        };
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-            q.name,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            name,
+            q.bag_status.status.as_str(),
             q.split.as_deref().unwrap_or("-"),
             q.frames,
             q.labelled_frames,
@@ -417,6 +458,21 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
         );
     }
     s.push('\n');
+    let damaged: Vec<&SequenceSummary> = report
+        .sequences
+        .iter()
+        .filter(|q| q.bag_status.status != BagStatus::Ok)
+        .collect();
+    if !damaged.is_empty() {
+        let _ = writeln!(s, "## Damaged bags\n");
+        for q in damaged {
+            let _ = writeln!(s, "- `{}`: {}", q.bag, q.bag_status.describe());
+            for d in q.bag_status.damage.iter().skip(1) {
+                let _ = writeln!(s, "  - also at {d}");
+            }
+        }
+        s.push('\n');
+    }
     let _ = writeln!(s, "## Input problems\n");
     let probs = problems(&t.rejects);
     if probs.is_empty() && t.undecodable_messages == 0 {
@@ -445,8 +501,14 @@ pub fn summary(report: &EvalReport) -> String {
     let t = &report.totals;
     let _ = writeln!(
         s,
-        "replayed {} bag(s): {} frames ({} labelled, {} flagged novel), {} segments, {} action messages",
-        t.bags, t.frames, t.labelled_frames, t.flagged_frames, t.segments, t.action_messages
+        "replayed {} bag(s) ({}): {} frames ({} labelled, {} flagged novel), {} segments, {} action messages",
+        t.bags,
+        t.bag_counts(),
+        t.frames,
+        t.labelled_frames,
+        t.flagged_frames,
+        t.segments,
+        t.action_messages
     );
     let r = &t.rejects;
     let probs = problems(r);
@@ -483,6 +545,34 @@ pub fn summary(report: &EvalReport) -> String {
         );
     }
     s
+}
+
+/// The verdict on damaged bags that a command says last: `None` when every bag was read in
+/// full, or when `allow_damaged` and every damaged bag was salvaged (none unreadable);
+/// otherwise the message to fail with.
+pub fn damage_verdict(report: &EvalReport, allow_damaged: bool) -> Option<String> {
+    let t = &report.totals;
+    let damaged = t.bags_salvaged + t.bags_unreadable;
+    if damaged == 0 || (allow_damaged && t.bags_unreadable == 0) {
+        return None;
+    }
+    let names: Vec<&str> = report
+        .sequences
+        .iter()
+        .filter(|q| q.bag_status.status != BagStatus::Ok)
+        .map(|q| q.bag.as_str())
+        .collect();
+    let hint = if t.bags_unreadable == 0 {
+        "; --allow-damaged accepts a salvage"
+    } else {
+        ""
+    };
+    Some(format!(
+        "{damaged} of {} bags damaged ({}): {}; outputs of every bag were written{hint}",
+        t.bags,
+        t.bag_counts(),
+        names.join(", ")
+    ))
 }
 
 #[derive(Serialize)]

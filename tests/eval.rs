@@ -227,3 +227,81 @@ fn eval_without_test_bags_says_so() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("no test bags") && e.contains("--all"), "{e}");
 }
+
+#[test]
+fn eval_goes_on_past_a_damaged_test_bag() {
+    let dir = tempdir("damaged");
+    let _cleanup = Cleanup(dir.clone());
+    let (root, bags) = data(&dir);
+    let tests: Vec<PathBuf> = bags
+        .iter()
+        .filter(|(s, _)| *s == Split::Test)
+        .map(|(_, p)| p.clone())
+        .collect();
+    assert_eq!(tests.len(), 2);
+    // The first test bag, rewritten in small chunks and cut in the middle of one.
+    let take = bag::read_take(&tests[0]).unwrap();
+    let opts = bag::BagWriteOptions {
+        chunk_size: 16 << 10,
+        zstd: false,
+    };
+    bag::write_take_with(&tests[0], &take, &opts).unwrap();
+    let bytes = std::fs::read(&tests[0]).unwrap();
+    std::fs::write(&tests[0], &bytes[..bytes.len() / 2]).unwrap();
+    let (salvaged, salvage) = bag::read_take_salvaged(&tests[0]).unwrap();
+    assert!(salvage.is_damaged() && !salvaged.skeletons.is_empty());
+
+    let model = tiny_model(&dir);
+    let cfg = config(&dir);
+    let out = dir.join("eval");
+    let args = |extra: &'static str| -> Vec<std::ffi::OsString> {
+        let mut v: Vec<std::ffi::OsString> = vec![
+            "eval".into(),
+            "--model".into(),
+            model.clone().into(),
+            "--data".into(),
+            root.clone().into(),
+            "--config".into(),
+            cfg.clone().into(),
+            "--out".into(),
+            out.clone().into(),
+            "--no-plots".into(),
+        ];
+        if !extra.is_empty() {
+            v.push(extra.into());
+        }
+        v
+    };
+    let a = args("");
+    let o = owas(&a.iter().map(|s| s.as_os_str()).collect::<Vec<_>>());
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success(), "{stderr}");
+    assert!(
+        stderr
+            .lines()
+            .last()
+            .unwrap_or_default()
+            .contains("1 of 2 bags damaged"),
+        "{stderr}"
+    );
+    let rep = report::read_json(&out.join("report.json")).unwrap();
+    assert_eq!(rep.sequences.len(), 2);
+    let damaged = rep
+        .sequences
+        .iter()
+        .find(|q| {
+            q.bag
+                .ends_with(&*tests[0].file_name().unwrap().to_string_lossy())
+        })
+        .expect("the damaged bag is reported");
+    assert_eq!(damaged.bag_status.status, bag::BagStatus::Salvaged);
+    let n = salvaged.skeletons.len() + salvaged.objects.len() + salvaged.labels.len();
+    assert_eq!(damaged.bag_status.messages_salvaged, n as u64);
+    assert!(damaged.cut_short && damaged.labelled_frames > 0);
+    assert_eq!(rep.totals.bags_ok, 1);
+    assert!(rep.metrics.is_some());
+
+    let a = args("--allow-damaged");
+    let o = owas(&a.iter().map(|s| s.as_os_str()).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

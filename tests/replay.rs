@@ -456,7 +456,8 @@ fn clear_errors() {
         typo.as_os_str(),
     ]);
     assert!(e.contains("typo.yaml") && e.contains("hopp"), "{e}");
-    // A truncated bag: the error names the bag, and no output bag is left behind.
+    // A bag truncated inside its only chunk holds nothing readable: the command fails naming
+    // the bag, the report says it is unreadable, and no output bag is left behind.
     let bytes = std::fs::read(&bag).unwrap();
     let cut = dir.join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
@@ -470,10 +471,23 @@ fn clear_errors() {
         out.as_os_str(),
     ]);
     assert!(e.contains("cut.mcap") && e.contains("truncated"), "{e}");
+    assert!(e.contains("1 unreadable"), "{e}");
     let left: Vec<_> = std::fs::read_dir(&out)
-        .map(|d| d.filter_map(|e| e.ok()).map(|e| e.file_name()).collect())
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.contains("mcap"))
+                .collect()
+        })
         .unwrap_or_default();
     assert!(left.is_empty(), "left behind: {left:?}");
+    let rep = report::read_json(&out.join("report.json")).unwrap();
+    assert_eq!(rep.sequences.len(), 1);
+    assert_eq!(
+        rep.sequences[0].bag_status.status,
+        bag::BagStatus::Unreadable
+    );
+    assert_eq!(rep.totals.bags_unreadable, 1);
 }
 
 /// Writes a bag whose skeleton channel carries one payload that is not CDR of a Skeleton.
@@ -647,4 +661,182 @@ fn replay_speed_full_size() {
         t0.elapsed().as_secs_f64(),
         String::from_utf8_lossy(&o.stdout)
     );
+}
+
+/// Messages in each chunk of a bag, in file order, counted with mcap's own chunk reader on
+/// the intact file; with each chunk's offset and length.
+fn chunk_messages(bytes: &[u8]) -> Vec<(u64, u64, usize)> {
+    let mut out = Vec::new();
+    let mut at = 8usize;
+    while at + 9 <= bytes.len() - 8 {
+        let op = bytes[at];
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        if op == 0x06 {
+            let rec = mcap::parse_record(op, &bytes[at + 9..at + 9 + len]).unwrap();
+            let mcap::records::Record::Chunk { header, data } = rec else {
+                panic!("not a chunk")
+            };
+            let n = mcap::read::ChunkReader::new(header, &data)
+                .unwrap()
+                .filter(|r| matches!(r, Ok(mcap::records::Record::Message { .. })))
+                .count();
+            out.push((at as u64, 9 + len as u64, n));
+        }
+        at += 9 + len;
+    }
+    out
+}
+
+#[test]
+fn a_damaged_bag_costs_only_its_damaged_part() {
+    let f = fixture("corpus");
+    let _cleanup = Cleanup(f.dir.clone());
+    let corpus = f.dir.join("corpus");
+    std::fs::create_dir_all(&corpus).unwrap();
+    let opts = bag::BagWriteOptions {
+        chunk_size: 16 << 10,
+        zstd: true,
+    };
+    let mut bags = Vec::new();
+    for (name, t) in ["a", "b", "c"]
+        .iter()
+        .zip([&f.takes[0], &f.takes[1], &f.takes[0]])
+    {
+        let mut t = t.clone();
+        t.name = name.to_string();
+        let p = corpus.join(format!("{name}.mcap"));
+        bag::write_take_with(&p, &t, &opts).unwrap();
+        bags.push(p);
+    }
+    let cfg = RuntimeConfig::from_file(&f.config).unwrap();
+    let rt = Runtime::load(&cfg, Some(&f.model)).unwrap();
+    let intact = replay_bags(&rt, &bags, &ReplayOptions::default()).unwrap();
+
+    // The middle bag loses its power halfway: cut inside a chunk.
+    let bytes = std::fs::read(&bags[1]).unwrap();
+    let ch = chunk_messages(&bytes);
+    assert!(ch.len() >= 4, "{} chunks", ch.len());
+    let k = ch.len() / 2;
+    let cut = (ch[k].0 + ch[k].1 / 2) as usize;
+    std::fs::write(&bags[1], &bytes[..cut]).unwrap();
+    // A zstd chunk this small is one block, which decodes only whole.
+    let before: u64 = ch[..k].iter().map(|c| c.2 as u64).sum();
+
+    let out = f.dir.join("corpus_out");
+    let run = |extra: &[&str]| {
+        owas()
+            .arg("replay")
+            .arg(&corpus)
+            .arg("--model")
+            .arg(&f.model)
+            .arg("--config")
+            .arg(&f.config)
+            .arg("--out")
+            .arg(&out)
+            .arg("--no-plots")
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let o = run(&[]);
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        !o.status.success(),
+        "a damaged bag must fail the run: {stderr}"
+    );
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(
+        last.contains("1 of 3 bags damaged") && last.contains("b.mcap"),
+        "said last: {stderr}"
+    );
+    // The damage is logged once for the bag.
+    assert_eq!(stderr.matches("b.mcap is damaged").count(), 1, "{stderr}");
+    assert!(
+        stdout.contains("replayed 3 bag(s) (2 ok, 1 salvaged, 0 unreadable)"),
+        "{stdout}"
+    );
+
+    let rep = report::read_json(&out.join("report.json")).unwrap();
+    assert_eq!(rep.sequences.len(), 3);
+    let (a, b, c) = (&rep.sequences[0], &rep.sequences[1], &rep.sequences[2]);
+    assert_eq!(
+        (a.name.as_str(), b.name.as_str(), c.name.as_str()),
+        ("a", "b", "c")
+    );
+    for (q, full) in [(a, &intact[0]), (c, &intact[2])] {
+        assert_eq!(q.bag_status.status, bag::BagStatus::Ok);
+        assert!(!q.cut_short);
+        assert_eq!(q.frames, full.frames.len(), "{} in full", q.name);
+    }
+    assert_eq!(b.bag_status.status, bag::BagStatus::Salvaged);
+    assert_eq!(b.bag_status.messages_salvaged, before);
+    assert_eq!(b.bag_status.messages_lost, None, "no summary: unknown");
+    assert_eq!(b.bag_status.damage.len(), 1);
+    assert_eq!(b.bag_status.damage[0].offset, ch[k].0);
+    assert!(b.cut_short);
+    assert!(b.frames > 0 && b.frames < intact[1].frames.len());
+    assert_eq!(
+        (
+            rep.totals.bags_ok,
+            rep.totals.bags_salvaged,
+            rep.totals.bags_unreadable
+        ),
+        (2, 1, 0)
+    );
+    // The salvaged frames are scored like any others.
+    let m = rep.metrics.as_ref().expect("metrics");
+    assert!(b.labelled_frames > 0);
+    assert_eq!(
+        m.frames,
+        a.labelled_frames + b.labelled_frames + c.labelled_frames
+    );
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("b (cut short)") && md.contains("## Damaged bags"),
+        "{md}"
+    );
+    // Every bag has its output bag; the salvaged one holds the salvaged inputs.
+    for n in ["a", "b", "c"] {
+        assert!(out.join(format!("{n}.mcap")).exists(), "{n}.mcap");
+    }
+    let copied = BagReader::open(&out.join("b.mcap"))
+        .unwrap()
+        .filter(|m| {
+            matches!(
+                m,
+                Ok(bag::BagMessage {
+                    msg: Decoded::Skeleton(_) | Decoded::Objects(_) | Decoded::Label(_),
+                    ..
+                })
+            )
+        })
+        .count() as u64;
+    assert_eq!(copied, before);
+
+    // A complete salvage is accepted with --allow-damaged.
+    let o = run(&["--allow-damaged"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // An empty file among them is unreadable: still a failure, the others still replayed.
+    std::fs::write(corpus.join("d.mcap"), b"").unwrap();
+    let o = run(&["--allow-damaged"]);
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success(), "{stderr}");
+    assert!(
+        stderr
+            .lines()
+            .last()
+            .unwrap_or_default()
+            .contains("2 of 4 bags damaged"),
+        "{stderr}"
+    );
+    let rep = report::read_json(&out.join("report.json")).unwrap();
+    assert_eq!(rep.sequences.len(), 4);
+    assert_eq!(
+        rep.sequences[3].bag_status.status,
+        bag::BagStatus::Unreadable
+    );
+    assert!(rep.sequences[3].bag_status.reason.is_some());
+    assert_eq!(rep.sequences[2].frames, intact[2].frames.len());
 }

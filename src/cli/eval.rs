@@ -48,6 +48,10 @@ pub struct Args {
     /// Do not draw plots.
     #[arg(long)]
     pub no_plots: bool,
+    /// Exit 0 when damaged bags were salvaged (every bag readable); without it, any damaged
+    /// or unreadable bag makes the command fail after all outputs are written.
+    #[arg(long)]
+    pub allow_damaged: bool,
 }
 
 /// Runs `owas eval`.
@@ -101,7 +105,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         report::write_all(&args.out, &rt, &results, points)?
     };
+    let verdict = report::damage_verdict(&rep, args.allow_damaged);
     let Some(m) = &rep.metrics else {
+        if let Some(msg) = verdict {
+            anyhow::bail!("no ground truth to evaluate (/owas/labels); {msg}");
+        }
         anyhow::bail!("the test bags carry no ground truth (/owas/labels): nothing to evaluate");
     };
     let name = rt
@@ -110,8 +118,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
     println!(
-        "{} test sequences, {} labelled frames ({} known, {} novel)",
+        "{} test sequences ({}), {} labelled frames ({} known, {} novel)",
         rep.sequences.len(),
+        rep.totals.bag_counts(),
         m.frames,
         m.known_frames,
         m.novel_frames
@@ -125,5 +134,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         m.h_score_e2e.map_or("-".into(), |v| format!("{v:.2}"))
     );
     println!("report in {}", args.out.join("report.md").display());
+    if let Some(msg) = verdict {
+        anyhow::bail!(msg);
+    }
     Ok(())
 }

@@ -45,6 +45,10 @@ pub struct Args {
     /// Playback speed for --publish: 1 = the bag's timing, 0 = as fast as possible.
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
+    /// Exit 0 when damaged bags were salvaged (every bag readable); without it, any damaged
+    /// or unreadable bag makes the command fail after all outputs are written.
+    #[arg(long)]
+    pub allow_damaged: bool,
 }
 
 /// Runs `owas replay`.
@@ -101,6 +105,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 st.segments
             );
         }
+    }
+    if let Some(msg) = report::damage_verdict(&rep, args.allow_damaged) {
+        anyhow::bail!(msg);
     }
     Ok(())
 }
