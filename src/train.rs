@@ -21,6 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Beta, Distribution};
 use serde::{Deserialize, Serialize};
 
+use crate::bag::{BagHealth, BagStatus};
 use crate::checkpoint::{self, ModelMeta};
 use crate::error::{Error, Result};
 use crate::layout::Layout;
@@ -337,20 +338,53 @@ pub fn find_bags(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// Reads bags into sequences, mapping layout class ids to model classes.
+/// Reads bags into sequences, mapping layout class ids to model classes. Damaged bags are
+/// salvaged (see [`load_sequences_salvaged`]).
 pub fn load_sequences(
     bags: &[PathBuf],
     layout: &Layout,
     known: &[usize],
     sync: &SyncConfig,
 ) -> Result<Vec<Sequence>> {
+    Ok(load_sequences_salvaged(bags, layout, known, sync)?.0)
+}
+
+/// Damaged bags with their status, in the order read.
+pub type DamagedBags = Vec<(PathBuf, BagHealth)>;
+
+/// [`load_sequences`], also returning the bags that were damaged, with their status. A
+/// damaged bag contributes the messages read around its damage; one from which no take can
+/// be read is left out. Each is logged once.
+pub fn load_sequences_salvaged(
+    bags: &[PathBuf],
+    layout: &Layout,
+    known: &[usize],
+    sync: &SyncConfig,
+) -> Result<(Vec<Sequence>, DamagedBags)> {
     let mut map = vec![NOVEL; layout.num_classes()];
     for (i, &c) in known.iter().enumerate() {
         map[c] = i as i64;
     }
     let mut out = Vec::with_capacity(bags.len());
+    let mut damaged = Vec::new();
     for path in bags {
-        let take = crate::bag::read_take(path)?;
+        let take = match crate::bag::read_take_salvaged(path) {
+            Ok((take, salvage)) => {
+                let health = salvage.health();
+                health.log(path);
+                if health.status != BagStatus::Ok {
+                    damaged.push((path.clone(), health));
+                }
+                take
+            }
+            Err(e @ (Error::BagDamaged { .. } | Error::Io { .. })) => {
+                let health = BagHealth::unreadable(e.to_string());
+                health.log(path);
+                damaged.push((path.clone(), health));
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         if take.layout != layout.name {
             return Err(Error::Input(format!(
                 "{} holds `{}` data, the run is for `{}`",
@@ -377,7 +411,7 @@ pub fn load_sequences(
             labels,
         });
     }
-    Ok(out)
+    Ok((out, damaged))
 }
 
 /// A training window: `(sequence, start)`; frames past the end are zero-padded, unlabelled.
@@ -599,6 +633,8 @@ pub struct TrainSummary {
     pub windows: usize,
     pub windows_dropped_novel: usize,
     pub threshold: Option<NoveltyDetector>,
+    /// Training and validation bags that were damaged (salvaged or unreadable).
+    pub damaged_bags: DamagedBags,
 }
 
 /// How a run is driven from the CLI.
@@ -643,8 +679,11 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
             cfg.data.val
         )));
     }
-    let train = load_sequences(&train_bags, &layout, &known, &cfg.data.sync)?;
-    let mut val = load_sequences(&val_bags, &layout, &known, &cfg.data.sync)?;
+    let (train, mut damaged_bags) =
+        load_sequences_salvaged(&train_bags, &layout, &known, &cfg.data.sync)?;
+    let (mut val, damaged_val) =
+        load_sequences_salvaged(&val_bags, &layout, &known, &cfg.data.sync)?;
+    damaged_bags.extend(damaged_val);
     // Validation measures the known classes only.
     for s in &mut val {
         for y in &mut s.labels {
@@ -871,6 +910,7 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         windows: windows.len(),
         windows_dropped_novel: dropped,
         threshold,
+        damaged_bags,
     })
 }
 

@@ -35,6 +35,10 @@ pub struct Args {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Exit 0 when damaged bags were salvaged (every bag readable); without it, any damaged
+    /// or unreadable bag makes the command fail after training.
+    #[arg(long)]
+    pub allow_damaged: bool,
 }
 
 /// Runs `owas train`.
@@ -84,5 +88,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         s.last.display(),
         cfg.output.join("metrics.jsonl").display()
     );
+    if !s.damaged_bags.is_empty() {
+        let unreadable = s
+            .damaged_bags
+            .iter()
+            .filter(|(_, h)| h.status == crate::bag::BagStatus::Unreadable)
+            .count();
+        for (p, h) in &s.damaged_bags {
+            println!("damaged bag {}: {}", p.display(), h.describe());
+        }
+        if !(args.allow_damaged && unreadable == 0) {
+            anyhow::bail!(
+                "{} bags damaged ({} salvaged, {unreadable} unreadable); the model was trained \
+                 on what could be read{}",
+                s.damaged_bags.len(),
+                s.damaged_bags.len() - unreadable,
+                if unreadable == 0 {
+                    "; --allow-damaged accepts a salvage"
+                } else {
+                    ""
+                }
+            );
+        }
+    }
     Ok(())
 }
