@@ -1,5 +1,6 @@
 //! The `owas` command line. One file per subcommand; each has `Args` and `run`.
 
+pub mod bag;
 pub mod bench;
 pub mod eval;
 pub mod import;
@@ -38,6 +39,8 @@ pub enum Command {
     Node(node::Args),
     /// Benchmarks (forward, training step, side by side with PyTorch).
     Bench(bench::Args),
+    /// Inspect a bag, or repair a damaged one.
+    Bag(bag::Args),
 }
 
 /// Runs the parsed command.
@@ -51,5 +54,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(a) => eval::run(a),
         Command::Node(a) => node::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Bag(a) => bag::run(a),
     }
 }
