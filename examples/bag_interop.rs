@@ -2,6 +2,7 @@
 //! `mcap-ros2-support`, see scripts/check_bags.py and scripts/ci_interop.sh).
 //!
 //!   bag_interop write DIR              writes bags plus a JSON dump of what they contain
+//!                                      (including a damaged bag repaired with `bag::repair`)
 //!   bag_interop check BAG JSON [--take] reads BAG with owas and compares it with the JSON dump
 //!
 //! The JSON dump is `{"metadata": {name: {key: value}}, "messages": [{"topic", "log_time_ns",
@@ -159,11 +160,13 @@ fn write(dir: &Path) -> Result<()> {
         msgs.push((ns(l.stamp), 2, entry(bag::LABELS_TOPIC, ns(l.stamp), l)));
     }
     msgs.sort_by_key(|m| (m.0, m.1));
+    let entries: Vec<Value> = msgs.into_iter().map(|m| m.2).collect();
     let dump = json!({
         "metadata": {"owas": bag::take_metadata(&take)},
-        "messages": msgs.into_iter().map(|m| m.2).collect::<Vec<_>>(),
+        "messages": entries.clone(),
     });
     write_json(&dir.join("owas_take.json"), &dump)?;
+    repaired(dir, &take, &entries)?;
 
     // 2. Node outputs, through BagWriter.
     let p = dir.join("owas_outputs.mcap");
@@ -221,10 +224,81 @@ fn write(dir: &Path) -> Result<()> {
         &json!({"metadata": {"owas": md}, "messages": msgs}),
     )?;
     println!(
-        "wrote owas_take.mcap and owas_outputs.mcap to {}",
+        "wrote owas_take.mcap, owas_outputs.mcap and owas_repaired.mcap to {}",
         dir.display()
     );
     Ok(())
+}
+
+/// 3. The take in small chunks, damaged (a corrupt chunk, and the file cut inside its last
+/// chunk, so no summary is left), then `bag::repair`ed; the dump holds the messages of the
+/// intact chunks, found with mcap's own chunk reader on the undamaged file. The corrupt chunk
+/// is one that defines no channel: without a summary, a lost channel record takes its
+/// topic's later messages with it.
+fn repaired(dir: &Path, take: &Take, entries: &[Value]) -> Result<()> {
+    let damaged = dir.join("owas_take_damaged.mcap");
+    // One message per chunk.
+    let opts = bag::BagWriteOptions {
+        chunk_size: 1,
+        zstd: true,
+    };
+    bag::write_take_with(&damaged, take, &opts)?;
+    let mut bytes = std::fs::read(&damaged)?;
+    // (offset, length, messages, defines a channel)
+    let mut chunks: Vec<(usize, usize, usize, bool)> = Vec::new();
+    let mut at = mcap::MAGIC.len();
+    while at + 9 <= bytes.len() - mcap::MAGIC.len() {
+        let op = bytes[at];
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into()?) as usize;
+        if op == mcap::records::op::CHUNK {
+            let rec = mcap::parse_record(op, &bytes[at + 9..at + 9 + len])?;
+            let mcap::records::Record::Chunk { header, data } = rec else {
+                bail!("not a chunk at {at}");
+            };
+            let mut n = 0;
+            let mut channel = false;
+            for r in mcap::read::ChunkReader::new(header, &data)? {
+                match r? {
+                    mcap::records::Record::Message { .. } => n += 1,
+                    mcap::records::Record::Channel(_) => channel = true,
+                    _ => {}
+                }
+            }
+            chunks.push((at, 9 + len, n, channel));
+        }
+        at += 9 + len;
+    }
+    anyhow::ensure!(chunks.len() >= 4, "{} chunks", chunks.len());
+    anyhow::ensure!(chunks.iter().map(|c| c.2).sum::<usize>() == entries.len());
+    let last = chunks.len() - 1;
+    let bad = (1..last)
+        .find(|&k| !chunks[k].3)
+        .context("no chunk without a channel record")?;
+    let (bad_at, bad_len, _, _) = chunks[bad];
+    bytes[bad_at + bad_len / 2] ^= 0xff;
+    let (last_at, last_len, _, _) = chunks[last];
+    bytes.truncate(last_at + last_len / 2);
+    std::fs::write(&damaged, &bytes)?;
+    let mut keep = Vec::new();
+    let mut first = 0;
+    for (k, c) in chunks.iter().enumerate() {
+        if k != bad && k != last {
+            keep.extend_from_slice(&entries[first..first + c.2]);
+        }
+        first += c.2;
+    }
+    let out = dir.join("owas_repaired.mcap");
+    let r = bag::repair(&damaged, &out)?;
+    anyhow::ensure!(
+        r.messages_written == keep.len() as u64,
+        "repair wrote {} messages, {} were intact",
+        r.messages_written,
+        keep.len()
+    );
+    write_json(
+        &dir.join("owas_repaired.json"),
+        &json!({"metadata": {"owas": bag::take_metadata(take)}, "messages": keep}),
+    )
 }
 
 fn write_json(p: &PathBuf, v: &Value) -> Result<()> {

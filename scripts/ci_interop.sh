@@ -5,6 +5,9 @@
 #      deserialize_message read them and compare field by field.
 #   2. mcap-ros2-support writes bags with the owas_msgs schemas of the built ROS package; owas
 #      reads them and compares with the Python-side dump.
+#   3. A bag that owas damaged and then repaired (`bag::repair`, as `owas bag repair` does) is
+#      read by Python `mcap`, by `rosbags` and by owas, and must hold exactly the messages of
+#      its intact chunks.
 # Each checker is also run once against a deliberately altered dump and must fail, so a
 # checker that silently passes everything is caught. Exits non-zero on any mismatch.
 #
@@ -48,11 +51,17 @@ PY
 }
 
 "$BIN" write "$WORK/rust"
-for b in owas_take owas_outputs; do
+for b in owas_take owas_outputs owas_repaired; do
   run "python reads $b.mcap" "$PY" scripts/check_bags.py read "$WORK/rust/$b.mcap" "$WORK/rust/$b.json"
 done
 alter "$WORK/rust/owas_take.json" "$WORK/rust/altered.json"
 run_must_fail "python rejects an altered dump" "$PY" scripts/check_bags.py read "$WORK/rust/owas_take.mcap" "$WORK/rust/altered.json"
+for b in owas_take owas_repaired; do
+  run "rosbags reads $b.mcap" "$PY" scripts/check_rosbags.py "$WORK/rust/$b.mcap" "$WORK/rust/$b.json"
+done
+alter "$WORK/rust/owas_repaired.json" "$WORK/rust/altered_repaired.json"
+run_must_fail "rosbags rejects an altered dump" "$PY" scripts/check_rosbags.py "$WORK/rust/owas_repaired.mcap" "$WORK/rust/altered_repaired.json"
+run "owas reads owas_repaired.mcap" "$BIN" check "$WORK/rust/owas_repaired.mcap" "$WORK/rust/owas_repaired.json" --take
 
 "$PY" scripts/check_bags.py write "$WORK/py"
 run "owas reads python_take.mcap" "$BIN" check "$WORK/py/python_take.mcap" "$WORK/py/python_take.json" --take
