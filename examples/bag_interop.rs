@@ -230,10 +230,10 @@ fn write(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// 3. The take in small chunks, damaged (a corrupt chunk, and the file cut inside its last
-/// chunk, so no summary is left), then `bag::repair`ed; the dump holds the messages of the
-/// intact chunks, found with mcap's own chunk reader on the undamaged file. The corrupt chunk
-/// is one that defines no channel: without a summary, a lost channel record takes its
+/// Third bag: the take in small chunks, damaged (a corrupt chunk, and the file cut inside its
+/// last chunk, so no summary is left), then `bag::repair`ed; the dump holds the messages of
+/// the intact chunks, found with mcap's own chunk reader on the undamaged file. The corrupt
+/// chunk is one that defines no channel: without a summary, a lost channel record takes its
 /// topic's later messages with it.
 fn repaired(dir: &Path, take: &Take, entries: &[Value]) -> Result<()> {
     let damaged = dir.join("owas_take_damaged.mcap");

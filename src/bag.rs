@@ -404,7 +404,21 @@ impl BagHealth {
         }
     }
 
-    /// One line: `ok`, `salvaged: N messages read, M lost (first damage)`, or
+    /// The status with its counts: `ok`, `salvaged: N messages read, M lost`, or
+    /// `unreadable`.
+    pub fn short(&self) -> String {
+        match self.status {
+            BagStatus::Salvaged => format!(
+                "salvaged: {} messages read, {} lost",
+                self.messages_salvaged,
+                self.messages_lost
+                    .map_or("an unknown number".to_string(), |n| n.to_string())
+            ),
+            other => other.as_str().to_string(),
+        }
+    }
+
+    /// One line: `ok`, `salvaged: N messages read, M lost; damaged at (first damage)`, or
     /// `unreadable: reason`.
     pub fn describe(&self) -> String {
         match self.status {

@@ -63,7 +63,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "wrote {} with {} messages ({}){}",
                 output.display(),
                 r.messages_written,
-                health.describe(),
+                health.short(),
                 if r.messages_dropped > 0 {
                     format!("; {} messages without channel left out", r.messages_dropped)
                 } else {
@@ -146,7 +146,7 @@ pub fn describe(info: &BagInfo) -> String {
         );
     }
     let health = info.salvage.health();
-    let _ = writeln!(s, "Status:            {}", health.describe());
+    let _ = writeln!(s, "Status:            {}", health.short());
     for d in &health.damage {
         let lost = d
             .messages_lost
