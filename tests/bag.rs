@@ -839,3 +839,73 @@ fn repair_writes_a_valid_bag_of_the_salvaged_messages() {
     assert!(!clean.salvage.is_damaged());
     assert!(clean.layout.footer && clean.layout.data_end && clean.layout.chunk_indexes > 0);
 }
+
+#[test]
+fn bag_info_and_repair_commands() {
+    let owas = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let p = tmp("cli-src.mcap");
+    bag::write_take_with(&p, &sample_take(120), &small_chunks(true)).expect("write");
+    let bytes = std::fs::read(&p).unwrap();
+    let ch = chunks(&bytes);
+    let cut = (ch[2].0 + ch[2].1 / 2) as usize;
+    let q = write_cut("cli-cut.mcap", &bytes, cut);
+    let kept: usize = ch[..2].iter().map(|c| c.2).sum();
+
+    let o = owas(&[
+        "bag".as_ref(),
+        "info".as_ref(),
+        p.as_os_str(),
+        q.as_os_str(),
+    ]);
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (clean, cut_info) = out.split_at(out.find("cli-cut.mcap").expect("second bag"));
+    assert!(clean.contains("Status:            ok"), "{clean}");
+    assert!(clean.contains("Topic: /owas/skeleton"), "{clean}");
+    assert!(clean.contains("Count: 120"), "{clean}");
+    assert!(clean.contains("footer yes"), "{clean}");
+    assert!(
+        cut_info.contains(&format!(
+            "salvaged: {kept} messages read, an unknown number lost"
+        )),
+        "{cut_info}"
+    );
+    assert!(
+        cut_info.contains(&format!("Damage:            byte offset {}", ch[2].0)),
+        "{cut_info}"
+    );
+    assert!(
+        cut_info.contains(&format!("Messages:          {kept}")),
+        "{cut_info}"
+    );
+
+    let fixed = tmp("cli-fixed.mcap");
+    let o = owas(&[
+        "bag".as_ref(),
+        "repair".as_ref(),
+        q.as_os_str(),
+        fixed.as_os_str(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (msgs, errs, s) = salvage_all(&fixed);
+    assert!(errs.is_empty() && !s.is_damaged());
+    assert_eq!(msgs.len(), kept);
+
+    let empty = tmp("cli-empty.mcap");
+    std::fs::write(&empty, b"").unwrap();
+    let none = tmp("cli-none.mcap");
+    let o = owas(&[
+        "bag".as_ref(),
+        "repair".as_ref(),
+        empty.as_os_str(),
+        none.as_os_str(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nothing to repair"));
+    assert!(!none.exists());
+}

@@ -189,3 +189,51 @@ fn bad_configs_are_rejected_with_the_field_named() {
     let e = TrainConfig::from_file(&p).unwrap_err().to_string();
     assert!(e.contains("bad.yaml"), "{e}");
 }
+
+#[test]
+fn damaged_bags_are_salvaged_for_training() {
+    let dir = tmp("damaged");
+    make_data(&dir);
+    let train_dir = dir.join("train");
+    let bags = train::find_bags(std::slice::from_ref(&train_dir)).unwrap();
+    assert!(bags.len() >= 2);
+    let layout = owas::layout::Layout::bimacs();
+    let known: Vec<usize> = layout.known_classes();
+    let sync = Default::default();
+    let intact = train::load_sequences(&bags, &layout, &known, &sync).unwrap();
+
+    // The first bag rewritten in small chunks and cut in the middle; an empty bag besides.
+    let take = owas::bag::read_take(&bags[0]).unwrap();
+    let opts = owas::bag::BagWriteOptions {
+        chunk_size: 16 << 10,
+        zstd: false,
+    };
+    owas::bag::write_take_with(&bags[0], &take, &opts).unwrap();
+    let bytes = std::fs::read(&bags[0]).unwrap();
+    std::fs::write(&bags[0], &bytes[..bytes.len() / 2]).unwrap();
+    let empty = train_dir.join("zz_empty.mcap");
+    std::fs::write(&empty, b"").unwrap();
+    let all = train::find_bags(std::slice::from_ref(&train_dir)).unwrap();
+
+    let (seqs, damaged) = train::load_sequences_salvaged(&all, &layout, &known, &sync).unwrap();
+    assert_eq!(
+        seqs.len(),
+        bags.len(),
+        "every readable bag, the empty one left out"
+    );
+    assert_eq!(damaged.len(), 2);
+    assert_eq!(damaged[0].0, bags[0]);
+    assert_eq!(damaged[0].1.status, owas::bag::BagStatus::Salvaged);
+    assert_eq!(damaged[1].0, empty);
+    assert_eq!(damaged[1].1.status, owas::bag::BagStatus::Unreadable);
+    // The salvaged take gives the frames its salvaged messages make; the others are whole.
+    let (salvaged, _) = owas::bag::read_take_salvaged(&bags[0]).unwrap();
+    let a = owas::stream::assemble_take(&layout, &salvaged, &sync).unwrap();
+    assert_eq!(seqs[0].len(), a.labels.len());
+    assert!(seqs[0].len() > 0 && seqs[0].len() < intact[0].len());
+    for (s, i) in seqs[1..].iter().zip(&intact[1..]) {
+        assert_eq!(s.len(), i.len());
+        assert_eq!(s.labels, i.labels);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
