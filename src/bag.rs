@@ -521,6 +521,8 @@ pub struct BagReader<R = File> {
     summary_loaded: bool,
     /// Offset of the summary section, when the footer names one.
     summary_start: Option<u64>,
+    /// Reading never restarts below this offset, so that every resynchronisation moves on.
+    floor: u64,
     done: bool,
 }
 
@@ -562,6 +564,7 @@ impl<R: Read + Seek> BagReader<R> {
             layout: BagLayout::default(),
             summary_loaded: false,
             summary_start: None,
+            floor: 0,
             done: false,
         };
         while r.pending.is_empty() && !r.done {
@@ -633,9 +636,24 @@ impl<R: Read + Seek> BagReader<R> {
                     self.salvage_truncated();
                     return;
                 }
-                Some(Err(mcap::McapError::BadMagic)) => {
+                Some(Err(mcap::McapError::BadMagic))
+                    if self.floor == 0 && self.offset == mcap::MAGIC.len() as u64 =>
+                {
                     self.damage(0, "start magic", "not an MCAP file".to_string(), None);
                     self.resync_scan(1);
+                    return;
+                }
+                Some(Err(mcap::McapError::BadMagic)) => {
+                    // The magic after the footer: nothing follows it.
+                    let lost = self.layout.footer.then_some(0);
+                    let at = self.offset;
+                    self.damage(
+                        at,
+                        "end magic",
+                        "the end magic is corrupt".to_string(),
+                        lost,
+                    );
+                    self.done = true;
                     return;
                 }
                 Some(Err(mcap::McapError::BadDataCrc { .. })) if self.salvage.is_damaged() => {
@@ -684,6 +702,17 @@ impl<R: Read + Seek> BagReader<R> {
                     }
                     count_layout(&mut self.layout, &mut self.salvage, opcode, data);
                     if !needed(opcode) {
+                        return;
+                    }
+                    if opcode == op::CHUNK && !chunk_fills_record(data) {
+                        // A corrupt length can still frame a chunk that parses; the records
+                        // after it would then be read from the wrong place.
+                        let reason = format!(
+                            "the record is {} bytes, its chunk header describes another size",
+                            data.len()
+                        );
+                        self.damage(at, "chunk record", reason, None);
+                        self.resync_scan(at + 1);
                         return;
                     }
                     // The chunk is copied out because the reader's buffer is reused.
@@ -862,6 +891,27 @@ impl<R: Read + Seek> BagReader<R> {
         }
         let opcode = rest.first().copied();
         if opcode == Some(op::CHUNK) {
+            if let Some((header, body)) = parse_partial_chunk(&rest[9.min(rest.len())..])
+                .filter(|(h, body)| (body.len() as u64) >= h.compressed_size)
+            {
+                // All of the chunk's data is there: the record length is what is corrupt, so
+                // the chunk is checked as a whole chunk.
+                let body = &body[..header.compressed_size as usize];
+                let before = self.salvage.damage.len();
+                self.layout.chunks += 1;
+                self.layout.compression.insert(header.compression.clone());
+                self.read_chunk(at, header, body, false);
+                if self.salvage.damage.len() == before {
+                    let reason = format!(
+                        "the record length runs past the end of the file ({} bytes left); \
+                         the chunk itself is intact",
+                        rest.len()
+                    );
+                    self.damage(at, "chunk record", reason, Some(0));
+                }
+                self.resync_scan(at + 1);
+                return;
+            }
             if let Some((header, body)) = parse_partial_chunk(&rest[9.min(rest.len())..]) {
                 let before = self.salvage.damage.len();
                 self.layout.chunks += 1;
@@ -903,6 +953,11 @@ impl<R: Read + Seek> BagReader<R> {
 
     /// Starts a fresh linear reader at `offset`, a record boundary.
     fn restart(&mut self, offset: u64) {
+        if offset < self.floor {
+            self.done = true;
+            return;
+        }
+        self.floor = offset + 1;
         match self.file.seek(SeekFrom::Start(offset)) {
             Ok(_) => {
                 self.reader = linear_reader(true);
@@ -924,6 +979,7 @@ impl<R: Read + Seek> BagReader<R> {
     /// After damage that destroyed the record framing: goes on at the next well-formed chunk
     /// at or after `from`, else at the summary when the footer survives, else ends.
     fn resync_scan(&mut self, from: u64) {
+        let from = from.max(self.floor);
         self.load_summary();
         let next = match find_chunk(&mut self.file, from) {
             Ok(n) => n,
@@ -1136,6 +1192,13 @@ fn count_layout(layout: &mut BagLayout, salvage: &mut Salvage, opcode: u8, data:
     }
 }
 
+/// Whether a chunk record body is exactly as long as its header says (writers do not pad).
+fn chunk_fills_record(body: &[u8]) -> bool {
+    parse_partial_chunk(body).is_some_and(|(h, _)| {
+        (40 + h.compression.len() as u64).checked_add(h.compressed_size) == Some(body.len() as u64)
+    })
+}
+
 /// Profile and library of a header record body.
 fn parse_header(data: &[u8]) -> Option<(String, String)> {
     let mut pos = 0usize;
@@ -1229,6 +1292,16 @@ fn read_summary<R: Read + Seek>(file: &mut R) -> Option<(u64, Vec<u8>)> {
     file.seek(SeekFrom::Start(start)).ok()?;
     let mut records = vec![0u8; (footer_at - start) as usize];
     file.read_exact(&mut records).ok()?;
+    // The summary CRC covers the summary and the footer up to the CRC field itself.
+    let saved = u32::from_le_bytes(tail[25..29].try_into().ok()?);
+    if saved != 0 {
+        let mut h = crc32fast::Hasher::new();
+        h.update(&records);
+        h.update(&tail[..25]);
+        if h.finalize() != saved {
+            return None;
+        }
+    }
     Some((start, records))
 }
 

@@ -688,6 +688,34 @@ fn bit_flips_in_one_chunk_cost_only_that_chunk() {
         assert_eq!(s.messages_lost(), Some(n as u64));
     }
 
+    // A bad chunk and a corrupt end magic: the reader goes on after the chunk, through the
+    // summary, and ends at the magic.
+    let (at, len, n) = ch[2];
+    let mut bad = bytes.clone();
+    bad[(at + len / 2) as usize] ^= 0x08;
+    let last = bad.len() - 1;
+    bad[last] ^= 0x01;
+    let q = tmp("flip-magic.mcap");
+    std::fs::write(&q, &bad).unwrap();
+    let (ok, _, s) = salvage_all(&q);
+    assert_eq!(ok.len(), full.len() - n);
+    assert_eq!(s.damage.len(), 2);
+    assert_eq!(s.damage[1].record, "end magic");
+    assert_eq!(s.messages_lost(), Some(n as u64));
+
+    // A corrupt record length that points past the end of the file: the chunk itself is
+    // whole, is checked as such, and reading goes on with the next one.
+    let (at, _, _) = ch[1];
+    let mut bad = bytes.clone();
+    bad[at as usize + 1..at as usize + 9].copy_from_slice(&(bytes.len() as u64).to_le_bytes());
+    let q = tmp("flip-len-eof.mcap");
+    std::fs::write(&q, &bad).unwrap();
+    let (ok, _, s) = salvage_all(&q);
+    assert_eq!(ok, full);
+    assert_eq!(s.damage.len(), 1);
+    assert_eq!(s.damage[0].resumed_at, Some(ch[2].0));
+    assert_eq!(s.messages_lost(), Some(0));
+
     // A corrupt record length loses the framing: the reader finds the next chunk.
     let (at, _, n) = ch[1];
     let mut bad = bytes.clone();
@@ -908,4 +936,80 @@ fn bag_info_and_repair_commands() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("nothing to repair"));
     assert!(!none.exists());
+}
+
+/// Whether `sub` is `full` with some messages left out, in the same order.
+fn is_subsequence(sub: &[BagMessage], full: &[BagMessage]) -> bool {
+    let mut it = full.iter();
+    sub.iter().all(|m| it.any(|f| f == m))
+}
+
+#[test]
+fn random_damage_never_invents_or_reorders_messages() {
+    use rand::{Rng, SeedableRng};
+    let p = tmp("rand-src.mcap");
+    bag::write_take_with(&p, &sample_take(60), &small_chunks(true)).expect("write");
+    let full = all_messages(&p);
+    let bytes = std::fs::read(&p).unwrap();
+    let ch = chunks(&bytes);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
+    let mut salvaged_some = 0;
+    for case in 0..2000 {
+        let mut bad = bytes.clone();
+        // 0: bit flips, 1: truncation, 2: both, the flips before the chunk the cut is in (the
+        // messages of a truncated chunk cannot be checked, and are taken as written).
+        let mode = rng.random_range(0..3);
+        let cut = rng.random_range(0..bytes.len());
+        let cut_chunk = ch.iter().find(|c| (c.0..c.0 + c.1).contains(&(cut as u64)));
+        let flip_limit = match mode {
+            0 => bytes.len(),
+            _ => cut_chunk.map_or(cut, |c| c.0 as usize),
+        };
+        if mode != 1 && flip_limit > 0 {
+            for _ in 0..rng.random_range(1..4) {
+                let i = rng.random_range(0..flip_limit);
+                bad[i] ^= 1 << rng.random_range(0..8);
+            }
+        }
+        if mode != 0 {
+            bad.truncate(cut);
+        }
+        let mut r = BagReader::from_reader(std::io::Cursor::new(bad), std::path::Path::new("mem"));
+        let mut ok: Vec<BagMessage> = Vec::new();
+        let mut undecodable = 0u64;
+        for item in r.by_ref() {
+            match item {
+                Ok(m) => ok.push(m),
+                Err(Error::BagDamaged { record, .. }) if record.starts_with("message #") => {
+                    undecodable += 1
+                }
+                Err(_) => {}
+            }
+        }
+        assert!(r.next().is_none(), "case {case}: yielded after its end");
+        assert!(
+            is_subsequence(&ok, &full),
+            "case {case}: a message that was not written, or out of order"
+        );
+        if mode == 1 {
+            let complete: usize = ch
+                .iter()
+                .filter(|c| c.0 + c.1 <= cut as u64)
+                .map(|c| c.2)
+                .sum();
+            assert_eq!(&ok[..], &full[..ok.len()], "case {case}: not a prefix");
+            assert!(ok.len() >= complete, "case {case}: complete chunks lost");
+        }
+        let s = r.salvage();
+        assert_eq!(s.messages_undecodable, undecodable, "case {case}");
+        assert_eq!(
+            s.messages_read,
+            ok.len() as u64 + undecodable,
+            "case {case}"
+        );
+        if s.is_damaged() && !ok.is_empty() {
+            salvaged_some += 1;
+        }
+    }
+    assert!(salvaged_some > 500, "{salvaged_some} salvaged cases");
 }

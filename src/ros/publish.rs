@@ -91,8 +91,8 @@ pub fn publish_bag(bag: &Path, cfg: &NodeConfig, opts: &PublishOptions) -> Resul
             Err(e) => {
                 st.errors += 1;
                 tracing::warn!("{}: {e}", bag.display());
-                // Damage ends the bag's readable part.
-                break;
+                // The reader goes on after damage with what is still readable.
+                continue;
             }
         };
         if opts.speed > 0.0 {
