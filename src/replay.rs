@@ -677,6 +677,19 @@ pub fn replay_bag(
             }
         }
     }
+    if let Some(o) = out
+        .as_mut()
+        .filter(|_| res.health.status == BagStatus::Salvaged)
+    {
+        // The output of a salvaged bag says what its input lost.
+        let mut md = BTreeMap::new();
+        md.insert("status".into(), res.health.short());
+        md.insert(
+            "damage".into(),
+            serde_json::to_string(&res.health.damage).unwrap_or_default(),
+        );
+        o.writer.write_metadata("owas.input", &md)?;
+    }
     // An unreadable bag gives no output bag (the guard removes the partial one).
     if let Some(o) = out.filter(|_| res.health.status != BagStatus::Unreadable) {
         res.output_bag = Some(o.commit()?);

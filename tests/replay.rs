@@ -813,6 +813,14 @@ fn a_damaged_bag_costs_only_its_damaged_part() {
         })
         .count() as u64;
     assert_eq!(copied, before);
+    // It says what its input lost (a metadata record after the messages), and is whole.
+    let mut r = BagReader::open(&out.join("b.mcap")).unwrap();
+    r.by_ref().for_each(drop);
+    let input = r
+        .metadata("owas.input")
+        .expect("input status in the output bag");
+    assert!(input["status"].starts_with("salvaged"), "{input:?}");
+    assert!(!r.salvage().is_damaged(), "the output bag itself is whole");
 
     // A complete salvage is accepted with --allow-damaged.
     let o = run(&["--allow-damaged"]);
