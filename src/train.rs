@@ -683,7 +683,12 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         load_sequences_salvaged(&train_bags, &layout, &known, &cfg.data.sync)?;
     let (mut val, damaged_val) =
         load_sequences_salvaged(&val_bags, &layout, &known, &cfg.data.sync)?;
-    damaged_bags.extend(damaged_val);
+    // A bag in both sets is counted once.
+    for d in damaged_val {
+        if !damaged_bags.iter().any(|(p, _)| *p == d.0) {
+            damaged_bags.push(d);
+        }
+    }
     // Validation measures the known classes only.
     for s in &mut val {
         for y in &mut s.labels {
