@@ -17,6 +17,7 @@ use crate::layout::Layout;
 use crate::loss::{TcConfig, TemporalClustering};
 use crate::model::encoder::block_spec;
 use crate::model::fast::FastEpgcn;
+use crate::model::gemm::{mm, rm as gemm_rm};
 use crate::model::{ClassifierKind, Config, DecoderKind, Mode, Model};
 use crate::train::{self, LossConfig, Sgd, StepResult, TcOn};
 
@@ -174,32 +175,9 @@ pub fn sgemm_gflops(n: usize, threads: usize, runs: usize) -> (f64, f64) {
     } else {
         gemm::Parallelism::None
     };
-    let ni = n as isize;
     let ts = time_ms::<()>(1, runs.max(1), || {
-        // SAFETY: three n×n row-major buffers of exactly n·n elements; `c` is not aliased.
-        unsafe {
-            gemm::gemm(
-                n,
-                n,
-                n,
-                c.as_mut_ptr(),
-                1,
-                ni,
-                false,
-                a.as_ptr(),
-                1,
-                ni,
-                b.as_ptr(),
-                1,
-                ni,
-                1.0f32,
-                1.0f32,
-                false,
-                false,
-                false,
-                par,
-            )
-        };
+        let (ra, rb) = (gemm_rm(0, n), gemm_rm(0, n));
+        mm(par, (n, n, n), &mut c, gemm_rm(0, n), false, &a, ra, &b, rb);
         Ok(())
     })
     .unwrap_or_default();
