@@ -1,22 +1,34 @@
 use clap::Parser;
 
-/// Keeps freed tensor buffers in the heap for reuse. A training step allocates and frees maps of
-/// several MB hundreds of times; with glibc's defaults most of them are mmap'd and unmapped
-/// each time, and the page faults of touching fresh pages cost about a fifth of the step.
-fn tune_allocator() {
+/// Keeps freed tensor buffers in the heap for reuse, for the commands that train. A training
+/// step allocates and frees maps of several MB hundreds of times; with glibc's defaults the
+/// largest are mmap'd and unmapped each time and the heap's free top is trimmed, so the pages
+/// are faulted in again at every step (measured: about a fifth of a step). Long-running
+/// commands (the node) keep the defaults, so their memory can shrink, and so does any process
+/// whose environment already tunes malloc.
+fn tune_allocator(cmd: &owas::cli::Command) {
+    let trains = matches!(
+        cmd,
+        owas::cli::Command::Train(_) | owas::cli::Command::Bench(_)
+    );
+    let user_tuned = std::env::vars_os().any(|(k, _)| {
+        let k = k.to_string_lossy();
+        k.starts_with("MALLOC_") || k == "GLIBC_TUNABLES"
+    });
+    if !trains || user_tuned {
+        return;
+    }
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes allocator parameters; it is called before any other thread
-    // exists.
+    // SAFETY: mallopt only changes allocator parameters and takes the allocator's own locks.
     unsafe {
-        // No mmap for large blocks (they come from the heap and are reused), and no trimming of
-        // the heap's free top.
+        // Large blocks come from the heap instead of fresh mappings (thread arenas still map
+        // blocks over their 64 MiB heap size), and the free top of the heap is kept.
         libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX);
     }
 }
 
 fn main() -> std::process::ExitCode {
-    tune_allocator();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("OWAS_LOG")
@@ -25,6 +37,7 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = owas::cli::Cli::parse();
+    tune_allocator(&cli.command);
     match owas::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

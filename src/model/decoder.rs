@@ -133,11 +133,14 @@ impl Teu {
                                             // D = BN(conv_d([G4, G7↑, G10↑])): a 1×1 conv commutes with nearest upsampling, so
                                             // each tap's share runs at the tap's own frame rate and is upsampled after.
         let conv = &self.conv_d.conv;
+        if conv.kernel() != 1 {
+            candle_core::bail!("TEU conv_d must be 1×1 to commute with upsampling")
+        }
         let w = [taps.g4.dim(1)?, taps.g7.dim(1)?];
         let d = (conv.forward_columns(&taps.g4, 0)?
             + resize_t(&conv.forward_columns(&taps.g7, w[0])?, t)?)?;
         let d = (d + resize_t(&conv.forward_columns(&taps.g10, w[0] + w[1])?, t)?)?;
-        let d = self.conv_d.bn.forward_t(&d, mode)?; // [N, c, T, V]
+        let d = self.conv_d.after_conv(&d, mode)?; // [N, c, T, V]
         let dt = self
             .conv_dt
             .forward_t(&d.broadcast_add(&b.mean_keepdim(2)?)?, mode)?;
@@ -223,6 +226,6 @@ impl Tpp {
         let conv = &self.fuse.conv;
         let branches = conv.forward_columns(&Tensor::cat(&ups, 1)?, c)?;
         let y = conv.forward_columns(x, 0)?.broadcast_add(&branches)?;
-        self.fuse.bn.forward_act(&y, None, true, mode)
+        self.fuse.after_conv(&y, mode)
     }
 }

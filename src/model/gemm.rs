@@ -24,13 +24,27 @@ pub fn rm(off: usize, ld: usize) -> View {
     View { off, rs: ld, cs: 1 }
 }
 
-/// One past the largest index a `rows × cols` view touches.
+/// One past the largest index a `rows × cols` view touches (`usize::MAX` if that overflows).
 pub fn span(v: View, rows: usize, cols: usize) -> usize {
     if rows == 0 || cols == 0 {
-        0
-    } else {
-        v.off + (rows - 1) * v.rs + (cols - 1) * v.cs + 1
+        return 0;
     }
+    (rows - 1)
+        .checked_mul(v.rs)
+        .and_then(|r| (cols - 1).checked_mul(v.cs).and_then(|c| r.checked_add(c)))
+        .and_then(|e| e.checked_add(v.off))
+        .and_then(|e| e.checked_add(1))
+        .unwrap_or(usize::MAX)
+}
+
+/// Whether distinct elements of a `rows × cols` view sit at distinct indices (one stride is 1
+/// and the other steps over a whole row or column), as a destination written by several
+/// threads must.
+fn distinct(v: View, rows: usize, cols: usize) -> bool {
+    rows <= 1 && (cols <= 1 || v.cs >= 1)
+        || cols <= 1 && v.rs >= 1
+        || v.cs == 1 && v.rs >= cols
+        || v.rs == 1 && v.cs >= rows
 }
 
 /// `dst[m×n] = (acc ? dst : 0) + lhs[m×k] · rhs[k×n]`.
@@ -52,6 +66,7 @@ pub fn mm(
     // The views are computed from the model's own shapes; a violation is a bug, and the checks
     // are what makes the raw-pointer call below sound.
     assert!(span(d, m, n) <= dst.len(), "gemm dst view out of bounds");
+    assert!(distinct(d, m, n), "gemm dst view overlaps itself");
     assert!(span(l, m, k) <= lhs.len(), "gemm lhs view out of bounds");
     assert!(span(r, k, n) <= rhs.len(), "gemm rhs view out of bounds");
     if k == 0 {
@@ -64,8 +79,9 @@ pub fn mm(
         }
         return;
     }
-    // SAFETY: all three views lie inside their slices (checked above); `dst` is a unique borrow
-    // and so cannot alias `lhs` or `rhs`.
+    // SAFETY: all three views lie inside their slices and the destination's elements are
+    // distinct (checked above, with overflow-checked spans), so no two threads of the GEMM write
+    // one element; `dst` is a unique borrow and so cannot alias `lhs` or `rhs`.
     unsafe {
         gemm::gemm(
             m,

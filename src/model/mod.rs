@@ -8,7 +8,7 @@
 pub mod decoder;
 pub mod encoder;
 pub mod fast;
-pub mod gemm;
+pub(crate) mod gemm;
 pub mod input_norm;
 pub mod nn;
 pub mod ops;

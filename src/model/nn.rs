@@ -259,12 +259,18 @@ impl TimeConv {
         self.c_out
     }
 
+    /// Kernel length in time.
+    pub fn kernel(&self) -> usize {
+        self.k
+    }
+
     /// The conv restricted to input channels `c0..c0 + x.dim(1)`, without bias: the share of
     /// those channels in the output. A conv over concatenated inputs is the sum of these
     /// shares, which lets callers skip materialising broadcast or upsampled inputs.
     pub fn forward_columns(&self, x: &Tensor, c0: usize) -> Result<Tensor> {
-        if self.depthwise {
-            candle_core::bail!("forward_columns: not for depthwise convs")
+        if self.depthwise || self.bias.is_some() {
+            // A bias would have to be added once, not once per share.
+            candle_core::bail!("forward_columns: only for dense convs without bias")
         }
         let c = x.dim(1)?;
         if c0 + c > self.c_in {
@@ -324,7 +330,7 @@ impl Module for TimeConv {
                 Some(a) => a,
                 None => candle_core::bail!("empty kernel"),
             }
-        } else if super::ops::available(x) {
+        } else if super::ops::available(x) && self.k % 2 == 1 && t > 0 {
             // The bias is applied inside the op.
             return super::ops::time_conv(x, &self.weight, self.bias.as_ref(), self.stride);
         } else if self.k == 1 {
@@ -416,8 +422,12 @@ impl ConvBn {
 
     /// Forward in the given mode.
     pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        self.bn
-            .forward_act(&self.conv.forward(x)?, None, self.relu, mode)
+        self.after_conv(&self.conv.forward(x)?, mode)
+    }
+
+    /// The BN (and ReLU) part, on a conv output computed by the caller.
+    pub fn after_conv(&self, y: &Tensor, mode: Mode) -> Result<Tensor> {
+        self.bn.forward_act(y, None, self.relu, mode)
     }
 }
 

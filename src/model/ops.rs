@@ -10,6 +10,7 @@
 //! - [`time_conv`]: a `k × 1` conv with zero padding `(k−1)/2` and a time stride, optional bias;
 //! - [`graph_conv`]: the adaptive graph conv's aggregation `x · adj_k` fused with the 1×1 conv
 //!   over the stacked subsets;
+//! - [`graph_attention`]: the adaptive graph conv's attention logits `θ_kᵀ φ_k`;
 //! - [`batch_norm_train`]: training-mode BatchNorm (batch statistics, biased variance), which
 //!   also hands back the batch statistics for the running averages.
 //!
@@ -186,7 +187,7 @@ impl ConvGeom {
         let (&[n, cin, t, v], &[cout, wcin, k, 1]) = (x, w) else {
             bail!("time_conv: expected x [N, C, T, V] and w [Cout, Cin, k, 1], got {x:?} and {w:?}")
         };
-        if wcin != cin || k % 2 == 0 || stride == 0 {
+        if wcin != cin || k % 2 == 0 || stride == 0 || t == 0 {
             bail!("time_conv: x {x:?} does not fit w {w:?} (odd k, stride {stride})")
         }
         let pad = (k - 1) / 2;
@@ -751,7 +752,9 @@ impl GraphAttentionOp {
     /// `(N, rows per subset = C'·T, V)`.
     fn dims(&self, d: &[usize]) -> Result<(usize, usize, usize)> {
         match d {
-            &[n, kc, t, v] if kc % self.k == 0 => Ok((n, kc / self.k * t, v)),
+            &[n, kc, t, v] if self.k > 0 && kc % self.k == 0 && kc * t * v > 0 => {
+                Ok((n, kc / self.k * t, v))
+            }
             _ => bail!(
                 "graph_attention: expected [N, {}·C', T, V], got {d:?}",
                 self.k
@@ -1171,8 +1174,6 @@ mod tests {
     use crate::model::encoder::GcnBlock;
     use crate::model::nn::{BatchNorm, ConvInit, Mode, TimeConv};
 
-    type Forward<L> = dyn Fn(&L, &Tensor) -> candle_core::Result<Tensor>;
-
     fn rel(a: &Tensor, b: &Tensor) -> f64 {
         let a = a.to_dtype(DType::F64).unwrap();
         let b = b.to_dtype(DType::F64).unwrap();
@@ -1183,13 +1184,46 @@ mod tests {
         (d / s.max(1e-30)).sqrt()
     }
 
-    /// Builds the layer twice (f64 reference, f32 with the same values), runs both on the same
-    /// input and compares outputs and every gradient.
+    /// Seeded standard-normal values (candle's own `randn` on the CPU takes no seed).
+    fn randn(shape: &[usize], seed: u64, std: f64) -> Tensor {
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n)
+            .map(|_| {
+                let z: f64 = rand_distr::StandardNormal.sample(&mut rng);
+                std * z
+            })
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    /// [`check_on`] with the ops on one thread and on two: the split of the batch over the
+    /// pool decides which code paths run (samples grouped per thread, or one GEMM using the
+    /// whole pool).
     fn check<L>(
         what: &str,
-        build: impl Fn(VarBuilder) -> candle_core::Result<L>,
+        build: impl Fn(VarBuilder) -> candle_core::Result<L> + Sync,
         x_shape: &[usize],
-        fwd: &Forward<L>,
+        fwd: &(dyn Fn(&L, &Tensor) -> candle_core::Result<Tensor> + Sync),
+    ) {
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| check_on(&format!("{what} ({threads} threads)"), &build, x_shape, fwd));
+        }
+    }
+
+    /// Builds the layer twice (f64 reference, f32 with the same values), runs both on the same
+    /// input and compares outputs and every gradient.
+    fn check_on<L>(
+        what: &str,
+        build: &dyn Fn(VarBuilder) -> candle_core::Result<L>,
+        x_shape: &[usize],
+        fwd: &(dyn Fn(&L, &Tensor) -> candle_core::Result<Tensor> + Sync),
     ) {
         let dev = Device::Cpu;
         let vm64 = VarMap::new();
@@ -1199,12 +1233,17 @@ mod tests {
         {
             let d64 = vm64.data().lock().unwrap();
             let d32 = vm32.data().lock().unwrap();
-            for (k, v) in d64.iter() {
-                // Perturb constant initialisations so that no gradient is trivially zero.
-                let noise = Tensor::randn(0f64, 0.3, v.shape(), &dev).unwrap();
-                let val = (v.as_tensor() + noise).unwrap();
-                let val = if k.ends_with("running_var") {
-                    val.abs().unwrap()
+            let mut names: Vec<&String> = d64.keys().collect();
+            names.sort();
+            for (i, k) in names.into_iter().enumerate() {
+                let v = &d64[k];
+                // Seeded values, not the (unseeded) initialisation, with BN scales and
+                // variances around 1, so that no gradient is trivially zero.
+                let val = randn(v.dims(), 100 + i as u64, 0.3);
+                let bn_scale =
+                    k.ends_with("running_var") || (k.ends_with("weight") && v.dims().len() == 1);
+                let val = if bn_scale {
+                    (val + 1.0).unwrap().abs().unwrap()
                 } else {
                     val
                 };
@@ -1212,14 +1251,14 @@ mod tests {
                 d32[k].set(&val.to_dtype(DType::F32).unwrap()).unwrap();
             }
         }
-        let x64 = Var::from_tensor(&Tensor::randn(0f64, 1.0, x_shape, &dev).unwrap()).unwrap();
+        let x64 = Var::from_tensor(&randn(x_shape, 1, 1.0)).unwrap();
         let x32 = Var::from_tensor(&x64.to_dtype(DType::F32).unwrap()).unwrap();
         let y64 = fwd(&l64, x64.as_tensor()).unwrap();
         let y32 = fwd(&l32, x32.as_tensor()).unwrap();
         assert_eq!(y64.dims(), y32.dims(), "{what}: output shape");
         let e = rel(&y32, &y64);
         assert!(e < 1e-5, "{what}: output rel err {e}");
-        let r = Tensor::randn(0f64, 1.0, y64.shape(), &dev).unwrap();
+        let r = randn(y64.dims(), 2, 1.0);
         let g64 = (&y64 * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let r32 = r.to_dtype(DType::F32).unwrap();
         let g32 = (&y32 * &r32)
@@ -1269,11 +1308,23 @@ mod tests {
     }
 
     fn conv_case(c_in: usize, c_out: usize, k: usize, stride: usize, bias: bool, n: usize) {
-        let what = format!("time_conv {c_in}->{c_out} k{k} s{stride} bias {bias} n{n}");
+        conv_case_t(c_in, c_out, k, stride, bias, n, 11)
+    }
+
+    fn conv_case_t(
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        bias: bool,
+        n: usize,
+        t: usize,
+    ) {
+        let what = format!("time_conv {c_in}->{c_out} k{k} s{stride} bias {bias} n{n} T{t}");
         check(
             &what,
             |vb| TimeConv::new(c_in, c_out, k, stride, bias, ConvInit::Default, vb),
-            &[n, c_in, 11, 5],
+            &[n, c_in, t, 5],
             &|l: &TimeConv, x| candle_core::Module::forward(l, x),
         );
     }
@@ -1285,6 +1336,9 @@ mod tests {
         conv_case(5, 3, 1, 2, false, 2);
         conv_case(3, 7, 3, 1, false, 1);
         conv_case(3, 2, 9, 3, true, 4);
+        // Taps that fall entirely outside a short input.
+        conv_case_t(3, 4, 9, 3, true, 3, 2);
+        conv_case_t(2, 3, 9, 1, false, 2, 3);
     }
 
     #[test]
