@@ -331,7 +331,6 @@ pub fn score_with(
     match (kind, stats) {
         (ScoreKind::Mahalanobis, Some(st)) => s.novelty = st.mahalanobis(feat),
         (ScoreKind::Knn, Some(st)) => s.novelty = st.knn(feat),
-        (k, None) if k.needs_features() => s.novelty = f32::NAN,
         _ => {}
     }
     s

@@ -245,10 +245,7 @@ impl TrainConfig {
             return bad("calibration.score needs calibration.feature_stats: true");
         }
         if self.loss.temporal_clustering {
-            let d = match self.loss.tc_on {
-                TcOn::Decoder => self.model_config()?.feat_dim(),
-                TcOn::G4 => self.model.encoder_widths[0],
-            };
+            let d = self.tc_feat_dim()?;
             let k = self.known_classes()?.len();
             if d < k {
                 return Err(Error::Config(format!(
@@ -279,6 +276,14 @@ impl TrainConfig {
         Ok((0..layout.num_classes())
             .filter(|&c| !novel.contains(&layout.class_names[c]))
             .collect())
+    }
+
+    /// Width of the features the temporal clustering loss acts on.
+    pub fn tc_feat_dim(&self) -> Result<usize> {
+        Ok(match self.loss.tc_on {
+            TcOn::Decoder => self.model_config()?.feat_dim(),
+            TcOn::G4 => self.model.encoder_widths[0],
+        })
     }
 
     /// The model configuration this run trains.
@@ -695,6 +700,31 @@ impl EpochTiming {
     }
 }
 
+/// The bags under `paths`, which must hold at least one (`what` names them in the error).
+fn bags_of(paths: &[PathBuf], what: &str) -> Result<Vec<PathBuf>> {
+    let bags = find_bags(paths)?;
+    if bags.is_empty() {
+        return Err(Error::Input(format!("no {what} bags under {paths:?}")));
+    }
+    Ok(bags)
+}
+
+/// The Beta(α, α) that Mixup draws λ from.
+fn mixup_beta(loss: &LossConfig) -> Result<Beta<f64>> {
+    Beta::new(loss.mixup_alpha, loss.mixup_alpha)
+        .map_err(|e| Error::Config(format!("loss.mixup_alpha: {e}")))
+}
+
+/// The optimiser of `cfg` over `model`'s trainable variables, with empty momentum.
+fn fresh_sgd(cfg: &OptimConfig, model: &Model) -> Sgd {
+    Sgd::new(
+        model.trainable(),
+        cfg.momentum,
+        cfg.weight_decay,
+        cfg.nesterov,
+    )
+}
+
 /// Times the first epoch of `cfg` from a fresh model, through the trainer's own batch step;
 /// `max_batches` caps the batches run (the full epoch is then extrapolated).
 pub fn time_epoch(
@@ -706,30 +736,15 @@ pub fn time_epoch(
     let layout = Layout::by_name(&cfg.layout)?;
     let v = layout.num_nodes();
     let known = cfg.known_classes()?;
-    let train_bags = find_bags(&cfg.data.train)?;
-    if train_bags.is_empty() {
-        return Err(Error::Input(format!(
-            "no training bags under {:?}",
-            cfg.data.train
-        )));
-    }
-    let train = load_sequences(&train_bags, &layout, &known, &cfg.data.sync)?;
+    let train_bags = bags_of(&cfg.data.train, "training")?;
+    // The trainer's own loader, damaged bags salvaged as in training.
+    let (train, _) = load_sequences_salvaged(&train_bags, &layout, &known, &cfg.data.sync)?;
     let (windows, _) = cut_windows(&train, cfg.data.window, cfg.data.stride);
-    let mcfg = cfg.model_config()?;
-    let feat_dim = match cfg.loss.tc_on {
-        TcOn::Decoder => mcfg.feat_dim(),
-        TcOn::G4 => cfg.model.encoder_widths[0],
-    };
+    let feat_dim = cfg.tc_feat_dim()?;
     let model = init_model(cfg, device)?;
     let mut tc = TemporalClustering::new(known.len(), feat_dim, cfg.loss.tc, device)?;
-    let mut sgd = Sgd::new(
-        model.trainable(),
-        cfg.optim.momentum,
-        cfg.optim.weight_decay,
-        cfg.optim.nesterov,
-    );
-    let beta = Beta::new(cfg.loss.mixup_alpha, cfg.loss.mixup_alpha)
-        .map_err(|e| Error::Config(format!("loss.mixup_alpha: {e}")))?;
+    let mut sgd = fresh_sgd(&cfg.optim, &model);
+    let beta = mixup_beta(&cfg.loss)?;
     let mut rng = epoch_rng(cfg.seed, 0);
     let mut order = windows.clone();
     order.shuffle(&mut rng);
@@ -772,20 +787,8 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
     let v = layout.num_nodes();
     let known = cfg.known_classes()?;
     let k = known.len();
-    let train_bags = find_bags(&cfg.data.train)?;
-    let val_bags = find_bags(&cfg.data.val)?;
-    if train_bags.is_empty() {
-        return Err(Error::Input(format!(
-            "no training bags under {:?}",
-            cfg.data.train
-        )));
-    }
-    if val_bags.is_empty() {
-        return Err(Error::Input(format!(
-            "no validation bags under {:?}",
-            cfg.data.val
-        )));
-    }
+    let train_bags = bags_of(&cfg.data.train, "training")?;
+    let val_bags = bags_of(&cfg.data.val, "validation")?;
     let (train, mut damaged_bags) =
         load_sequences_salvaged(&train_bags, &layout, &known, &cfg.data.sync)?;
     let (mut val, damaged_val) =
@@ -823,10 +826,7 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
     let best_path = cfg.output.join("best.safetensors");
     let log_path = cfg.output.join("metrics.jsonl");
     let mcfg = cfg.model_config()?;
-    let feat_dim = match cfg.loss.tc_on {
-        TcOn::Decoder => mcfg.feat_dim(),
-        TcOn::G4 => cfg.model.encoder_widths[0],
-    };
+    let feat_dim = cfg.tc_feat_dim()?;
 
     let (model, mut tc, mut sgd, mut history, mut best, start_epoch);
     if opts.resume && last_path.exists() {
@@ -853,12 +853,7 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         if let Some(mu) = loaded.extra.get("train.tc_mu") {
             tc.set_means(mu.clone())?;
         }
-        sgd = Sgd::new(
-            model.trainable(),
-            cfg.optim.momentum,
-            cfg.optim.weight_decay,
-            cfg.optim.nesterov,
-        );
+        sgd = fresh_sgd(&cfg.optim, &model);
         sgd.load_state(&loaded.extra);
         history = state.history;
         best = state.best;
@@ -867,12 +862,7 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
     } else {
         model = init_model(cfg, device)?;
         tc = TemporalClustering::new(k, feat_dim, cfg.loss.tc, device)?;
-        sgd = Sgd::new(
-            model.trainable(),
-            cfg.optim.momentum,
-            cfg.optim.weight_decay,
-            cfg.optim.nesterov,
-        );
+        sgd = fresh_sgd(&cfg.optim, &model);
         history = Vec::new();
         best = None;
         start_epoch = 0;
@@ -882,8 +872,7 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
     let end_epoch = opts
         .stop_after
         .map_or(cfg.optim.epochs, |s| s.min(cfg.optim.epochs));
-    let beta = Beta::new(cfg.loss.mixup_alpha, cfg.loss.mixup_alpha)
-        .map_err(|e| Error::Config(format!("loss.mixup_alpha: {e}")))?;
+    let beta = mixup_beta(&cfg.loss)?;
 
     for epoch in start_epoch..end_epoch {
         let t0 = Instant::now();
@@ -989,9 +978,11 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
     let best_rec = best
         .clone()
         .ok_or_else(|| Error::Other("no epoch was run".into()))?;
-    // Calibrate the novelty threshold on validation ID frames with the best model.
+    // Calibrate the novelty threshold on validation ID frames with the best model: on logits
+    // alone, or, with feature statistics, in the pipeline for every score at once.
     let mut threshold = None;
-    if end_epoch == cfg.optim.epochs && !cfg.calibration.score.needs_features() {
+    let done = end_epoch == cfg.optim.epochs;
+    if done && !cfg.calibration.feature_stats && !cfg.calibration.score.needs_features() {
         let loaded = checkpoint::load(&best_path, device)?;
         let (_, id_logits) = validate(&loaded.model, &val, v)?;
         let scores: Vec<f32> = id_logits
@@ -1010,7 +1001,7 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         tracing::info!(threshold = det.threshold, kind = ?det.kind, frames = scores.len(), "calibrated novelty threshold");
         threshold = Some(det);
     }
-    if end_epoch == cfg.optim.epochs && cfg.calibration.feature_stats {
+    if done && cfg.calibration.feature_stats {
         let mut rc = crate::config::RuntimeConfig::default();
         rc.pipeline.sync = cfg.data.sync.clone();
         let opts = crate::novelty::CalibrationOptions {
