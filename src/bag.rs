@@ -1597,3 +1597,28 @@ fn take_from_metadata(
         .collect();
     Ok(take)
 }
+
+/// Whether a reader error is about one message (it names `message #N`), so that reading can
+/// go on past it, rather than about the bag's structure.
+pub fn is_message_error(e: &Error) -> bool {
+    matches!(e, Error::BagDamaged { record, .. } if record.starts_with("message #"))
+}
+
+/// Whether two paths name the same existing file.
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
+/// Removes a partly written file when dropped, unless disarmed by taking the path out.
+pub(crate) struct TmpGuard(pub(crate) Option<PathBuf>);
+
+impl Drop for TmpGuard {
+    fn drop(&mut self) {
+        if let Some(p) = self.0.take() {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}

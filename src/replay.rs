@@ -36,8 +36,9 @@ use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::bag::{
-    BagHealth, BagMessage, BagReader, BagStatus, BagWriter, Decoded, ACTIONS_TOPIC, LABELS_TOPIC,
-    OBJECTS_TOPIC, OWAS_METADATA, SEGMENTS_TOPIC, SKELETON_TOPIC,
+    is_message_error, same_file, BagHealth, BagMessage, BagReader, BagStatus, BagWriter, Decoded,
+    TmpGuard, ACTIONS_TOPIC, LABELS_TOPIC, OBJECTS_TOPIC, OWAS_METADATA, SEGMENTS_TOPIC,
+    SKELETON_TOPIC,
 };
 use crate::checkpoint::{self, ModelMeta};
 use crate::config::Engine;
@@ -412,10 +413,6 @@ impl LogOrder {
 
 /// A single message that failed to decode (reading goes on), as opposed to damage that ends
 /// the bag. [`BagReader`] names such records `message #N on TOPIC`.
-fn is_message_error(e: &Error) -> bool {
-    matches!(e, Error::BagDamaged { record, .. } if record.starts_with("message #"))
-}
-
 /// Matches ground truth to frame stamps: the label nearest in time within `slop_ns`, ties to
 /// the earlier one, ids outside −1..num_classes read as −1 (the rule of
 /// [`crate::stream::assemble_take`]).
@@ -489,16 +486,6 @@ impl Output {
 }
 
 /// Removes a half-written output when replay of a bag fails.
-struct TmpGuard(Option<PathBuf>);
-
-impl Drop for TmpGuard {
-    fn drop(&mut self) {
-        if let Some(p) = self.0.take() {
-            let _ = std::fs::remove_file(p);
-        }
-    }
-}
-
 /// Replays one bag through `pipeline` (a new stream of it) — see the module docs.
 pub fn replay_bag(
     rt: &Runtime,
@@ -742,13 +729,6 @@ fn row_of(d: &DecidedFrame, first: u64) -> FrameRow {
         score: d.action.novelty_score,
         known_confidence: d.action.known_confidence,
         pseudo_class: d.action.pseudo_class,
-    }
-}
-
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
     }
 }
 

@@ -105,13 +105,11 @@ pub struct RepairSummary {
 /// with zstd chunks, message indexes and a full summary. The output is written under a
 /// temporary name and renamed into place when complete. Attachments are not copied.
 pub fn repair(input: &Path, output: &Path) -> Result<RepairSummary> {
-    if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize()) {
-        if a == b {
-            return Err(Error::Input(format!(
-                "the repaired bag {} would overwrite its input",
-                output.display()
-            )));
-        }
+    if super::same_file(input, output) {
+        return Err(Error::Input(format!(
+            "the repaired bag {} would overwrite its input",
+            output.display()
+        )));
     }
     let mut reader = BagReader::open(input)?;
     let name = output
@@ -120,7 +118,7 @@ pub fn repair(input: &Path, output: &Path) -> Result<RepairSummary> {
         .unwrap_or_else(|| "repaired.mcap".into());
     let tmp = output.with_file_name(format!(".{name}.partial"));
     let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let mut guard = RemoveOnDrop(Some(tmp.clone()));
+    let mut guard = super::TmpGuard(Some(tmp.clone()));
     let profile = reader
         .layout()
         .profile
@@ -154,8 +152,7 @@ pub fn repair(input: &Path, output: &Path) -> Result<RepairSummary> {
         let m: RawMessage = match item {
             Ok(m) => m,
             Err(e) => {
-                if matches!(&e, Error::BagDamaged { record, .. } if record.starts_with("message #"))
-                {
+                if super::is_message_error(&e) {
                     messages_dropped += 1;
                 }
                 tracing::debug!("{e}");
@@ -204,15 +201,4 @@ pub fn repair(input: &Path, output: &Path) -> Result<RepairSummary> {
         messages_written,
         messages_dropped,
     })
-}
-
-/// Removes a half-written file when repair fails.
-struct RemoveOnDrop(Option<PathBuf>);
-
-impl Drop for RemoveOnDrop {
-    fn drop(&mut self) {
-        if let Some(p) = self.0.take() {
-            let _ = std::fs::remove_file(p);
-        }
-    }
 }
