@@ -28,22 +28,15 @@ mod repair;
 
 pub use repair::{inspect, repair, BagInfo, RepairSummary, TopicInfo};
 
-use crate::data::{Split, Take};
+use crate::take::{Split, Take};
 use crate::error::{Error, Result};
 use crate::msg::{
     cdr, ActionSegment, ActionSegmentation, FrameLabel, Objects, RosMessage, Skeleton,
 };
 
-/// Topic of `owas_msgs/Skeleton` input frames.
-pub const SKELETON_TOPIC: &str = "/owas/skeleton";
-/// Topic of `owas_msgs/Objects` input frames.
-pub const OBJECTS_TOPIC: &str = "/owas/objects";
-/// Topic of `owas_msgs/FrameLabel` ground truth.
-pub const LABELS_TOPIC: &str = "/owas/labels";
-/// Topic of `owas_msgs/ActionSegmentation` per-frame decisions.
-pub const ACTIONS_TOPIC: &str = "/owas/actions";
-/// Topic of `owas_msgs/ActionSegment` closed segments.
-pub const SEGMENTS_TOPIC: &str = "/owas/segments";
+pub use crate::topics::{
+    ACTIONS_TOPIC, LABELS_TOPIC, OBJECTS_TOPIC, SEGMENTS_TOPIC, SKELETON_TOPIC,
+};
 
 /// Name of the MCAP metadata record that describes a take.
 pub const OWAS_METADATA: &str = "owas";

@@ -23,6 +23,8 @@ pub mod replay;
 pub mod report;
 pub mod ros;
 pub mod stream;
+pub mod take;
+pub mod topics;
 pub mod train;
 
 pub use error::{Error, Result};

@@ -124,6 +124,7 @@ pub struct ActionSegment {
 }
 
 pub mod cdr;
+pub mod std_msgs;
 
 /// A message type that can travel over ROS 2 and into ROS 2 bags.
 ///

@@ -43,7 +43,7 @@ use crate::bag::{
 use crate::checkpoint::{self, ModelMeta};
 use crate::config::Engine;
 use crate::config::{class_sets, RuntimeConfig};
-use crate::data::Split;
+use crate::take::Split;
 use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::metrics::{ClassSets, FrameRecord, SequenceRecords};

@@ -7,7 +7,7 @@ use anyhow::Context;
 
 use crate::bag::BagReader;
 use crate::config::RuntimeConfig;
-use crate::data::Split;
+use crate::take::Split;
 use crate::novelty::{calibrate_model_file, CalibrationOptions};
 use crate::openworld::ScoreKind;
 use crate::train::find_bags;

@@ -17,7 +17,7 @@ use crate::msg::{ActionSegment, ActionSegmentation, Header, Objects, Point, Skel
 use crate::stream::{actions_message, DecidedFrame, Pipeline, RejectCounts, SegmentBuilder};
 
 use super::queue::{Input, QueueStats};
-use super::std_msgs::{
+use crate::msg::std_msgs::{
     ColorRGBA, DiagnosticArray, DiagnosticStatus, KeyValue, Marker, MarkerArray, Pose, Vector3,
 };
 use super::NodeConfig;

@@ -20,7 +20,7 @@ pub mod core;
 pub mod node;
 pub mod publish;
 pub mod queue;
-pub mod std_msgs;
+pub use crate::msg::std_msgs;
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -116,11 +116,11 @@ pub struct TopicsConfig {
 impl Default for TopicsConfig {
     fn default() -> Self {
         TopicsConfig {
-            skeleton: crate::bag::SKELETON_TOPIC.into(),
-            objects: crate::bag::OBJECTS_TOPIC.into(),
-            actions: crate::bag::ACTIONS_TOPIC.into(),
-            segments: crate::bag::SEGMENTS_TOPIC.into(),
-            markers: "/owas/markers".into(),
+            skeleton: crate::topics::SKELETON_TOPIC.into(),
+            objects: crate::topics::OBJECTS_TOPIC.into(),
+            actions: crate::topics::ACTIONS_TOPIC.into(),
+            segments: crate::topics::SEGMENTS_TOPIC.into(),
+            markers: crate::topics::MARKERS_TOPIC.into(),
             diagnostics: "/diagnostics".into(),
         }
     }

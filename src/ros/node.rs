@@ -28,7 +28,7 @@ use crate::stream::{Pipeline, PipelineStats, RejectCounts};
 
 use super::core::{wall_time, NodeCore, NodeStats, Outputs};
 use super::queue::{Input, InputQueue, QueueStats};
-use super::std_msgs::{DiagnosticArray, MarkerArray};
+use crate::msg::std_msgs::{DiagnosticArray, MarkerArray};
 use super::{new_node, publisher, spawn_spinner, subscription, NodeConfig};
 
 /// Everything the node counted, returned when it stops.

@@ -23,7 +23,7 @@ use std::collections::{HashMap, VecDeque};
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::Take;
+use crate::take::Take;
 use crate::error::{Error, Result};
 use crate::layout::{Layout, ObjectNodes};
 use crate::msg::{Objects, Skeleton, Time};
