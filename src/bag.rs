@@ -28,11 +28,11 @@ mod repair;
 
 pub use repair::{inspect, repair, BagInfo, RepairSummary, TopicInfo};
 
-use crate::take::{Split, Take};
 use crate::error::{Error, Result};
 use crate::msg::{
     cdr, ActionSegment, ActionSegmentation, FrameLabel, Objects, RosMessage, Skeleton,
 };
+use crate::take::{take_arrivals, Split, Take, TakeMessage};
 
 pub use crate::topics::{
     ACTIONS_TOPIC, LABELS_TOPIC, OBJECTS_TOPIC, SEGMENTS_TOPIC, SKELETON_TOPIC,
@@ -1452,13 +1452,10 @@ pub fn take_metadata(take: &Take) -> BTreeMap<String, String> {
     md
 }
 
-fn stamp_ns(t: crate::msg::Time) -> u64 {
-    // Log times are unsigned; stamps before the clock's epoch are clamped to it.
-    u64::try_from(t.to_nanos()).unwrap_or(0)
-}
-
 /// Writes `take` to `path`: the `owas` metadata record first, then the skeleton, objects and
-/// label messages in stamp order (log time = message stamp).
+/// label messages in the take's arrival order, logged at the times
+/// [`take_arrivals`] gives them (the message stamps, for a take whose stamps
+/// never go backwards).
 pub fn write_take(path: &Path, take: &Take) -> Result<()> {
     write_take_with(path, take, &BagWriteOptions::default())
 }
@@ -1467,33 +1464,11 @@ pub fn write_take(path: &Path, take: &Take) -> Result<()> {
 pub fn write_take_with(path: &Path, take: &Take, opts: &BagWriteOptions) -> Result<()> {
     let mut w = BagWriter::create_with(path, opts)?;
     w.write_metadata(OWAS_METADATA, &take_metadata(take))?;
-    // (stamp, topic order, index): a stable merge keeps each topic's own order.
-    let mut order: Vec<(u64, u8, usize)> =
-        Vec::with_capacity(take.skeletons.len() + take.objects.len() + take.labels.len());
-    order.extend(
-        take.skeletons
-            .iter()
-            .enumerate()
-            .map(|(i, m)| (stamp_ns(m.header.stamp), 0, i)),
-    );
-    order.extend(
-        take.objects
-            .iter()
-            .enumerate()
-            .map(|(i, m)| (stamp_ns(m.header.stamp), 1, i)),
-    );
-    order.extend(
-        take.labels
-            .iter()
-            .enumerate()
-            .map(|(i, m)| (stamp_ns(m.stamp), 2, i)),
-    );
-    order.sort_by_key(|&(t, k, _)| (t, k));
-    for (t, kind, i) in order {
-        match kind {
-            0 => w.write(SKELETON_TOPIC, t, &take.skeletons[i])?,
-            1 => w.write(OBJECTS_TOPIC, t, &take.objects[i])?,
-            _ => w.write(LABELS_TOPIC, t, &take.labels[i])?,
+    for (t, m) in take_arrivals(take) {
+        match m {
+            TakeMessage::Skeleton(s) => w.write(SKELETON_TOPIC, t, s)?,
+            TakeMessage::Objects(o) => w.write(OBJECTS_TOPIC, t, o)?,
+            TakeMessage::Label(l) => w.write(LABELS_TOPIC, t, l)?,
         }
     }
     w.finish()?;

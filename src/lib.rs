@@ -22,6 +22,7 @@ pub mod plot;
 pub mod replay;
 pub mod report;
 pub mod ros;
+pub mod runtime;
 pub mod stream;
 pub mod take;
 pub mod topics;

@@ -681,7 +681,7 @@ fn select(
 
 /// Labelled frames of bags as the runtime's pipeline decides them, with model classes
 /// (unlabelled and novel-class frames left out).
-pub fn decided_frames(rt: &crate::replay::Runtime, bags: &[std::path::PathBuf]) -> Result<Frames> {
+pub fn decided_frames(rt: &crate::runtime::Runtime, bags: &[std::path::PathBuf]) -> Result<Frames> {
     let opts = crate::replay::ReplayOptions {
         out_dir: None,
         keep_features: true,
@@ -721,7 +721,7 @@ pub fn calibrate_model_file(
     // Collection flags nothing novel: 1 − max softmax never exceeds 1.
     cfg.novelty.score = Some(ScoreKind::MaxSoftmax);
     cfg.novelty.threshold = Some(1.0);
-    let rt = crate::replay::Runtime::load(&cfg, Some(model))?;
+    let rt = crate::runtime::Runtime::load(&cfg, Some(model))?;
     let train_frames = decided_frames(&rt, train)?;
     let val_frames = decided_frames(&rt, val)?;
     tracing::info!(

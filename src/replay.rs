@@ -1,4 +1,4 @@
-//! Offline replay: bags of skeleton / objects messages through the same [`Pipeline`] the ROS 2
+//! Offline replay: bags of skeleton / objects messages through the same [`Session`] the ROS 2
 //! node runs, one decision per frame, written as an output bag next to the inputs.
 //!
 //! # What goes where
@@ -13,9 +13,9 @@
 //!
 //! # Order and determinism
 //! Messages are fed in log-time order: the bag is streamed ([`BagReader`], memory bounded by
-//! one chunk) through a bounded reorder buffer ([`REORDER_WINDOW`] messages), ties kept in file
-//! order. One pipeline serves all bags of a run: each bag is a new stream
-//! ([`Pipeline::new_stream`]: window and time sync start afresh) while the novel-frame
+//! one chunk) into the session, whose reorder buffer ([`REORDER_WINDOW`] messages) restores
+//! log-time order, ties kept in file order. One session serves all bags of a run: each bag is
+//! a new stream ([`Session::end_stream`]: window and time sync start afresh) while the novel-frame
 //! clusterer keeps its state, so pseudo-class ids mean the same in every bag of the run, as
 //! they would on a robot. The same bags in the same order therefore give byte-identical
 //! outputs.
@@ -27,181 +27,39 @@
 //! in [`SequenceResult::health`], and the next bag is replayed as usual. A bag from which
 //! nothing can be read is reported as unreadable and gets no output bag.
 
-use std::cmp::Reverse;
-use std::collections::{BTreeMap, BinaryHeap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
-use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::bag::{
-    is_message_error, same_file, BagHealth, BagMessage, BagReader, BagStatus, BagWriter, Decoded,
-    TmpGuard, ACTIONS_TOPIC, LABELS_TOPIC, OBJECTS_TOPIC, OWAS_METADATA, SEGMENTS_TOPIC,
-    SKELETON_TOPIC,
+    is_message_error, same_file, BagHealth, BagReader, BagStatus, BagWriter, Decoded, TmpGuard,
+    ACTIONS_TOPIC, LABELS_TOPIC, OBJECTS_TOPIC, OWAS_METADATA, SEGMENTS_TOPIC, SKELETON_TOPIC,
 };
-use crate::checkpoint::{self, ModelMeta};
-use crate::config::Engine;
-use crate::config::{class_sets, RuntimeConfig};
-use crate::take::Split;
 use crate::error::{Error, Result};
-use crate::layout::Layout;
-use crate::metrics::{ClassSets, FrameRecord, SequenceRecords};
-use crate::model::fast::FastEpgcn;
-use crate::model::runner::{batch_input, Runner};
-use crate::model::Epgcn;
-use crate::msg::FrameLabel;
-use crate::novelty::{FeatureStats, Novelty};
-use crate::openworld::{ClusterConfig, NoveltyDetector};
+use crate::metrics::{FrameRecord, SequenceRecords};
+use crate::runtime::Runtime;
 use crate::stream::{
-    actions_message, DecidedFrame, Pipeline, RejectCounts, SegmentBuilder, StreamInput,
-    WindowModel, WindowOutput,
+    DecidedFrame, Event, Input, MarkersConfig, RejectCounts, Session, SessionConfig,
 };
+use crate::take::Split;
 
 /// Messages held back to restore log-time order when a bag's file order differs from it.
 pub const REORDER_WINDOW: usize = 4096;
 
-/// A loaded model with everything the pipeline needs, resolved from a [`RuntimeConfig`].
-pub struct Runtime {
-    /// The configuration as given (with the model path in effect).
-    pub config: RuntimeConfig,
-    /// The model file.
-    pub model_path: PathBuf,
-    /// The model file's metadata.
-    pub meta: ModelMeta,
-    /// The model's layout.
-    pub layout: Layout,
-    /// Known (model order) and novel layout classes.
-    pub classes: ClassSets,
-    /// Names of the model's classes, in model order.
-    pub class_names: Vec<String>,
-    /// The novelty decision in effect.
-    pub detector: NoveltyDetector,
-    /// Clusterer settings in effect (`m` resolved).
-    pub cluster: ClusterConfig,
-    /// The model's feature statistics, when it has them.
-    pub stats: Option<Arc<FeatureStats>>,
-    net: Epgcn,
-    fast: Option<Arc<FastEpgcn>>,
-    device: Device,
-}
-
-/// [`FastEpgcn`] (the GEMM eval path, same function as the candle model) as a
-/// [`WindowModel`]; pipelines of one [`Runtime`] share its weights.
-struct FastRunner {
-    net: Arc<FastEpgcn>,
-    v: usize,
-    k: usize,
-    cd: usize,
-}
-
-impl WindowModel for FastRunner {
-    fn infer(&mut self, coords: &[f32], t: usize) -> Result<WindowOutput> {
-        let x = batch_input(&[coords], t, self.v, &Device::Cpu)?;
-        let out = self.net.forward(&x)?;
-        Ok(WindowOutput {
-            logits: out.logits.squeeze(0)?.flatten_all()?.to_vec1::<f32>()?,
-            feat: out.feat.squeeze(0)?.flatten_all()?.to_vec1::<f32>()?,
-        })
-    }
-
-    fn num_classes(&self) -> usize {
-        self.k
-    }
-
-    fn feat_dim(&self) -> usize {
-        self.cd
-    }
-}
-
-impl Runtime {
-    /// Loads the model named by `model` (or else by the config) for the config's layout.
-    pub fn load(config: &RuntimeConfig, model: Option<&Path>) -> Result<Self> {
-        let path = model
-            .map(Path::to_path_buf)
-            .or_else(|| config.model.clone())
-            .ok_or_else(|| {
-                Error::Config("no model given (use --model or `model:` in the config)".into())
-            })?;
-        let device = Device::Cpu;
-        let loaded = match &config.layout {
-            Some(l) => checkpoint::load_for_layout(&path, l, &device)?,
-            None => checkpoint::load(&path, &device)?,
-        };
-        let meta = loaded.meta;
-        let layout = meta.layout()?;
-        let classes = class_sets(&layout, &meta)?;
-        let detector = config.detector(&meta, &path)?;
-        let stats = loaded.stats.map(Arc::new);
-        // Refuses a feature score for a model without statistics before anything runs.
-        Novelty::new(detector.clone(), stats.clone())?;
-        let cluster = config.cluster_for(&classes);
-        let fast = match config.engine {
-            Engine::Fast => Some(Arc::new(FastEpgcn::from_model(&loaded.model)?)),
-            Engine::Candle => None,
-        };
-        let mut config = config.clone();
-        config.model = Some(path.clone());
-        tracing::info!(
-            model = %path.display(),
-            layout = %layout.name,
-            known = classes.known.len(),
-            novel = classes.novel.len(),
-            score = ?detector.kind,
-            threshold = detector.threshold,
-            "model loaded"
-        );
-        Ok(Runtime {
-            class_names: meta.model.classes.clone(),
-            config,
-            model_path: path,
-            layout,
-            classes,
-            detector,
-            cluster,
-            stats,
-            net: loaded.model.net,
-            fast,
-            device,
-            meta,
-        })
-    }
-
-    /// The model as a [`WindowModel`] for the configured engine (weights shared, not copied).
-    pub fn window_model(&self) -> Box<dyn WindowModel + Send> {
-        match &self.fast {
-            Some(net) => Box::new(FastRunner {
-                net: net.clone(),
-                v: self.layout.num_nodes(),
-                k: self.class_names.len(),
-                cd: self.meta.model.feat_dim(),
-            }),
-            None => Box::new(Runner::new(self.net.clone(), self.device.clone())),
-        }
-    }
-
-    /// A fresh pipeline around this model (weights are shared, not copied).
-    pub fn pipeline(&self) -> Result<Pipeline> {
-        Pipeline::with_novelty(
-            &self.layout,
-            self.window_model(),
-            self.class_names.clone(),
-            Novelty::new(self.detector.clone(), self.stats.clone())?,
-            &self.cluster,
-            &self.config.pipeline,
-        )
-    }
-}
-
-/// Runs `inputs` through `pipeline` in order and flushes it at the end: every frame the
-/// messages make, decided exactly as the node decides it (for node-versus-replay parity).
-pub fn decide_messages<'a>(
-    pipeline: &mut Pipeline,
-    inputs: impl IntoIterator<Item = StreamInput<'a>>,
-) -> Result<Vec<DecidedFrame>> {
-    let mut out = pipeline.push_all(inputs)?;
-    out.extend(pipeline.flush()?);
-    Ok(out)
+/// The session a replay drives: the runtime's pipeline, the config's `frame_id`, the node's
+/// stamp-reset rule (so a bag replays as the node would see it played), log-time reordering
+/// within [`REORDER_WINDOW`] messages, no markers.
+pub fn replay_session(rt: &Runtime) -> Result<Session> {
+    rt.session(SessionConfig {
+        frame_id: rt.config.frame_id.clone(),
+        reorder_window: REORDER_WINDOW,
+        stamp_reset_ns: Some(rt.config.node.stamp_reset_ns()),
+        markers: MarkersConfig {
+            enabled: false,
+            ..MarkersConfig::default()
+        },
+    })
 }
 
 /// Options of [`replay_bags`].
@@ -338,138 +196,6 @@ impl SequenceResult {
     }
 }
 
-/// Streams a bag's messages in log-time order (see the module docs): decoded messages, with
-/// undecodable ones reported as `Ok(None)`-like skips through [`Ordered::Undecodable`].
-enum Ordered {
-    Message(BagMessage),
-    Undecodable(Error),
-}
-
-struct LogOrder {
-    reader: BagReader,
-    heap: BinaryHeap<Reverse<(u64, u64, usize)>>,
-    slots: Vec<Option<BagMessage>>,
-    free: Vec<usize>,
-    seq: u64,
-    last_out: Option<u64>,
-    late: u64,
-    done: bool,
-}
-
-impl LogOrder {
-    fn new(reader: BagReader) -> Self {
-        LogOrder {
-            reader,
-            heap: BinaryHeap::new(),
-            slots: Vec::new(),
-            free: Vec::new(),
-            seq: 0,
-            last_out: None,
-            late: 0,
-            done: false,
-        }
-    }
-
-    fn hold(&mut self, m: BagMessage) {
-        let key = (m.log_time_ns, self.seq);
-        self.seq += 1;
-        let slot = match self.free.pop() {
-            Some(s) => {
-                self.slots[s] = Some(m);
-                s
-            }
-            None => {
-                self.slots.push(Some(m));
-                self.slots.len() - 1
-            }
-        };
-        self.heap.push(Reverse((key.0, key.1, slot)));
-    }
-
-    fn pop(&mut self) -> Option<BagMessage> {
-        let Reverse((t, _, slot)) = self.heap.pop()?;
-        self.free.push(slot);
-        if self.last_out.is_some_and(|l| t < l) {
-            self.late += 1;
-        }
-        self.last_out = Some(self.last_out.map_or(t, |l| l.max(t)));
-        self.slots[slot].take()
-    }
-
-    /// The next message in log-time order. Damage to the bag is not an error here: the
-    /// reader goes on after it and keeps the account ([`BagReader::salvage`]).
-    fn next(&mut self) -> Option<Ordered> {
-        while !self.done && self.heap.len() < REORDER_WINDOW {
-            match self.reader.next() {
-                None => self.done = true,
-                Some(Ok(m)) => self.hold(m),
-                Some(Err(e)) if is_message_error(&e) => return Some(Ordered::Undecodable(e)),
-                Some(Err(e)) => tracing::debug!("{e}"),
-            }
-        }
-        self.pop().map(Ordered::Message)
-    }
-}
-
-/// A single message that failed to decode (reading goes on), as opposed to damage that ends
-/// the bag. [`BagReader`] names such records `message #N on TOPIC`.
-/// Matches ground truth to frame stamps: the label nearest in time within `slop_ns`, ties to
-/// the earlier one, ids outside −1..num_classes read as −1 (the rule of
-/// [`crate::stream::assemble_take`]).
-fn match_labels(
-    labels: &mut [FrameLabel],
-    frames: &mut [FrameRow],
-    num_classes: usize,
-    slop_ns: i64,
-    counts: &mut RejectCounts,
-    name: &str,
-) {
-    if labels.is_empty() {
-        return;
-    }
-    let mut table: Vec<(i64, i64)> = labels
-        .iter()
-        .map(|l| {
-            let id = l.label_id as i64;
-            let id = if (-1..num_classes as i64).contains(&id) {
-                id
-            } else {
-                counts.invalid_labels += 1;
-                if counts.invalid_labels <= 3 {
-                    tracing::warn!(
-                        "`{name}`: label id {id} at {} ns is outside -1..{num_classes}; treated as unlabelled",
-                        l.stamp.to_nanos()
-                    );
-                }
-                -1
-            };
-            (l.stamp.to_nanos(), id)
-        })
-        .collect();
-    table.sort_by_key(|&(t, _)| t);
-    for f in frames.iter_mut() {
-        let k = table.partition_point(|&(s, _)| s < f.stamp_ns);
-        let mut best: Option<(i64, i64)> = None;
-        for &(s, id) in table.iter().skip(k.saturating_sub(1)).take(2) {
-            let d = (s - f.stamp_ns).abs();
-            if d <= slop_ns && best.is_none_or(|(bd, _)| d < bd) {
-                best = Some((d, id));
-            }
-        }
-        match best {
-            Some((_, id)) => f.truth = id,
-            None => counts.frames_unlabelled += 1,
-        }
-    }
-    if counts.frames_unlabelled > 0 {
-        tracing::warn!(
-            "`{name}`: {} of {} frames have no label within {slop_ns} ns",
-            counts.frames_unlabelled,
-            frames.len()
-        );
-    }
-}
-
 /// Output bag being written to a temporary name, renamed into place by [`Output::commit`].
 struct Output {
     writer: BagWriter,
@@ -485,11 +211,10 @@ impl Output {
     }
 }
 
-/// Removes a half-written output when replay of a bag fails.
-/// Replays one bag through `pipeline` (a new stream of it) — see the module docs.
+/// Replays one bag through `session` (a new stream of it) — see the module docs.
 pub fn replay_bag(
     rt: &Runtime,
-    pipeline: &mut Pipeline,
+    session: &mut Session,
     bag: &Path,
     opts: &ReplayOptions,
 ) -> Result<SequenceResult> {
@@ -498,7 +223,7 @@ pub fn replay_bag(
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default()
     };
-    let reader = match BagReader::open(bag) {
+    let mut reader = match BagReader::open(bag) {
         Ok(r) => r,
         Err(e) => {
             let mut res = SequenceResult::empty(stem(), bag, None);
@@ -555,96 +280,54 @@ pub fn replay_bag(
         None => None,
     };
 
-    let frame_id = rt.config.frame_id.as_str();
-    let mut segs = SegmentBuilder::new(frame_id);
+    session.set_stream_name(&name);
+    let late_before = session.stats().late_inputs;
     let mut res = SequenceResult::empty(name.clone(), bag, split);
-    let mut labels: Vec<FrameLabel> = Vec::new();
-    // Features of all frames until the labels are matched at the end; only then is it known
-    // which frames are labelled.
-    let mut feats: Vec<Vec<f32>> = Vec::new();
-    let mut logit_rows: Vec<Vec<f32>> = Vec::new();
-    let mut first_index: Option<u64> = None;
-    let mut last_log = 0u64;
-
-    let mut emit = |decided: Vec<DecidedFrame>,
-                    log_ns: u64,
-                    out: &mut Option<Output>,
-                    res: &mut SequenceResult,
-                    feats: &mut Vec<Vec<f32>>,
-                    logit_rows: &mut Vec<Vec<f32>>|
-     -> Result<()> {
-        if decided.is_empty() {
-            return Ok(());
-        }
-        if let Some(o) = out.as_mut() {
-            if let Some(m) = actions_message(frame_id, &decided) {
-                o.writer.write(ACTIONS_TOPIC, log_ns, &m)?;
-            }
-        }
-        res.action_messages += 1;
-        for d in decided {
-            if let Some(seg) = segs.push(&d.action) {
-                res.segments += 1;
-                if let Some(o) = out.as_mut() {
-                    o.writer.write(SEGMENTS_TOPIC, log_ns, &seg)?;
-                }
-            }
-            let first = *first_index.get_or_insert(d.index);
-            res.frames.push(row_of(&d, first));
-            if opts.keep_features {
-                feats.push(d.feat);
-            }
-            if opts.keep_logits {
-                logit_rows.push(d.logits);
-            }
-        }
-        Ok(())
+    let mut sink = Sink {
+        opts,
+        out: &mut out,
+        res: &mut res,
+        feats: Vec::new(),
+        logit_rows: Vec::new(),
+        first_index: None,
     };
-
-    let mut ordered = LogOrder::new(reader);
-    while let Some(item) = ordered.next() {
+    let mut events = Vec::new();
+    while let Some(item) = reader.next() {
         let m = match item {
-            Ordered::Message(m) => m,
-            Ordered::Undecodable(e) => {
-                res.undecodable_messages += 1;
-                if res.undecodable_messages <= 3 {
+            Ok(m) => m,
+            Err(e) if is_message_error(&e) => {
+                sink.res.undecodable_messages += 1;
+                if sink.res.undecodable_messages <= 3 {
                     tracing::warn!("skipping a message: {e}");
                 }
                 continue;
             }
+            // Damage to the bag is not an error here: the reader goes on after it and keeps
+            // the account ([`BagReader::salvage`]).
+            Err(e) => {
+                tracing::debug!("{e}");
+                continue;
+            }
         };
-        last_log = last_log.max(m.log_time_ns);
-        let t = m.log_time_ns;
-        let decided = match (&m.topic[..], &m.msg) {
-            (_, Decoded::Skeleton(s)) => {
-                if let Some(o) = out.as_mut() {
-                    o.writer.write(SKELETON_TOPIC, t, s)?;
-                }
-                pipeline.push_skeleton(s)?
-            }
-            (_, Decoded::Objects(o_msg)) => {
-                if let Some(o) = out.as_mut() {
-                    o.writer.write(OBJECTS_TOPIC, t, o_msg)?;
-                }
-                pipeline.push_objects(o_msg)?
-            }
-            (_, Decoded::Label(l)) => {
-                if let Some(o) = out.as_mut() {
-                    o.writer.write(LABELS_TOPIC, t, l)?;
-                }
-                res.label_messages += 1;
-                labels.push(l.clone());
-                Vec::new()
-            }
+        let input = match m.msg {
+            Decoded::Skeleton(s) => Input::Skeleton(s),
+            Decoded::Objects(o) => Input::Objects(o),
+            Decoded::Label(l) => Input::Label(l),
             _ => {
-                res.other_messages += 1;
-                Vec::new()
+                sink.res.other_messages += 1;
+                continue;
             }
         };
-        emit(decided, t, &mut out, &mut res, &mut feats, &mut logit_rows)?;
+        session.push(m.log_time_ns, input, &mut events)?;
+        sink.take(&mut events)?;
     }
-    res.out_of_order_messages = ordered.late;
-    res.health = ordered.reader.salvage().health();
+    let end = session.end_stream(&mut events)?;
+    sink.take(&mut events)?;
+    let Sink {
+        feats, logit_rows, ..
+    } = sink;
+    res.out_of_order_messages = session.stats().late_inputs - late_before;
+    res.health = reader.salvage().health();
     res.health.log(bag);
     if res.out_of_order_messages > 0 {
         tracing::warn!(
@@ -653,34 +336,15 @@ pub fn replay_bag(
             "messages out of log-time order beyond the reorder window were fed late"
         );
     }
-    let decided = pipeline.flush()?;
-    emit(
-        decided,
-        last_log,
-        &mut out,
-        &mut res,
-        &mut feats,
-        &mut logit_rows,
-    )?;
-    res.rejects = pipeline.rejects().clone();
-    // The window and the sync restart for the next bag; nothing is pending after the flush.
-    let rest = pipeline.new_stream()?;
-    debug_assert!(rest.is_empty());
-    if let Some(seg) = segs.finish() {
-        res.segments += 1;
-        if let Some(o) = out.as_mut() {
-            o.writer.write(SEGMENTS_TOPIC, last_log, &seg)?;
-        }
-    }
-
-    match_labels(
-        &mut labels,
-        &mut res.frames,
-        rt.layout.num_classes(),
-        rt.config.pipeline.sync.slop_ns,
+    res.rejects = end.rejects;
+    let truth = end.labels.label_frames(
+        res.frames.iter().map(|f| f.stamp_ns),
         &mut res.rejects,
         &name,
     );
+    for (f, t) in res.frames.iter_mut().zip(truth) {
+        f.truth = t;
+    }
     if opts.keep_features && res.has_truth() {
         for (f, v) in res.frames.iter().zip(&feats) {
             if f.truth >= 0 {
@@ -714,6 +378,67 @@ pub fn replay_bag(
         guard.0 = None;
     }
     Ok(res)
+}
+
+/// Where a replayed bag's session events go: the output bag and the sequence's rows.
+struct Sink<'a> {
+    opts: &'a ReplayOptions,
+    out: &'a mut Option<Output>,
+    res: &'a mut SequenceResult,
+    /// Features (and logits) of all frames until the labels are matched at the end; only
+    /// then is it known which frames are labelled.
+    feats: Vec<Vec<f32>>,
+    logit_rows: Vec<Vec<f32>>,
+    first_index: Option<u64>,
+}
+
+impl Sink<'_> {
+    fn take(&mut self, events: &mut Vec<Event>) -> Result<()> {
+        for ev in events.drain(..) {
+            match ev {
+                Event::Input { log_ns, input } => {
+                    if let Input::Label(_) = &input {
+                        self.res.label_messages += 1;
+                    }
+                    if let Some(o) = self.out.as_mut() {
+                        match &input {
+                            Input::Skeleton(s) => o.writer.write(SKELETON_TOPIC, log_ns, s)?,
+                            Input::Objects(m) => o.writer.write(OBJECTS_TOPIC, log_ns, m)?,
+                            Input::Label(l) => o.writer.write(LABELS_TOPIC, log_ns, l)?,
+                        }
+                    }
+                }
+                Event::Actions {
+                    log_ns,
+                    message,
+                    frames,
+                } => {
+                    if let Some(o) = self.out.as_mut() {
+                        o.writer.write(ACTIONS_TOPIC, log_ns, &message)?;
+                    }
+                    self.res.action_messages += 1;
+                    for d in frames {
+                        let first = *self.first_index.get_or_insert(d.index);
+                        self.res.frames.push(row_of(&d, first));
+                        if self.opts.keep_features {
+                            self.feats.push(d.feat);
+                        }
+                        if self.opts.keep_logits {
+                            self.logit_rows.push(d.logits);
+                        }
+                    }
+                }
+                Event::Segment { log_ns, segment } => {
+                    self.res.segments += 1;
+                    if let Some(o) = self.out.as_mut() {
+                        o.writer.write(SEGMENTS_TOPIC, log_ns, &segment)?;
+                    }
+                }
+                Event::Markers { .. } => {}
+            }
+        }
+        Ok(())
+    }
 }
 
 fn row_of(d: &DecidedFrame, first: u64) -> FrameRow {
@@ -762,7 +487,7 @@ pub fn replay_bags(
     bags: &[PathBuf],
     opts: &ReplayOptions,
 ) -> Result<Vec<SequenceResult>> {
-    let mut pipeline = rt.pipeline()?;
+    let mut session = replay_session(rt)?;
     let bar = if opts.progress {
         indicatif::ProgressBar::new(bags.len() as u64)
     } else {
@@ -781,7 +506,7 @@ pub fn replay_bags(
                 .map(|s| s.to_string_lossy())
                 .unwrap_or_default()
         ));
-        let r = replay_bag(rt, &mut pipeline, bag, opts)?;
+        let r = replay_bag(rt, &mut session, bag, opts)?;
         frames += r.frames.len();
         tracing::debug!(bag = %bag.display(), frames = r.frames.len(), segments = r.segments, "replayed");
         out.push(r);

@@ -19,7 +19,8 @@ use crate::error::{Error, Result};
 use crate::metrics::{self, EvalConfig, Report, SequenceRecords, TABLE_HEADER, UNKNOWN};
 use crate::openworld::{ClusterConfig, NoveltyDetector};
 use crate::plot::{self, Lane, ScatterGroup};
-use crate::replay::{Runtime, SequenceResult};
+use crate::replay::SequenceResult;
+use crate::runtime::Runtime;
 use crate::stream::{PipelineConfig, RejectCounts};
 
 /// Most points the t-SNE plot embeds (a stratified subsample of the labelled frames).

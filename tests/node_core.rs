@@ -123,7 +123,7 @@ fn core(layout: &Layout) -> NodeCore {
 fn run(core: &mut NodeCore, inputs: &[Input]) -> (Vec<FrameAction>, Vec<ActionSegmentation>) {
     let mut msgs = Vec::new();
     for i in inputs {
-        msgs.extend(core.handle(i).actions);
+        msgs.extend(core.handle(i.clone()).actions);
     }
     msgs.extend(core.end_stream().actions);
     let frames = msgs.iter().flat_map(|m| m.frames.clone()).collect();
@@ -281,7 +281,7 @@ fn markers_show_the_newest_decision_over_its_skeleton() {
     let mut last = None;
     // Frame 7 becomes final when the objects of frame 8 arrive; it completes the second hop.
     for i in good_inputs(&layout, 9) {
-        if let Some(m) = c.handle(&i).markers {
+        if let Some(m) = c.handle(i).markers {
             last = Some(m);
         }
     }

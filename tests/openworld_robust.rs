@@ -17,7 +17,8 @@ use owas::model::DecoderKind;
 use owas::msg::Time;
 use owas::novelty::{calibrate_model_file, CalibrationOptions};
 use owas::openworld::ScoreKind;
-use owas::replay::{replay_bags, ReplayOptions, Runtime};
+use owas::replay::{replay_bags, ReplayOptions};
+use owas::runtime::Runtime;
 use owas::stream::{DecidedFrame, Frame};
 use owas::train::{
     self, find_bags, load_sequences, ArchConfig, AugmentConfig, CalibrationConfig, DataConfig,

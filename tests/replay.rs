@@ -15,9 +15,19 @@ use owas::metrics::{self, ClassSets, FrameRecord, SequenceRecords};
 use owas::model::{Config, Model};
 use owas::msg::Point;
 use owas::openworld::{NoveltyDetector, ScoreKind};
-use owas::replay::{decide_messages, replay_bags, ReplayOptions, Runtime};
+use owas::replay::{replay_bags, ReplayOptions};
 use owas::report;
-use owas::stream::{assemble_take, take_inputs};
+use owas::runtime::Runtime;
+use owas::stream::{
+    assemble_take, decided_frames, run_stream, take_session_inputs, DecidedFrame, SessionConfig,
+};
+
+/// Every frame of `take` decided by a fresh session of `rt`, as the node decides it.
+fn decide_take(rt: &Runtime, take: &Take) -> Vec<DecidedFrame> {
+    let mut s = rt.session(SessionConfig::default()).unwrap();
+    let (events, _) = run_stream(&mut s, take_session_inputs(take)).unwrap();
+    decided_frames(&events).cloned().collect()
+}
 
 /// Removes a test folder when the test passes (a failing test keeps it for inspection).
 struct Cleanup(PathBuf);
@@ -329,9 +339,7 @@ fn replay_end_to_end() {
     // parity test builds on); the first bag is the first stream of a fresh pipeline.
     let cfg = RuntimeConfig::from_file(&f.config).unwrap();
     let rt = Runtime::load(&cfg, Some(&f.model)).unwrap();
-    let mut p = rt.pipeline().unwrap();
-    let direct: Vec<_> = decide_messages(&mut p, take_inputs(take))
-        .unwrap()
+    let direct: Vec<_> = decide_take(&rt, take)
         .into_iter()
         .map(|d| d.action)
         .collect();
@@ -378,8 +386,7 @@ fn fast_and_candle_engines_decide_alike() {
     let mut decide = |engine| {
         cfg.engine = engine;
         let rt = Runtime::load(&cfg, Some(&model)).unwrap();
-        let mut p = rt.pipeline().unwrap();
-        decide_messages(&mut p, take_inputs(&take)).unwrap()
+        decide_take(&rt, &take)
     };
     let fast = decide(owas::config::Engine::Fast);
     let candle = decide(owas::config::Engine::Candle);

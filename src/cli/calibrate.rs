@@ -7,9 +7,9 @@ use anyhow::Context;
 
 use crate::bag::BagReader;
 use crate::config::RuntimeConfig;
-use crate::take::Split;
 use crate::novelty::{calibrate_model_file, CalibrationOptions};
 use crate::openworld::ScoreKind;
+use crate::take::Split;
 use crate::train::find_bags;
 
 /// Arguments of `owas calibrate`.

@@ -14,8 +14,9 @@ use std::path::PathBuf;
 
 use crate::config::RuntimeConfig;
 use crate::metrics::TABLE_HEADER;
-use crate::replay::{replay_bags, test_bags, ReplayOptions, Runtime};
+use crate::replay::{replay_bags, test_bags, ReplayOptions};
 use crate::report;
+use crate::runtime::Runtime;
 use crate::train::find_bags;
 
 /// Arguments of `owas eval`.

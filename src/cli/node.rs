@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::Context;
 
 use crate::config::RuntimeConfig;
-use crate::replay::Runtime;
+use crate::runtime::Runtime;
 
 /// Arguments of `owas node`.
 #[derive(Debug, clap::Args)]

@@ -6,8 +6,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 
 use crate::config::RuntimeConfig;
-use crate::replay::{replay_bags, ReplayOptions, Runtime};
+use crate::replay::{replay_bags, ReplayOptions};
 use crate::report;
+use crate::runtime::Runtime;
 use crate::train::find_bags;
 
 /// Arguments of `owas replay`.

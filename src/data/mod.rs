@@ -9,4 +9,3 @@ pub mod import;
 pub mod synth;
 
 pub use crate::take::{Split, Take};
-

@@ -14,18 +14,21 @@
 //! back-pressure. Speaks DDS: [`run`] refuses to start outside a loopback-only namespace.
 
 use std::collections::HashMap;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
+use crate::checkpoint::ModelMeta;
+use crate::config::{Engine, NoveltyConfig, RuntimeConfig};
 use crate::error::{Error, Result};
 use crate::layout::Layout;
-use crate::model::runner::Runner;
 use crate::model::{Config, Model};
 use crate::msg::{ActionSegmentation, Header, Object, Objects, Point, Skeleton, Time};
-use crate::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
-use crate::stream::{Pipeline, PipelineConfig};
+use crate::openworld::{ClusterConfig, ScoreKind};
+use crate::runtime::Runtime;
+use crate::stream::PipelineConfig;
 
 use super::{NodeConfig, NodeHandle, QosConfig, Reliability};
 
@@ -49,6 +52,8 @@ pub struct BenchOptions {
     pub sustained_seconds: f64,
     /// DDS domain.
     pub domain_id: u16,
+    /// Forward-pass implementation (the node's default: `fast`).
+    pub engine: Engine,
 }
 
 impl Default for BenchOptions {
@@ -62,6 +67,7 @@ impl Default for BenchOptions {
             sustained_fps: vec![5.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 90.0, 120.0],
             sustained_seconds: 4.0,
             domain_id: 74,
+            engine: Engine::default(),
         }
     }
 }
@@ -134,15 +140,29 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 }
 
 /// A full-size EPGCN with random weights (latency does not depend on the weights).
-fn full_model(layout: &Layout) -> Result<(crate::model::Epgcn, Vec<String>, usize)> {
+/// The full-size EPGCN for `layout`, untrained, as the node would run it: through the
+/// runtime, with the configured engine, max-softmax novelty at 0.5; and its parameter count.
+fn full_runtime(layout: &Layout, engine: Engine) -> Result<(Runtime, usize)> {
     let names: Vec<String> = layout
         .known_classes()
         .iter()
         .map(|&i| layout.class_names[i].clone())
         .collect();
-    let m = Model::init(&Config::epgcn(&layout.name, names.clone()), &Device::Cpu)?;
+    let cfg = Config::epgcn(&layout.name, names);
+    let m = Model::init(&cfg, &Device::Cpu)?;
     let params = m.num_params();
-    Ok((m.net, names, params))
+    let rc = RuntimeConfig {
+        engine,
+        novelty: NoveltyConfig {
+            score: Some(ScoreKind::MaxSoftmax),
+            threshold: Some(0.5),
+        },
+        cluster: ClusterConfig::default(),
+        ..RuntimeConfig::default()
+    };
+    let origin = PathBuf::from(format!("untrained full-size EPGCN ({})", layout.name));
+    let rt = Runtime::from_model(&rc, m, ModelMeta::new(cfg), None, origin)?;
+    Ok((rt, params))
 }
 
 fn frame_msgs(layout: &Layout, i: u64, fps: f64) -> (Skeleton, Objects) {
@@ -223,29 +243,18 @@ fn peer(domain: u16, ns: &str) -> Result<Peer> {
 fn one_run(
     opts: &BenchOptions,
     layout: &Layout,
-    net: &crate::model::Epgcn,
-    names: &[String],
+    rt: &Runtime,
     fps: f64,
     hop: usize,
     seconds: f64,
     tag: usize,
 ) -> Result<LatencyRun> {
     let ns = format!("/bench{tag}");
-    let pipeline = Pipeline::new(
-        layout,
-        Box::new(Runner::new(net.clone(), Device::Cpu)),
-        names.to_vec(),
-        NoveltyDetector {
-            kind: ScoreKind::MaxSoftmax,
-            threshold: 0.5,
-        },
-        &ClusterConfig::default(),
-        &PipelineConfig {
-            window: opts.window,
-            hop,
-            ..Default::default()
-        },
-    )?;
+    let pipeline = rt.pipeline_with(&PipelineConfig {
+        window: opts.window,
+        hop,
+        ..Default::default()
+    })?;
     let cfg = NodeConfig {
         name: "owas_bench".into(),
         namespace: ns.clone(),
@@ -351,7 +360,7 @@ fn one_run(
 pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
     super::require_loopback_namespace()?;
     let layout = Layout::by_name(&opts.layout)?;
-    let (net, names, params) = full_model(&layout)?;
+    let (rt, params) = full_runtime(&layout, opts.engine)?;
     let mut rep = BenchReport {
         model_params: params,
         window: opts.window,
@@ -361,7 +370,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
     for &hop in &opts.hops {
         for &fps in &opts.fps {
             tag += 1;
-            let r = one_run(opts, &layout, &net, &names, fps, hop, opts.seconds, tag)?;
+            let r = one_run(opts, &layout, &rt, fps, hop, opts.seconds, tag)?;
             tracing::info!(?r, "latency run");
             rep.runs.push(r);
         }
@@ -373,16 +382,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
         };
         for &fps in &opts.sustained_fps {
             tag += 1;
-            let r = one_run(
-                opts,
-                &layout,
-                &net,
-                &names,
-                fps,
-                hop,
-                opts.sustained_seconds,
-                tag,
-            )?;
+            let r = one_run(opts, &layout, &rt, fps, hop, opts.sustained_seconds, tag)?;
             tracing::info!(fps, hop, skipped = r.frames_skipped, "sustained step");
             if r.kept_up() {
                 s.fps_without_drops = fps;

@@ -148,30 +148,7 @@ impl Default for BackpressureConfig {
     }
 }
 
-/// Markers on `/owas/markers`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MarkersConfig {
-    /// Publish markers at all.
-    pub enabled: bool,
-    /// Factor from layout units to metres; `None` = from the layout's unit (mm → 0.001).
-    pub scale: Option<f64>,
-    /// Sphere diameter of the joints, metres.
-    pub joint_size: f64,
-    /// Text height, metres.
-    pub text_size: f64,
-}
-
-impl Default for MarkersConfig {
-    fn default() -> Self {
-        MarkersConfig {
-            enabled: true,
-            scale: None,
-            joint_size: 0.04,
-            text_size: 0.08,
-        }
-    }
-}
+pub use crate::stream::MarkersConfig;
 
 /// The `node:` section of a runtime config: everything about the ROS 2 node.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -229,6 +206,22 @@ impl Default for NodeConfig {
 }
 
 impl NodeConfig {
+    /// The stamp-reset rule in ns (see [`NodeConfig::stamp_reset_s`]).
+    pub fn stamp_reset_ns(&self) -> i64 {
+        (self.stamp_reset_s * 1e9) as i64
+    }
+
+    /// How the node frames its session: its `frame_id` and markers, the stamp-reset rule,
+    /// and no reordering (inputs are queued in arrival order, see [`node`]).
+    pub fn session_config(&self) -> crate::stream::SessionConfig {
+        crate::stream::SessionConfig {
+            frame_id: self.frame_id.clone(),
+            reorder_window: 0,
+            stamp_reset_ns: Some(self.stamp_reset_ns()),
+            markers: self.markers.clone(),
+        }
+    }
+
     /// Checks names and knobs.
     pub fn validate(&self) -> Result<()> {
         NodeName::new(&self.namespace, &self.name).map_err(|e| {

@@ -28,8 +28,8 @@ use crate::stream::{Pipeline, PipelineStats, RejectCounts};
 
 use super::core::{wall_time, NodeCore, NodeStats, Outputs};
 use super::queue::{Input, InputQueue, QueueStats};
-use crate::msg::std_msgs::{DiagnosticArray, MarkerArray};
 use super::{new_node, publisher, spawn_spinner, subscription, NodeConfig};
+use crate::msg::std_msgs::{DiagnosticArray, MarkerArray};
 
 /// Everything the node counted, returned when it stops.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -247,26 +247,28 @@ pub fn run_node(
     Ok(report)
 }
 
-/// Takes everything both subscriptions hold and queues it merged by header stamp (each
-/// topic's own order kept, skeleton first on equal stamps: the order of a bag's log time, as
-/// the replay feeds it). Draining one topic wholly before the other would let a burst of
-/// skeletons run ahead of their objects and change how frames pair.
+/// Takes everything both subscriptions hold and queues it in publication order: merged by
+/// the samples' source timestamps (the publishers' send times), each topic's own order kept,
+/// skeleton first on equal times. A bag played into the node is published in log-time order,
+/// so the node sees it in the order the replay feeds it however the samples were batched on
+/// the way; draining one topic wholly before the other would let a burst of skeletons run
+/// ahead of their objects. A sample without a source timestamp is placed by its header stamp.
 fn take_round(skel: &Subscription<Skeleton>, objs: &Subscription<Objects>, queue: &InputQueue) {
     let now = Instant::now();
-    let s = drain(skel, queue);
-    let o = drain(objs, queue);
+    let s = drain(skel, queue, |m| m.header.stamp.to_nanos());
+    let o = drain(objs, queue, |m| m.header.stamp.to_nanos());
     let (mut s, mut o) = (s.into_iter().peekable(), o.into_iter().peekable());
     loop {
         let skeleton_first = match (s.peek(), o.peek()) {
-            (Some(a), Some(b)) => a.header.stamp <= b.header.stamp,
+            (Some(a), Some(b)) => a.1 <= b.1,
             (Some(_), None) => true,
             (None, Some(_)) => false,
             (None, None) => break,
         };
         let input = if skeleton_first {
-            s.next().map(|m| Input::Skeleton(m, now))
+            s.next().map(|(m, _)| Input::Skeleton(m, now))
         } else {
-            o.next().map(|m| Input::Objects(m, now))
+            o.next().map(|(m, _)| Input::Objects(m, now))
         };
         if let Some(i) = input {
             queue.push(i);
@@ -275,15 +277,22 @@ fn take_round(skel: &Subscription<Skeleton>, objs: &Subscription<Objects>, queue
 }
 
 /// Takes every sample a subscription holds (at most a few rounds' worth: the DDS history is
-/// keep-last); undecodable samples are counted and skipped.
+/// keep-last), each with its send time in ns (`stamp` of the message when the sample has no
+/// source timestamp); undecodable samples are counted and skipped.
 fn drain<M: 'static + serde::de::DeserializeOwned>(
     sub: &Subscription<M>,
     queue: &InputQueue,
-) -> Vec<M> {
+    stamp: impl Fn(&M) -> i64,
+) -> Vec<(M, i64)> {
     let mut out = Vec::new();
     loop {
         match sub.take() {
-            Ok(Some((m, _info))) => out.push(m),
+            Ok(Some((m, info))) => {
+                let sent = info
+                    .source_timestamp()
+                    .map_or_else(|| stamp(&m), |t| t.to_nanos());
+                out.push((m, sent));
+            }
             Ok(None) => break,
             Err(e) => {
                 queue.count_decode_error();
@@ -315,7 +324,7 @@ fn inference_loop(
     loop {
         let batch = queue.pop_all(Duration::from_millis(20));
         let Some(batch) = batch else { break };
-        for input in &batch {
+        for input in batch {
             let o = core.handle(input);
             outs.publish(o);
         }
@@ -338,7 +347,7 @@ fn inference_loop(
     NodeReport {
         node: core.stats(),
         pipeline: core.pipeline().stats(),
-        rejects: core.pipeline().total_rejects(),
+        rejects: core.total_rejects(),
         queue: queue.stats(),
         publish_errors: outs.errors,
         inference_ms: core.inference_ms(),

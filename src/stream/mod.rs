@@ -5,10 +5,24 @@
 //! - [`pipeline`]: the ring-buffer window, inference every `hop` frames through a
 //!   [`WindowModel`], and one open-world decision per frame ([`Pipeline`]).
 //! - [`segments`]: closed action segments from the decided frames ([`SegmentBuilder`]).
+//! - [`labels`]: ground truth for frames ([`LabelTable`]).
+//! - [`order`]: the log-time order of the inputs ([`LogOrder`], [`take_arrivals`]).
+//! - [`session`]: the one online path from input messages to output messages ([`Session`]),
+//!   driven by the node, the replay and the evaluation.
 
+pub mod labels;
+pub mod order;
 pub mod pipeline;
 pub mod segments;
+pub mod session;
 pub mod sync;
+
+pub use labels::LabelTable;
+pub use order::{take_arrivals, LogOrder, TakeMessage};
+pub use session::{
+    decided_frames, run_stream, take_session_inputs, Event, Input, MarkersConfig, Session,
+    SessionConfig, SessionStats, StreamEnd,
+};
 
 pub use pipeline::{
     actions_message, DecidedFrame, Pipeline, PipelineConfig, PipelineStats, WindowModel,

@@ -24,9 +24,12 @@ use std::collections::{HashMap, VecDeque};
 use serde::{Deserialize, Serialize};
 
 use crate::take::Take;
+
+use super::labels::LabelTable;
 use crate::error::{Error, Result};
 use crate::layout::{Layout, ObjectNodes};
 use crate::msg::{Objects, Skeleton, Time};
+use crate::take::{take_arrivals, TakeMessage};
 
 /// Time-sync and buffering knobs of the frame assembler.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -141,26 +144,11 @@ pub struct RejectCounts {
     pub frames_unlabelled: u64,
 }
 
-impl RejectCounts {
-    /// Skeleton messages rejected, all reasons together.
-    pub fn skeletons_rejected(&self) -> u64 {
-        self.wrong_joint_count
-            + self.unknown_joint_names
-            + self.bad_confidence_len
-            + self.non_finite_skeleton
-            + self.skeleton_stamp_backwards
-            + self.skeleton_stamp_repeated
-    }
-    /// Objects messages rejected, all reasons together.
-    pub fn objects_rejected(&self) -> u64 {
-        self.objects_stamp_backwards + self.objects_stamp_repeated
-    }
-    /// Adds another set of counts (e.g. over takes).
-    pub fn add(&mut self, o: &RejectCounts) {
-        macro_rules! sum {
-            ($($f:ident),*) => { $( self.$f += o.$f; )* };
-        }
-        sum!(
+/// Calls `$m!` with every field of [`RejectCounts`], so that summing and differencing cannot
+/// miss one.
+macro_rules! for_each_count {
+    ($m:ident) => {
+        $m!(
             skeletons_in,
             objects_in,
             frames_out,
@@ -183,7 +171,40 @@ impl RejectCounts {
             duplicate_objects,
             invalid_labels,
             frames_unlabelled
-        );
+        )
+    };
+}
+
+impl RejectCounts {
+    /// Skeleton messages rejected, all reasons together.
+    pub fn skeletons_rejected(&self) -> u64 {
+        self.wrong_joint_count
+            + self.unknown_joint_names
+            + self.bad_confidence_len
+            + self.non_finite_skeleton
+            + self.skeleton_stamp_backwards
+            + self.skeleton_stamp_repeated
+    }
+    /// Objects messages rejected, all reasons together.
+    pub fn objects_rejected(&self) -> u64 {
+        self.objects_stamp_backwards + self.objects_stamp_repeated
+    }
+    /// Adds another set of counts (e.g. over takes).
+    pub fn add(&mut self, o: &RejectCounts) {
+        macro_rules! sum {
+            ($($f:ident),*) => { $( self.$f += o.$f; )* };
+        }
+        for_each_count!(sum);
+    }
+
+    /// The counts since `earlier` (counts only grow, so `self` is at least `earlier`).
+    pub fn since(&self, earlier: &RejectCounts) -> RejectCounts {
+        let mut d = self.clone();
+        macro_rules! diff {
+            ($($f:ident),*) => { $( d.$f = self.$f.saturating_sub(earlier.$f); )* };
+        }
+        for_each_count!(diff);
+        d
     }
 }
 
@@ -702,9 +723,10 @@ impl FrameAssembler {
 }
 
 /// Assembles a whole take through the same [`FrameAssembler`] the online pipeline uses, and
-/// matches ground truth to the frames (nearest label stamp within the slop).
+/// matches ground truth to the frames ([`LabelTable`]: nearest label stamp within the slop).
 ///
-/// Messages are fed in the order of [`take_inputs`].
+/// Messages are fed in the take's arrival order ([`take_arrivals`]), the order its bag
+/// replays in.
 pub fn assemble_take(layout: &Layout, take: &Take, cfg: &SyncConfig) -> Result<AssembledTake> {
     if !take.layout.is_empty() && take.layout != layout.name {
         return Err(Error::Input(format!(
@@ -713,67 +735,36 @@ pub fn assemble_take(layout: &Layout, take: &Take, cfg: &SyncConfig) -> Result<A
         )));
     }
     let mut asm = FrameAssembler::new(layout, cfg)?;
+    let mut labels = LabelTable::new(layout.num_classes(), cfg.slop_ns);
+    let mut label_counts = RejectCounts::default();
     let mut frames = Vec::with_capacity(take.skeletons.len());
-    for input in take_inputs(take) {
-        frames.extend(asm.push(input));
+    for (_, m) in take_arrivals(take) {
+        match m {
+            TakeMessage::Skeleton(s) => frames.extend(asm.push_skeleton(s)),
+            TakeMessage::Objects(o) => frames.extend(asm.push_objects(o)),
+            TakeMessage::Label(l) => labels.push(l, &mut label_counts, &take.name),
+        }
     }
     frames.extend(asm.flush());
     let mut counts = asm.rejects().clone();
-
-    let num_classes = layout.num_classes() as i64;
-    let mut labels: Vec<(i64, i64)> = take
-        .labels
-        .iter()
-        .map(|l| {
-            let id = l.label_id as i64;
-            let id = if (-1..num_classes).contains(&id) {
-                id
-            } else {
-                counts.invalid_labels += 1;
-                report(
-                    counts.invalid_labels,
-                    format_args!(
-                        "take `{}`: label id {} at {} ns is outside -1..{}; treated as unlabelled",
-                        take.name,
-                        id,
-                        l.stamp.to_nanos(),
-                        num_classes
-                    ),
-                );
-                -1
-            };
-            (l.stamp.to_nanos(), id)
-        })
-        .collect();
-    labels.sort_by_key(|&(t, _)| t);
+    counts.invalid_labels += label_counts.invalid_labels;
+    let truth = labels.label_frames(
+        frames.iter().map(|f| f.stamp.to_nanos()),
+        &mut counts,
+        &take.name,
+    );
 
     let v = layout.num_nodes();
     let mut out = AssembledTake {
         stamps: Vec::with_capacity(frames.len()),
         coords: Vec::with_capacity(frames.len() * v * 3),
-        labels: Vec::with_capacity(frames.len()),
-        rejects: RejectCounts::default(),
+        labels: truth,
+        rejects: counts,
     };
     for f in &frames {
-        let t = f.stamp.to_nanos();
-        let label = nearest_label(&labels, t, cfg.slop_ns);
-        if label.is_none() {
-            counts.frames_unlabelled += 1;
-        }
         out.stamps.push(f.stamp);
         out.coords.extend(f.nodes.iter().flatten());
-        out.labels.push(label.unwrap_or(-1));
     }
-    if counts.frames_unlabelled > 0 && !take.labels.is_empty() {
-        tracing::warn!(
-            "take `{}`: {} of {} frames have no label within {} ns",
-            take.name,
-            counts.frames_unlabelled,
-            frames.len(),
-            cfg.slop_ns
-        );
-    }
-    out.rejects = counts;
     Ok(out)
 }
 
@@ -786,42 +777,15 @@ pub enum StreamInput<'a> {
     Objects(&'a Objects),
 }
 
-/// A take's skeleton and objects messages as one stream in stamp order: a two-way merge that
-/// keeps each stream's own order (as a bag's log time would), so out-of-order stamps inside a
-/// stream are still seen, and counted, by the assembler. On equal stamps the skeleton comes
-/// first.
+/// A take's skeleton and objects messages in arrival order ([`take_arrivals`] without the
+/// labels).
 pub fn take_inputs(take: &Take) -> Vec<StreamInput<'_>> {
-    let mut out = Vec::with_capacity(take.skeletons.len() + take.objects.len());
-    let (mut i, mut j) = (0, 0);
-    while i < take.skeletons.len() || j < take.objects.len() {
-        let skeleton_first = match (take.skeletons.get(i), take.objects.get(j)) {
-            (Some(s), Some(o)) => s.header.stamp.to_nanos() <= o.header.stamp.to_nanos(),
-            (Some(_), None) => true,
-            _ => false,
-        };
-        if skeleton_first {
-            out.push(StreamInput::Skeleton(&take.skeletons[i]));
-            i += 1;
-        } else {
-            out.push(StreamInput::Objects(&take.objects[j]));
-            j += 1;
-        }
-    }
-    out
-}
-
-/// Label of the entry nearest to `t` within `slop` in stamp-sorted `labels` (ties: earlier).
-fn nearest_label(labels: &[(i64, i64)], t: i64, slop: i64) -> Option<i64> {
-    let k = labels.partition_point(|&(s, _)| s < t);
-    let mut best: Option<(i64, i64)> = None;
-    // The nearest is among the last entry before t and the entries at or after t; equal
-    // stamps sit together, so look a little to both sides.
-    let lo = k.saturating_sub(1);
-    for &(s, id) in labels.iter().skip(lo).take(2) {
-        let d = (s - t).abs();
-        if d <= slop && best.is_none_or(|(bd, _)| d < bd) {
-            best = Some((d, id));
-        }
-    }
-    best.map(|(_, id)| id)
+    take_arrivals(take)
+        .into_iter()
+        .filter_map(|(_, m)| match m {
+            TakeMessage::Skeleton(s) => Some(StreamInput::Skeleton(s)),
+            TakeMessage::Objects(o) => Some(StreamInput::Objects(o)),
+            TakeMessage::Label(_) => None,
+        })
+        .collect()
 }
