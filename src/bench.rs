@@ -14,12 +14,12 @@ use rand::{Rng, SeedableRng};
 use rand_distr::Distribution;
 
 use crate::layout::Layout;
-use crate::loss::{TcConfig, TemporalClustering};
+use crate::loss::TcConfig;
 use crate::model::encoder::block_spec;
 use crate::model::fast::FastEpgcn;
 use crate::model::gemm::{mm, rm as gemm_rm};
 use crate::model::{ClassifierKind, Config, DecoderKind, Mode, Model};
-use crate::train::{self, LossConfig, Sgd, StepResult, TcOn};
+use crate::train::{Batch, LossConfig, Mixup, SgdConfig, StepResult, TcOn, Trainer};
 
 /// Frames per window in every benchmark.
 pub const T: usize = 120;
@@ -361,19 +361,17 @@ pub fn rel_diff(a: &Tensor, b: &Tensor) -> crate::Result<f64> {
     Ok(d / s)
 }
 
-/// The training step of the benchmark: the trainer's own [`train::step`] (Mixup with
-/// λ ~ Beta(0.2, 0.2) and random pairing, forward in training mode, Mixup cross-entropy +
-/// temporal clustering loss, backward, and the trainer's Nesterov SGD with weight decay 1e-3,
-/// as the reference benchmark's `torch.optim.SGD(..., momentum=0.9, nesterov=True,
-/// weight_decay=1e-3)`) on a fixed random batch.
+/// The training step of the benchmark: the trainer's own [`Trainer::step`] (forward in
+/// training mode, Mixup cross-entropy + temporal clustering loss, backward, and the trainer's
+/// Nesterov SGD with weight decay 1e-3, as the reference benchmark's
+/// `torch.optim.SGD(..., momentum=0.9, nesterov=True, weight_decay=1e-3)`) on a fixed random
+/// batch, mixed afresh before every step by the trainer's [`Mixup`] (λ ~ Beta(0.2, 0.2),
+/// random pairing).
 pub struct TrainCase {
-    pub model: Model,
+    trainer: Trainer,
     x: Tensor,
     y: Vec<i64>,
-    tc: TemporalClustering,
-    opt: Sgd,
-    loss: LossConfig,
-    beta: rand_distr::Beta<f64>,
+    mixup: Mixup,
     rng: rand_chacha::ChaCha8Rng,
     n: usize,
 }
@@ -392,8 +390,13 @@ impl TrainCase {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let k = cfg.num_classes();
         let y: Vec<i64> = (0..n * T).map(|_| rng.random_range(0..k as i64)).collect();
-        let tc = TemporalClustering::new(k, cfg.feat_dim(), TcConfig::default(), &Device::Cpu)?;
-        let opt = Sgd::new(model.trainable(), 0.9, 1e-3, true);
+        let optim = SgdConfig {
+            lr: 0.1,
+            lr_decay: 1.0,
+            momentum: 0.9,
+            weight_decay: 1e-3,
+            nesterov: true,
+        };
         let loss = LossConfig {
             mixup: true,
             mixup_alpha: 0.2,
@@ -401,43 +404,37 @@ impl TrainCase {
             tc_on: TcOn::Decoder,
             tc: TcConfig::default(),
         };
-        let beta =
-            rand_distr::Beta::new(0.2, 0.2).map_err(|e| crate::Error::Other(e.to_string()))?;
+        let mixup = Mixup::new(loss.mixup_alpha)?;
         Ok(Self {
-            model,
+            trainer: Trainer::new(model, optim, loss)?,
             x,
             y,
-            tc,
-            opt,
-            loss,
-            beta,
+            mixup,
             rng,
             n,
         })
     }
 
+    /// The model being trained.
+    pub fn model(&self) -> &Model {
+        self.trainer.model()
+    }
+
     /// Nominal FLOPs of one step: forward + backward ≈ 3 × the forward's conv/matmul work.
     pub fn flops(&self) -> crate::Result<f64> {
         Ok(3.0
-            * forward_flops(self.model.net.config(), self.n, T)?
+            * forward_flops(self.model().net.config(), self.n, T)?
                 .iter()
                 .map(|s| s.flops)
                 .sum::<f64>())
     }
 
-    /// One training step (lr 0.1); returns the trainer's figures, phase timings included.
+    /// Mixup of the batch and one training step (lr 0.1); returns the trainer's figures,
+    /// phase timings included.
     pub fn step(&mut self) -> crate::Result<StepResult> {
-        train::step(
-            &self.model,
-            &self.loss,
-            &mut self.tc,
-            &mut self.opt,
-            self.x.clone(),
-            &self.y,
-            0.1,
-            &self.beta,
-            &mut self.rng,
-        )
+        let batch = Batch::new(self.x.clone(), self.y.clone())?;
+        let batch = self.mixup.apply(batch, &mut self.rng)?;
+        self.trainer.step(&batch)
     }
 }
 

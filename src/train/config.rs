@@ -69,6 +69,16 @@ pub enum TcOn {
     G4,
 }
 
+impl TcOn {
+    /// Width of these features in a model of `model`.
+    pub fn feat_dim(self, model: &ModelConfig) -> usize {
+        match self {
+            TcOn::Decoder => model.feat_dim(),
+            TcOn::G4 => model.encoder_widths[0],
+        }
+    }
+}
+
 /// Loss terms.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -259,10 +269,7 @@ impl TrainConfig {
 
     /// Width of the features the temporal clustering loss acts on.
     pub fn tc_feat_dim(&self) -> Result<usize> {
-        Ok(match self.loss.tc_on {
-            TcOn::Decoder => self.model_config()?.feat_dim(),
-            TcOn::G4 => self.model.encoder_widths[0],
-        })
+        Ok(self.loss.tc_on.feat_dim(&self.model_config()?))
     }
 
     /// The model configuration this run trains.

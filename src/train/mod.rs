@@ -9,6 +9,12 @@
 //!
 //! Every random choice of epoch `e` comes from a generator seeded with `(seed, e)`, so a run
 //! resumed after epoch `e` continues exactly as the uninterrupted run would have.
+//!
+//! The parts: [`TrainConfig`] (the YAML config and its checks); [`TrainingData`] (bags read
+//! into takes, the training windows) and [`Batcher`] (augmented, mixed [`Batch`]es); [`Sgd`]
+//! (the one optimiser, with its learning rate schedule); [`Trainer`], whose
+//! [`Trainer::step`] is the one training step, driven epoch by epoch by [`run`] (and by
+//! [`time_epoch`] and the training benchmark).
 
 mod config;
 mod data;
@@ -20,11 +26,11 @@ pub use config::{
     TrainConfig,
 };
 pub use data::{
-    augment, cut_windows, find_bags, load_sequences, load_sequences_salvaged, DamagedBags,
-    Sequence, WindowRef, NOVEL,
+    augment, cut_windows, find_bags, load_sequences, load_sequences_salvaged, Batch, Batcher,
+    DamagedBags, Mixup, Sequence, Split, TrainingData, WindowRef, NOVEL,
 };
-pub use optim::Sgd;
+pub use optim::{Sgd, SgdConfig};
 pub use trainer::{
-    device_by_name, plot_curves, run, step, time_epoch, validate, EpochRecord, EpochTiming,
-    RunOptions, StepResult, StepTimes, TrainSummary, ValResult,
+    device_by_name, plot_curves, run, time_epoch, validate, EpochRecord, EpochTiming, RunOptions,
+    StepResult, StepTimes, TrainSummary, Trainer, ValResult,
 };

@@ -1,14 +1,15 @@
-//! The training loop: steps, epochs, validation, checkpoints and the final calibration.
+//! The training loop: [`Trainer`] with its one step, the epochs, validation, checkpoints and
+//! the final calibration.
 
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Beta, Distribution};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, ModelMeta};
@@ -20,22 +21,230 @@ use crate::openworld::{score_frame, NoveltyDetector, ScoreKind};
 
 use super::config::{LossConfig, TcOn, TrainConfig};
 use super::data::{
-    augment, bags_of, cut_windows, load_sequences_salvaged, mixup_beta, window_data, DamagedBags,
-    Sequence, WindowRef, NOVEL,
+    cut_windows, Batch, Batcher, DamagedBags, Sequence, Split, TrainingData, WindowRef,
 };
-use super::optim::{fresh_sgd, Sgd};
+use super::optim::{Sgd, SgdConfig};
+
+/// Trains one model. Owns the model with its variables, the optimiser with its momentum and
+/// learning rate, and the clustering loss's class means; [`Trainer::step`] is the one
+/// training step, for `owas train` and the training benchmarks alike.
+pub struct Trainer {
+    model: Model,
+    sgd: Sgd,
+    tc: TemporalClustering,
+    loss: LossConfig,
+}
+
+impl Trainer {
+    /// Trains `model` with [`Sgd`] over its trainable variables and the loss terms of
+    /// `loss` (Mixup is not among them: it is applied to the [`Batch`]). The clustering
+    /// loss's class means start at their anchors.
+    pub fn new(model: Model, optim: SgdConfig, loss: LossConfig) -> Result<Self> {
+        let mcfg = model.net.config();
+        let tc = TemporalClustering::new(
+            mcfg.num_classes(),
+            loss.tc_on.feat_dim(mcfg),
+            loss.tc,
+            &model.device,
+        )?;
+        let sgd = Sgd::new(model.trainable(), optim);
+        Ok(Self {
+            model,
+            sgd,
+            tc,
+            loss,
+        })
+    }
+
+    /// A fresh model of `cfg`, its initial weights a function of the run seed, trained as
+    /// `cfg` says.
+    pub fn fresh(cfg: &TrainConfig, device: &Device) -> Result<Self> {
+        let model = Model::init_seeded(&cfg.model_config()?, device, cfg.seed)?;
+        Self::new(model, SgdConfig::from(&cfg.optim), cfg.loss.clone())
+    }
+
+    /// The model being trained.
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    /// The optimiser.
+    pub fn optimiser(&self) -> &Sgd {
+        &self.sgd
+    }
+
+    /// Moves the learning rate schedule to `epoch` (from 0).
+    pub fn set_epoch(&mut self, epoch: usize) {
+        self.sgd.set_epoch(epoch);
+    }
+
+    /// The state besides the model's weights that training continues from, by name: the
+    /// momentum buffers and the class means (for `last.safetensors`).
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = self.sgd.state();
+        out.push(("train.tc_mu".into(), self.tc.means().clone()));
+        out
+    }
+
+    /// Restores what [`Trainer::state`] saved; what `extra` lacks starts fresh.
+    pub fn load_state(&mut self, extra: &HashMap<String, Tensor>) -> Result<()> {
+        if let Some(mu) = extra.get("train.tc_mu") {
+            self.tc.set_means(mu.clone())?;
+        }
+        self.sgd.load_state(extra);
+        Ok(())
+    }
+
+    /// One optimisation step on `batch`: forward in training mode, (Mixup) cross-entropy
+    /// plus β·(L_intra + L_inter) when the clustering loss is on, backward, and the
+    /// optimiser's update at its current learning rate.
+    pub fn step(&mut self, batch: &Batch) -> Result<StepResult> {
+        let t0 = Instant::now();
+        let out = self.model.net.forward_t(batch.x(), Mode::Train)?;
+        let ce = loss::mixup_cross_entropy(
+            &out.logits,
+            batch.labels(),
+            batch.mixed_labels(),
+            batch.lam(),
+        )?;
+        // The clustering loss and the training accuracy both go by the dominant labels.
+        let y = batch.dominant_labels();
+        let mut total = ce.clone();
+        let mut tc_val = 0.0;
+        if self.loss.temporal_clustering {
+            let feat = match self.loss.tc_on {
+                TcOn::Decoder => out.feat.clone(),
+                TcOn::G4 => out.taps.g4.narrow(2, 0, batch.frames())?.mean(3)?,
+            };
+            let terms = self.tc.forward(&feat, y, true)?;
+            let t = ((&terms.intra + &terms.inter)? * self.loss.tc.beta)?;
+            tc_val = t.to_scalar::<f32>()? as f64;
+            total = (total + t)?;
+        }
+        let loss_val = total.to_scalar::<f32>()? as f64;
+        if !loss_val.is_finite() {
+            return Err(Error::Other(format!(
+                "training diverged: loss is {loss_val} (try a lower optim.lr)"
+            )));
+        }
+        let t1 = Instant::now();
+        let grads = total.backward()?;
+        let t2 = Instant::now();
+        self.sgd.step(&grads)?;
+        let t3 = Instant::now();
+        let pred = out.logits.argmax(1)?.flatten_all()?.to_vec1::<u32>()?;
+        let (mut right, mut counted) = (0, 0);
+        for (p, &t) in pred.iter().zip(y) {
+            if t >= 0 {
+                counted += 1;
+                if *p as i64 == t {
+                    right += 1;
+                }
+            }
+        }
+        Ok(StepResult {
+            loss: loss_val,
+            ce: ce.to_scalar::<f32>()? as f64,
+            tc: tc_val,
+            right,
+            counted,
+            times: StepTimes {
+                forward: (t1 - t0).as_secs_f64(),
+                backward: (t2 - t1).as_secs_f64(),
+                optimiser: (t3 - t2).as_secs_f64(),
+            },
+        })
+    }
+
+    /// Trains epoch `epoch` (from 0) of `plan` at the epoch's learning rate: the windows in
+    /// the order the epoch's generator shuffles them, in batches, at most `max_batches` of
+    /// them; `each` sees every step's result.
+    fn train_epoch(
+        &mut self,
+        plan: &Epochs,
+        epoch: usize,
+        max_batches: Option<usize>,
+        mut each: impl FnMut(&StepResult),
+    ) -> Result<EpochSums> {
+        let mut rng = epoch_rng(plan.seed, epoch);
+        self.set_epoch(epoch);
+        let mut order = plan.windows.to_vec();
+        order.shuffle(&mut rng);
+        let mut sums = EpochSums::default();
+        for chunk in order
+            .chunks(plan.batch_size)
+            .take(max_batches.unwrap_or(usize::MAX))
+        {
+            let batch = plan.batcher.batch(chunk, &mut rng)?;
+            let st = self.step(&batch)?;
+            sums.add(chunk.len(), &st);
+            each(&st);
+        }
+        Ok(sums)
+    }
+}
+
+/// What the epochs of a run train on and how they cut it.
+struct Epochs<'a> {
+    batcher: Batcher<'a>,
+    windows: &'a [WindowRef],
+    batch_size: usize,
+    seed: u64,
+}
+
+impl Epochs<'_> {
+    /// Batches in a whole epoch.
+    fn batches(&self) -> usize {
+        self.windows.len().div_ceil(self.batch_size)
+    }
+}
+
+/// Figures summed over the steps of an epoch; the losses weighted by the windows per batch.
+#[derive(Debug, Default)]
+struct EpochSums {
+    windows: usize,
+    loss: f64,
+    ce: f64,
+    tc: f64,
+    right: usize,
+    counted: usize,
+    times: StepTimes,
+}
+
+impl EpochSums {
+    fn add(&mut self, windows: usize, st: &StepResult) {
+        self.windows += windows;
+        self.loss += st.loss * windows as f64;
+        self.ce += st.ce * windows as f64;
+        self.tc += st.tc * windows as f64;
+        self.right += st.right;
+        self.counted += st.counted;
+        self.times.forward += st.times.forward;
+        self.times.backward += st.times.backward;
+        self.times.optimiser += st.times.optimiser;
+    }
+}
 
 /// One epoch's figures (a line of `metrics.jsonl`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpochRecord {
+    /// The epoch, from 1.
     pub epoch: usize,
+    /// Its learning rate.
     pub lr: f64,
+    /// Mean training loss per window (CE plus the clustering terms).
     pub train_loss: f64,
+    /// Mean training cross-entropy per window.
     pub train_ce: f64,
+    /// Mean weighted clustering loss per window.
     pub train_tc: f64,
+    /// Training frame accuracy against the dominant Mixup labels.
     pub train_acc: f64,
+    /// Validation cross-entropy per labelled frame.
     pub val_loss: f64,
+    /// Validation frame accuracy.
     pub val_acc: f64,
+    /// Wall time of the epoch, validation included.
     pub seconds: f64,
 }
 
@@ -100,13 +309,21 @@ pub fn validate(model: &Model, seqs: &[Sequence], v: usize) -> Result<(ValResult
 /// What a finished run produced.
 #[derive(Debug, Clone)]
 pub struct TrainSummary {
+    /// The best model (`best.safetensors`), calibrated when the run finished.
     pub best: PathBuf,
+    /// The resumable last state (`last.safetensors`).
     pub last: PathBuf,
+    /// The best epoch, from 1.
     pub best_epoch: usize,
+    /// Its validation figures.
     pub best_val: ValResult,
+    /// Every epoch so far, resumed ones included.
     pub history: Vec<EpochRecord>,
+    /// Training windows per epoch.
     pub windows: usize,
+    /// Training windows left out for touching a novel-class frame.
     pub windows_dropped_novel: usize,
+    /// The default novelty detector, when the run finished and calibrated it.
     pub threshold: Option<NoveltyDetector>,
     /// Training and validation bags that were damaged (salvaged or unreadable).
     pub damaged_bags: DamagedBags,
@@ -126,11 +343,6 @@ pub struct RunOptions {
 fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
     // Distinct, fixed stream per (seed, epoch).
     ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (epoch as u64 + 1))
-}
-
-/// A new model whose initial weights follow from the run seed.
-fn init_model(cfg: &TrainConfig, device: &Device) -> Result<Model> {
-    Model::init_seeded(&cfg.model_config()?, device, cfg.seed)
 }
 
 /// Wall time of one training epoch, as [`run`] trains it (data loading excluded, no validation).
@@ -155,266 +367,261 @@ impl EpochTiming {
     }
 }
 
-/// Times the first epoch of `cfg` from a fresh model, through the trainer's own batch step;
-/// `max_batches` caps the batches run (the full epoch is then extrapolated).
+/// Times the first epoch of `cfg` from a fresh model, through the trainer's own batches and
+/// step; `max_batches` caps the batches run (the full epoch is then extrapolated).
 pub fn time_epoch(
     cfg: &TrainConfig,
     device: &Device,
     max_batches: Option<usize>,
 ) -> Result<EpochTiming> {
     cfg.validate()?;
-    let layout = Layout::by_name(&cfg.layout)?;
-    let v = layout.num_nodes();
-    let known = cfg.known_classes()?;
-    let train_bags = bags_of(&cfg.data.train, "training")?;
     // The trainer's own loader, damaged bags salvaged as in training.
-    let (train, _) = load_sequences_salvaged(&train_bags, &layout, &known, &cfg.data.sync)?;
-    let (windows, _) = cut_windows(&train, cfg.data.window, cfg.data.stride);
-    let feat_dim = cfg.tc_feat_dim()?;
-    let model = init_model(cfg, device)?;
-    let mut tc = TemporalClustering::new(known.len(), feat_dim, cfg.loss.tc, device)?;
-    let mut sgd = fresh_sgd(&cfg.optim, &model);
-    let beta = mixup_beta(&cfg.loss)?;
-    let mut rng = epoch_rng(cfg.seed, 0);
-    let mut order = windows.clone();
-    order.shuffle(&mut rng);
-    let batches_per_epoch = order.len().div_ceil(cfg.optim.batch_size);
+    let train = Split::training(cfg)?;
+    let (windows, _) = cut_windows(&train.seqs, cfg.data.window, cfg.data.stride);
+    let mut trainer = Trainer::fresh(cfg, device)?;
+    let plan = Epochs {
+        batcher: Batcher::new(cfg, &train.seqs, device)?,
+        windows: &windows,
+        batch_size: cfg.optim.batch_size,
+        seed: cfg.seed,
+    };
+    let batches_per_epoch = plan.batches();
     let cap = max_batches
         .unwrap_or(batches_per_epoch)
         .min(batches_per_epoch);
-    let mut times = StepTimes::default();
     let t0 = Instant::now();
-    for batch in order.chunks(cfg.optim.batch_size).take(cap) {
-        let st = train_step(
-            cfg,
-            &model,
-            &mut tc,
-            &mut sgd,
-            batch,
-            &train,
-            v,
-            cfg.optim.lr,
-            &beta,
-            &mut rng,
-        )?;
-        times.forward += st.times.forward;
-        times.backward += st.times.backward;
-        times.optimiser += st.times.optimiser;
-    }
+    let sums = trainer.train_epoch(&plan, 0, Some(cap), |_| {})?;
     Ok(EpochTiming {
-        windows: order.len(),
+        windows: windows.len(),
         batches: cap,
         batches_per_epoch,
         seconds: t0.elapsed().as_secs_f64(),
-        times,
+        times: sums.times,
     })
 }
 
 /// Trains as configured. See the module docs for the recipe.
 pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<TrainSummary> {
     cfg.validate()?;
-    let layout = Layout::by_name(&cfg.layout)?;
-    let v = layout.num_nodes();
-    let known = cfg.known_classes()?;
-    let k = known.len();
-    let train_bags = bags_of(&cfg.data.train, "training")?;
-    let val_bags = bags_of(&cfg.data.val, "validation")?;
-    let (train, mut damaged_bags) =
-        load_sequences_salvaged(&train_bags, &layout, &known, &cfg.data.sync)?;
-    let (mut val, damaged_val) =
-        load_sequences_salvaged(&val_bags, &layout, &known, &cfg.data.sync)?;
-    // A bag in both sets is counted once.
-    for d in damaged_val {
-        if !damaged_bags.iter().any(|(p, _)| *p == d.0) {
-            damaged_bags.push(d);
-        }
-    }
-    // Validation measures the known classes only.
-    for s in &mut val {
-        for y in &mut s.labels {
-            if *y == NOVEL {
-                *y = IGNORE;
-            }
-        }
-    }
-    let (windows, dropped) = cut_windows(&train, cfg.data.window, cfg.data.stride);
-    if windows.is_empty() {
-        return Err(Error::Input(
-            "no training window without novel-class frames".into(),
-        ));
-    }
-    tracing::info!(
-        train_takes = train.len(),
-        val_takes = val.len(),
-        windows = windows.len(),
-        dropped_novel = dropped,
-        "training data"
-    );
-
-    std::fs::create_dir_all(&cfg.output).map_err(|e| Error::io(&cfg.output, e))?;
-    let last_path = cfg.output.join("last.safetensors");
-    let best_path = cfg.output.join("best.safetensors");
-    let log_path = cfg.output.join("metrics.jsonl");
-    let mcfg = cfg.model_config()?;
-    let feat_dim = cfg.tc_feat_dim()?;
-
-    let (model, mut tc, mut sgd, mut history, mut best, start_epoch);
-    if opts.resume && last_path.exists() {
-        let loaded = checkpoint::load(&last_path, device)?;
-        if loaded.meta.model != mcfg {
-            return Err(Error::Config(format!(
-                "{} was trained with another model configuration than this config",
-                last_path.display()
-            )));
-        }
-        let state: TrainState = loaded
-            .meta
-            .training
-            .as_ref()
-            .and_then(|t| serde_json::from_value(t["state"].clone()).ok())
-            .ok_or_else(|| {
-                Error::Input(format!(
-                    "{} has no training state to resume",
-                    last_path.display()
-                ))
-            })?;
-        model = loaded.model;
-        tc = TemporalClustering::new(k, feat_dim, cfg.loss.tc, device)?;
-        if let Some(mu) = loaded.extra.get("train.tc_mu") {
-            tc.set_means(mu.clone())?;
-        }
-        sgd = fresh_sgd(&cfg.optim, &model);
-        sgd.load_state(&loaded.extra);
-        history = state.history;
-        best = state.best;
-        start_epoch = state.epochs_done;
-        tracing::info!(epoch = start_epoch, "resuming");
-    } else {
-        model = init_model(cfg, device)?;
-        tc = TemporalClustering::new(k, feat_dim, cfg.loss.tc, device)?;
-        sgd = fresh_sgd(&cfg.optim, &model);
-        history = Vec::new();
-        best = None;
-        start_epoch = 0;
-        // A fresh run starts a fresh log.
-        let _ = std::fs::remove_file(&log_path);
-    }
+    let v = Layout::by_name(&cfg.layout)?.num_nodes();
+    let data = TrainingData::load(cfg)?;
+    let files = RunFiles::create(&cfg.output)?;
+    let (mut trainer, mut state) = start(cfg, device, opts.resume, &files)?;
     let end_epoch = opts
         .stop_after
         .map_or(cfg.optim.epochs, |s| s.min(cfg.optim.epochs));
-    let beta = mixup_beta(&cfg.loss)?;
-
-    for epoch in start_epoch..end_epoch {
-        let t0 = Instant::now();
-        let mut rng = epoch_rng(cfg.seed, epoch);
-        let lr = cfg.optim.lr * cfg.optim.lr_decay.powi(epoch as i32);
-        let mut order = windows.clone();
-        order.shuffle(&mut rng);
-        let nb = order.len().div_ceil(cfg.optim.batch_size);
-        let bar = progress_bar(opts.progress, nb as u64, epoch, end_epoch);
-        let (mut sum_loss, mut sum_ce, mut sum_tc, mut right, mut counted) =
-            (0f64, 0f64, 0f64, 0usize, 0usize);
-        for batch in order.chunks(cfg.optim.batch_size) {
-            let step = train_step(
-                cfg, &model, &mut tc, &mut sgd, batch, &train, v, lr, &beta, &mut rng,
-            )?;
-            sum_loss += step.loss * batch.len() as f64;
-            sum_ce += step.ce * batch.len() as f64;
-            sum_tc += step.tc * batch.len() as f64;
-            right += step.right;
-            counted += step.counted;
-            if let Some(b) = &bar {
-                b.inc(1);
-                b.set_message(format!(
-                    "loss {:.3} acc {:.1}%",
-                    step.loss,
-                    100.0 * step.right as f64 / step.counted.max(1) as f64
-                ));
-            }
-        }
-        if let Some(b) = bar {
-            b.finish_and_clear();
-        }
-        let (val_res, _) = validate(&model, &val, v)?;
-        let n = order.len() as f64;
-        let rec = EpochRecord {
-            epoch: epoch + 1,
-            lr,
-            train_loss: sum_loss / n,
-            train_ce: sum_ce / n,
-            train_tc: sum_tc / n,
-            train_acc: right as f64 / counted.max(1) as f64,
-            val_loss: val_res.loss,
-            val_acc: val_res.acc,
-            seconds: t0.elapsed().as_secs_f64(),
-        };
-        tracing::info!(
-            "epoch {}/{}: loss {:.4} (ce {:.4}, tc {:.4}) train acc {:.2}% | val loss {:.4} acc {:.2}% | {:.1}s",
-            rec.epoch,
+    let plan = Epochs {
+        batcher: Batcher::new(cfg, &data.train.seqs, device)?,
+        windows: &data.windows,
+        batch_size: cfg.optim.batch_size,
+        seed: cfg.seed,
+    };
+    for epoch in state.epochs_done..end_epoch {
+        let rec = train_and_validate(
+            &mut trainer,
+            &plan,
+            &data.val.seqs,
+            v,
+            epoch,
             end_epoch,
-            rec.train_loss,
-            rec.train_ce,
-            rec.train_tc,
-            100.0 * rec.train_acc,
-            rec.val_loss,
-            100.0 * rec.val_acc,
-            rec.seconds
-        );
-        append_jsonl(&log_path, &rec)?;
-        history.push(rec.clone());
-        let improved = match &best {
-            None => true,
-            Some(b) => {
-                rec.val_acc > b.val_acc || (rec.val_acc == b.val_acc && rec.val_loss < b.val_loss)
-            }
-        };
-        let meta_for = |state: Option<&TrainState>| -> Result<ModelMeta> {
-            let mut meta = ModelMeta::new(mcfg.clone());
-            meta.novel_classes = cfg.novel_classes()?;
-            let mut training = serde_json::json!({
-                "config": cfg,
-                "epoch": rec.epoch,
-                "val_acc": rec.val_acc,
-                "val_loss": rec.val_loss,
-            });
-            if let Some(s) = state {
-                training["state"] =
-                    serde_json::to_value(s).map_err(|e| Error::Other(e.to_string()))?;
-            }
-            meta.training = Some(training);
-            Ok(meta)
-        };
-        if improved {
-            best = Some(BestRecord {
-                epoch: rec.epoch,
-                val_acc: rec.val_acc,
-                val_loss: rec.val_loss,
-            });
-            checkpoint::save(&best_path, &model, &meta_for(None)?, &[])?;
-        }
-        let state = TrainState {
-            epochs_done: epoch + 1,
-            history: history.clone(),
-            best: best.clone(),
-        };
-        let mut extra = sgd.state();
-        extra.push(("train.tc_mu".into(), tc.means().clone()));
-        checkpoint::save(&last_path, &model, &meta_for(Some(&state))?, &extra)?;
-        if let Err(e) = plot_curves(&cfg.output.join("curves.png"), &history) {
+            opts.progress,
+        )?;
+        append_jsonl(&files.log, &rec)?;
+        let improved = state.record(rec);
+        save_epoch(cfg, &files, &trainer, &state, improved)?;
+        if let Err(e) = plot_curves(&cfg.output.join("curves.png"), &state.history) {
             tracing::warn!("could not draw the training curves: {e}");
         }
     }
-
-    let best_rec = best
+    let best = state
+        .best
         .clone()
         .ok_or_else(|| Error::Other("no epoch was run".into()))?;
-    // Calibrate the novelty threshold on validation ID frames with the best model: on logits
-    // alone, or, with feature statistics, in the pipeline for every score at once.
+    let threshold = if end_epoch == cfg.optim.epochs {
+        calibrate(cfg, &files.best, &data, device, v)?
+    } else {
+        None
+    };
+    Ok(TrainSummary {
+        best: files.best,
+        last: files.last,
+        best_epoch: best.epoch,
+        best_val: ValResult {
+            acc: best.val_acc,
+            loss: best.val_loss,
+        },
+        history: state.history,
+        windows: data.windows.len(),
+        windows_dropped_novel: data.dropped_novel,
+        threshold,
+        damaged_bags: data.damaged(),
+    })
+}
+
+/// Trains epoch `epoch` (from 0) of `end_epoch`, then validates the model on `val`: the
+/// epoch's line of the log.
+fn train_and_validate(
+    trainer: &mut Trainer,
+    plan: &Epochs,
+    val: &[Sequence],
+    v: usize,
+    epoch: usize,
+    end_epoch: usize,
+    progress: bool,
+) -> Result<EpochRecord> {
+    let t0 = Instant::now();
+    let bar = progress_bar(progress, plan.batches() as u64, epoch, end_epoch);
+    let sums = trainer.train_epoch(plan, epoch, None, |st| {
+        if let Some(b) = &bar {
+            b.inc(1);
+            b.set_message(format!(
+                "loss {:.3} acc {:.1}%",
+                st.loss,
+                100.0 * st.right as f64 / st.counted.max(1) as f64
+            ));
+        }
+    })?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let (val, _) = validate(trainer.model(), val, v)?;
+    let n = sums.windows as f64;
+    let rec = EpochRecord {
+        epoch: epoch + 1,
+        lr: trainer.optimiser().lr(),
+        train_loss: sums.loss / n,
+        train_ce: sums.ce / n,
+        train_tc: sums.tc / n,
+        train_acc: sums.right as f64 / sums.counted.max(1) as f64,
+        val_loss: val.loss,
+        val_acc: val.acc,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    tracing::info!(
+        "epoch {}/{}: loss {:.4} (ce {:.4}, tc {:.4}) train acc {:.2}% | val loss {:.4} acc {:.2}% | {:.1}s",
+        rec.epoch,
+        end_epoch,
+        rec.train_loss,
+        rec.train_ce,
+        rec.train_tc,
+        100.0 * rec.train_acc,
+        rec.val_loss,
+        100.0 * rec.val_acc,
+        rec.seconds
+    );
+    Ok(rec)
+}
+
+/// The files of a run in its output folder.
+struct RunFiles {
+    /// The resumable state after the latest epoch.
+    last: PathBuf,
+    /// The best model by validation.
+    best: PathBuf,
+    /// One line per epoch.
+    log: PathBuf,
+}
+
+impl RunFiles {
+    /// The files under `output`, which is created.
+    fn create(output: &Path) -> Result<Self> {
+        std::fs::create_dir_all(output).map_err(|e| Error::io(output, e))?;
+        Ok(Self {
+            last: output.join("last.safetensors"),
+            best: output.join("best.safetensors"),
+            log: output.join("metrics.jsonl"),
+        })
+    }
+}
+
+/// The trainer and state a run starts from: `last.safetensors` when resuming and there is
+/// one, else a fresh model and a fresh log.
+fn start(
+    cfg: &TrainConfig,
+    device: &Device,
+    resume: bool,
+    files: &RunFiles,
+) -> Result<(Trainer, TrainState)> {
+    if !(resume && files.last.exists()) {
+        let _ = std::fs::remove_file(&files.log);
+        return Ok((Trainer::fresh(cfg, device)?, TrainState::default()));
+    }
+    let loaded = checkpoint::load(&files.last, device)?;
+    if loaded.meta.model != cfg.model_config()? {
+        return Err(Error::Config(format!(
+            "{} was trained with another model configuration than this config",
+            files.last.display()
+        )));
+    }
+    let state: TrainState = loaded
+        .meta
+        .training
+        .as_ref()
+        .and_then(|t| serde_json::from_value(t["state"].clone()).ok())
+        .ok_or_else(|| {
+            Error::Input(format!(
+                "{} has no training state to resume",
+                files.last.display()
+            ))
+        })?;
+    let mut trainer = Trainer::new(loaded.model, SgdConfig::from(&cfg.optim), cfg.loss.clone())?;
+    trainer.load_state(&loaded.extra)?;
+    tracing::info!(epoch = state.epochs_done, "resuming");
+    Ok((trainer, state))
+}
+
+/// Saves the model after an epoch: as the best one when it `improved`, and always as the
+/// resumable last state.
+fn save_epoch(
+    cfg: &TrainConfig,
+    files: &RunFiles,
+    trainer: &Trainer,
+    state: &TrainState,
+    improved: bool,
+) -> Result<()> {
+    let rec = state
+        .history
+        .last()
+        .ok_or_else(|| Error::Other("no epoch to save".into()))?;
+    let meta_for = |state: Option<&TrainState>| -> Result<ModelMeta> {
+        let mut meta = ModelMeta::new(cfg.model_config()?);
+        meta.novel_classes = cfg.novel_classes()?;
+        let mut training = serde_json::json!({
+            "config": cfg,
+            "epoch": rec.epoch,
+            "val_acc": rec.val_acc,
+            "val_loss": rec.val_loss,
+        });
+        if let Some(s) = state {
+            training["state"] = serde_json::to_value(s).map_err(|e| Error::Other(e.to_string()))?;
+        }
+        meta.training = Some(training);
+        Ok(meta)
+    };
+    if improved {
+        checkpoint::save(&files.best, trainer.model(), &meta_for(None)?, &[])?;
+    }
+    checkpoint::save(
+        &files.last,
+        trainer.model(),
+        &meta_for(Some(state))?,
+        &trainer.state(),
+    )
+}
+
+/// Calibrates the novelty threshold of the best model on validation ID frames: on logits
+/// alone, or, with feature statistics, in the pipeline for every score at once.
+fn calibrate(
+    cfg: &TrainConfig,
+    best_path: &Path,
+    data: &TrainingData,
+    device: &Device,
+    v: usize,
+) -> Result<Option<NoveltyDetector>> {
     let mut threshold = None;
-    let done = end_epoch == cfg.optim.epochs;
-    if done && !cfg.calibration.feature_stats && !cfg.calibration.score.needs_features() {
-        let loaded = checkpoint::load(&best_path, device)?;
-        let (_, id_logits) = validate(&loaded.model, &val, v)?;
+    if !cfg.calibration.feature_stats && !cfg.calibration.score.needs_features() {
+        let loaded = checkpoint::load(best_path, device)?;
+        let (_, id_logits) = validate(&loaded.model, &data.val.seqs, v)?;
         let scores: Vec<f32> = id_logits
             .iter()
             .map(|r| score_frame(r, cfg.calibration.score).novelty)
@@ -427,11 +634,11 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         let mut meta = loaded.meta.clone();
         meta.novelty = Some(det.clone());
         meta.calibration_recall = Some(cfg.calibration.target_id_recall);
-        checkpoint::save(&best_path, &loaded.model, &meta, &[])?;
+        checkpoint::save(best_path, &loaded.model, &meta, &[])?;
         tracing::info!(threshold = det.threshold, kind = ?det.kind, frames = scores.len(), "calibrated novelty threshold");
         threshold = Some(det);
     }
-    if done && cfg.calibration.feature_stats {
+    if cfg.calibration.feature_stats {
         let mut rc = crate::config::RuntimeConfig::default();
         rc.pipeline.sync = cfg.data.sync.clone();
         let opts = crate::novelty::CalibrationOptions {
@@ -440,31 +647,19 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
             ..Default::default()
         };
         let cal = crate::novelty::calibrate_model_file(
-            &best_path,
-            &best_path,
-            &train_bags,
-            &val_bags,
+            best_path,
+            best_path,
+            &data.train.bags,
+            &data.val.bags,
             &rc,
             &opts,
         )?;
         threshold = Some(cal.default);
     }
-    Ok(TrainSummary {
-        best: best_path,
-        last: last_path,
-        best_epoch: best_rec.epoch,
-        best_val: ValResult {
-            acc: best_rec.val_acc,
-            loss: best_rec.val_loss,
-        },
-        history,
-        windows: windows.len(),
-        windows_dropped_novel: dropped,
-        threshold,
-        damaged_bags,
-    })
+    Ok(threshold)
 }
 
+/// The best epoch so far, by validation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct BestRecord {
     epoch: usize,
@@ -473,11 +668,33 @@ struct BestRecord {
 }
 
 /// Resumable state stored in `last.safetensors`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 struct TrainState {
     epochs_done: usize,
     history: Vec<EpochRecord>,
     best: Option<BestRecord>,
+}
+
+impl TrainState {
+    /// Adds epoch `rec`; true when it is the best so far (accuracy, ties by loss).
+    fn record(&mut self, rec: EpochRecord) -> bool {
+        let improved = match &self.best {
+            None => true,
+            Some(b) => {
+                rec.val_acc > b.val_acc || (rec.val_acc == b.val_acc && rec.val_loss < b.val_loss)
+            }
+        };
+        if improved {
+            self.best = Some(BestRecord {
+                epoch: rec.epoch,
+                val_acc: rec.val_acc,
+                val_loss: rec.val_loss,
+            });
+        }
+        self.epochs_done = rec.epoch;
+        self.history.push(rec);
+        improved
+    }
 }
 
 /// What one training step measured.
@@ -500,132 +717,12 @@ pub struct StepResult {
 /// Wall time of one step's phases, in seconds.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct StepTimes {
-    /// Mixup, forward pass and losses.
+    /// Forward pass and losses (Mixup belongs to the batch).
     pub forward: f64,
     /// `backward()`.
     pub backward: f64,
     /// The optimiser update.
     pub optimiser: f64,
-}
-
-/// Builds the (augmented) batch of `batch` and runs one [`step`] on it.
-#[allow(clippy::too_many_arguments)]
-fn train_step(
-    cfg: &TrainConfig,
-    model: &Model,
-    tc: &mut TemporalClustering,
-    sgd: &mut Sgd,
-    batch: &[WindowRef],
-    seqs: &[Sequence],
-    v: usize,
-    lr: f64,
-    beta: &Beta<f64>,
-    rng: &mut ChaCha8Rng,
-) -> Result<StepResult> {
-    let w = cfg.data.window;
-    let mut coords = Vec::with_capacity(batch.len());
-    let mut labels = Vec::with_capacity(batch.len() * w);
-    for wr in batch {
-        let (mut c, l) = window_data(&seqs[wr.seq], wr.start, w, v);
-        augment(&mut c, &cfg.augment, rng);
-        coords.push(c);
-        labels.extend(l);
-    }
-    let refs: Vec<&[f32]> = coords.iter().map(|c| c.as_slice()).collect();
-    let x = batch_input(&refs, w, v, &model.device)?;
-    step(model, &cfg.loss, tc, sgd, x, &labels, lr, beta, rng)
-}
-
-/// One optimisation step on a batch `x [N, C, W, V]` with per-frame model-class `labels`
-/// (`N·W`, −1 = none): Mixup (when on and `N > 1`), forward in training mode, Mixup
-/// cross-entropy plus β·(L_intra + L_inter), backward, optimiser update. The trainer and the
-/// training benchmark both run exactly this.
-#[allow(clippy::too_many_arguments)]
-pub fn step(
-    model: &Model,
-    loss_cfg: &LossConfig,
-    tc: &mut TemporalClustering,
-    sgd: &mut Sgd,
-    x: Tensor,
-    labels: &[i64],
-    lr: f64,
-    beta: &Beta<f64>,
-    rng: &mut impl Rng,
-) -> Result<StepResult> {
-    let t0 = Instant::now();
-    let n = x.dim(0)?;
-    let w = x.dim(2)?;
-    if labels.len() != n * w {
-        return Err(Error::Other(format!(
-            "training batch of {n} windows of {w} frames has {} labels",
-            labels.len()
-        )));
-    }
-    let mut x = x;
-    let (y_b, lam) = if loss_cfg.mixup && n > 1 {
-        let lam = beta.sample(rng);
-        let mut perm: Vec<usize> = (0..n).collect();
-        perm.shuffle(rng);
-        let idx = Tensor::from_vec(
-            perm.iter().map(|&p| p as u32).collect::<Vec<_>>(),
-            n,
-            &model.device,
-        )?;
-        x = ((&x * lam)? + (x.index_select(&idx, 0)? * (1.0 - lam))?)?;
-        (loss::permute_labels(labels, &perm, w), lam)
-    } else {
-        (labels.to_vec(), 1.0)
-    };
-    let out = model.net.forward_t(&x, Mode::Train)?;
-    let ce = loss::mixup_cross_entropy(&out.logits, labels, &y_b, lam)?;
-    let mut total = ce.clone();
-    let mut tc_val = 0.0;
-    if loss_cfg.temporal_clustering {
-        let feat = match loss_cfg.tc_on {
-            TcOn::Decoder => out.feat.clone(),
-            TcOn::G4 => out.taps.g4.narrow(2, 0, w)?.mean(3)?,
-        };
-        let y_tc = loss::dominant_labels(labels, &y_b, lam);
-        let terms = tc.forward(&feat, y_tc, true)?;
-        let t = ((&terms.intra + &terms.inter)? * loss_cfg.tc.beta)?;
-        tc_val = t.to_scalar::<f32>()? as f64;
-        total = (total + t)?;
-    }
-    let loss_val = total.to_scalar::<f32>()? as f64;
-    if !loss_val.is_finite() {
-        return Err(Error::Other(format!(
-            "training diverged: loss is {loss_val} (try a lower optim.lr)"
-        )));
-    }
-    let t1 = Instant::now();
-    let grads = total.backward()?;
-    let t2 = Instant::now();
-    sgd.step(&grads, lr)?;
-    let t3 = Instant::now();
-    // Training accuracy against the dominant label set.
-    let pred = out.logits.argmax(1)?.flatten_all()?.to_vec1::<u32>()?;
-    let y = loss::dominant_labels(labels, &y_b, lam);
-    let (mut right, mut counted) = (0, 0);
-    for (p, &t) in pred.iter().zip(y) {
-        if t >= 0 {
-            counted += 1;
-            if *p as i64 == t {
-                right += 1;
-            }
-        }
-    }
-    Ok(StepResult {
-        loss: loss_val,
-        ce: ce.to_scalar::<f32>()? as f64,
-        tc: tc_val,
-        right,
-        counted,
-        times: StepTimes {
-            forward: (t1 - t0).as_secs_f64(),
-            backward: (t2 - t1).as_secs_f64(),
-            optimiser: (t3 - t2).as_secs_f64(),
-        },
-    })
 }
 
 fn progress_bar(show: bool, n: u64, epoch: usize, epochs: usize) -> Option<indicatif::ProgressBar> {
