@@ -191,6 +191,18 @@ fn bad_configs_are_rejected_with_the_field_named() {
         .unwrap_err()
         .to_string()
         .contains("clustering loss"));
+    for bad in [f64::NAN, 0.0] {
+        let mut c = config(&dir, &dir.join("o"), 1);
+        c.optim.lr = bad;
+        assert!(c.validate().unwrap_err().to_string().contains("optim.lr"));
+        let mut c = config(&dir, &dir.join("o"), 1);
+        c.augment.scale = [bad, 1.1];
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("augment.scale"));
+    }
     let p = dir.join("bad.yaml");
     std::fs::write(&p, "layout: bimacs\nseed: 1\nunknown_key: 3\n").unwrap();
     let e = TrainConfig::from_file(&p).unwrap_err().to_string();
@@ -237,7 +249,7 @@ fn damaged_bags_are_salvaged_for_training() {
     let (salvaged, _) = owas::bag::read_take_salvaged(&bags[0]).unwrap();
     let a = owas::stream::assemble_take(&layout, &salvaged, &sync).unwrap();
     assert_eq!(seqs[0].len(), a.labels.len());
-    assert!(seqs[0].len() > 0 && seqs[0].len() < intact[0].len());
+    assert!(!seqs[0].is_empty() && seqs[0].len() < intact[0].len());
     for (s, i) in seqs[1..].iter().zip(&intact[1..]) {
         assert_eq!(s.len(), i.len());
         assert_eq!(s.labels, i.labels);

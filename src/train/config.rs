@@ -201,7 +201,7 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(Error::Config(m.to_string()));
         let layout = Layout::by_name(&self.layout)?;
-        if self.data.window == 0 || self.data.window % 4 != 0 {
+        if self.data.window == 0 || !self.data.window.is_multiple_of(4) {
             return bad("data.window must be a positive multiple of 4");
         }
         if self.data.stride == 0 {
@@ -210,13 +210,16 @@ impl TrainConfig {
         if self.optim.batch_size == 0 || self.optim.epochs == 0 {
             return bad("optim.batch_size and optim.epochs must be >= 1");
         }
-        if !(self.optim.lr > 0.0) || !(0.0..1.0).contains(&self.optim.momentum) {
+        if !positive(self.optim.lr) || !(0.0..1.0).contains(&self.optim.momentum) {
             return bad("optim.lr must be > 0 and optim.momentum in [0, 1)");
         }
-        if !(self.loss.mixup_alpha > 0.0) {
+        if !positive(self.loss.mixup_alpha) {
             return bad("loss.mixup_alpha must be > 0");
         }
-        if self.augment.scale[0] <= 0.0 || self.augment.scale[0] > self.augment.scale[1] {
+        let [lo, hi] = self.augment.scale;
+        // Drawing a scale panics on bounds that are not finite and ordered (NaN included).
+        let scale_ok = positive(lo) && lo <= hi && hi.is_finite();
+        if !scale_ok {
             return bad("augment.scale must be [lo, hi] with 0 < lo <= hi");
         }
         if let Some(n) = &self.data.novel_classes {
@@ -291,4 +294,9 @@ impl TrainConfig {
             in_channels: 3,
         })
     }
+}
+
+/// `x > 0`; false for NaN, which a negated `>` would let through.
+fn positive(x: f64) -> bool {
+    x > 0.0
 }
