@@ -95,6 +95,15 @@ impl<T> LogOrder<T> {
         out
     }
 
+    /// Releases everything held back, in order, and starts afresh: the next item is not late
+    /// whatever its log time (a new bag or stream may restart its clock). The late count
+    /// stays.
+    pub fn restart(&mut self) -> Vec<(u64, T)> {
+        let out = self.drain();
+        self.last_out = None;
+        out
+    }
+
     fn pop(&mut self) -> Option<(u64, T)> {
         let Reverse((t, _, slot)) = self.heap.pop()?;
         self.free.push(slot);
@@ -132,5 +141,18 @@ mod tests {
         assert_eq!(o.push(6, 3), vec![(6, 3)]);
         assert_eq!(o.late(), 1);
         assert!(o.is_empty());
+    }
+
+    #[test]
+    fn a_restart_forgets_the_clock_but_keeps_the_count() {
+        let mut o = LogOrder::new(0);
+        o.push(50, 'a');
+        o.push(40, 'b');
+        assert_eq!(o.late(), 1);
+        assert!(o.restart().is_empty());
+        // A new stream whose clock starts earlier is not late.
+        o.push(10, 'c');
+        o.push(20, 'd');
+        assert_eq!(o.late(), 1);
     }
 }

@@ -257,7 +257,7 @@ impl Session {
     /// stream's ground truth and counts. Errors as [`Session::push`].
     pub fn end_stream(&mut self, out: &mut Vec<Event>) -> Result<StreamEnd> {
         let mut first_err = None;
-        for (t, input) in self.order.drain() {
+        for (t, input) in self.order.restart() {
             if let Err(e) = self.take(t, input, out) {
                 first_err.get_or_insert(e);
             }
