@@ -494,7 +494,7 @@ enum Pending {
 /// it looks for the next well-formed chunk record. When the bag's summary survives, its
 /// schemas, channels and statistics are used, so messages in later chunks are still decoded
 /// and the messages lost are counted. A single message whose payload does not decode as its
-/// schema's type is also an `Err` item (its record name starts with `message #`). Every
+/// schema's type is an `Err` item of its own ([`Error::MessageUndecodable`]). Every
 /// message yielded was written intact: chunks are CRC-checked before any of their messages
 /// are released. [`BagReader::salvage`] says what was found.
 pub struct BagReader<R = File> {
@@ -1076,11 +1076,13 @@ impl<R: Read + Seek> BagReader<R> {
                 let number = self.messages;
                 let Some(ch) = self.channels.get(&header.channel_id) else {
                     self.salvage.messages_undecodable += 1;
-                    let err = self.damage_error(
-                        at,
-                        &format!("message #{number} on unknown channel {}", header.channel_id),
-                        "its channel record is missing".to_string(),
-                    );
+                    let err = Error::MessageUndecodable {
+                        path: self.path.clone(),
+                        offset: at,
+                        number,
+                        topic: format!("unknown channel {}", header.channel_id),
+                        reason: "its channel record is missing".to_string(),
+                    };
                     self.pending.push_back(Pending::Error(err));
                     return Ok(());
                 };
@@ -1144,11 +1146,13 @@ impl<R: Read + Seek> Iterator for BagReader<R> {
                         })
                         .map_err(|e| {
                             self.salvage.messages_undecodable += 1;
-                            self.damage_error(
-                                at,
-                                &format!("message #{number} on {}", ch.topic),
-                                e.to_string(),
-                            )
+                            Error::MessageUndecodable {
+                                path: self.path.clone(),
+                                offset: at,
+                                number,
+                                topic: ch.topic.clone(),
+                                reason: e.to_string(),
+                            }
                         });
                     return Some(item);
                 }
@@ -1564,12 +1568,6 @@ fn take_from_metadata(
         })
         .collect();
     Ok(take)
-}
-
-/// Whether a reader error is about one message (it names `message #N`), so that reading can
-/// go on past it, rather than about the bag's structure.
-pub fn is_message_error(e: &Error) -> bool {
-    matches!(e, Error::BagDamaged { record, .. } if record.starts_with("message #"))
 }
 
 /// Whether two paths name the same existing file.

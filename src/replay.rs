@@ -33,8 +33,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::bag::{
-    is_message_error, same_file, BagHealth, BagReader, BagStatus, BagWriter, Decoded, TmpGuard,
-    ACTIONS_TOPIC, LABELS_TOPIC, OBJECTS_TOPIC, OWAS_METADATA, SEGMENTS_TOPIC, SKELETON_TOPIC,
+    same_file, BagHealth, BagReader, BagStatus, BagWriter, Decoded, TmpGuard, ACTIONS_TOPIC,
+    LABELS_TOPIC, OBJECTS_TOPIC, OWAS_METADATA, SEGMENTS_TOPIC, SKELETON_TOPIC,
 };
 use crate::error::{Error, Result};
 use crate::metrics::{FrameRecord, SequenceRecords};
@@ -295,7 +295,7 @@ pub fn replay_bag(
     while let Some(item) = reader.next() {
         let m = match item {
             Ok(m) => m,
-            Err(e) if is_message_error(&e) => {
+            Err(e @ Error::MessageUndecodable { .. }) => {
                 sink.res.undecodable_messages += 1;
                 if sink.res.undecodable_messages <= 3 {
                     tracing::warn!("skipping a message: {e}");

@@ -980,9 +980,7 @@ fn random_damage_never_invents_or_reorders_messages() {
         for item in r.by_ref() {
             match item {
                 Ok(m) => ok.push(m),
-                Err(Error::BagDamaged { record, .. }) if record.starts_with("message #") => {
-                    undecodable += 1
-                }
+                Err(Error::MessageUndecodable { .. }) => undecodable += 1,
                 Err(_) => {}
             }
         }

@@ -152,7 +152,7 @@ pub fn repair(input: &Path, output: &Path) -> Result<RepairSummary> {
         let m: RawMessage = match item {
             Ok(m) => m,
             Err(e) => {
-                if super::is_message_error(&e) {
+                if matches!(e, Error::MessageUndecodable { .. }) {
                     messages_dropped += 1;
                 }
                 tracing::debug!("{e}");

@@ -321,13 +321,9 @@ fn one_run(
         let stamp = s.header.stamp;
         stamps.push(stamp);
         let ts = Instant::now();
-        p.skel
-            .publish(s)
-            .map_err(|e| Error::Ros(format!("publish: {e:?}")))?;
+        p.skel.publish(s).map_err(|e| Error::ros("publish", e))?;
         let to = Instant::now();
-        p.objs
-            .publish(o)
-            .map_err(|e| Error::Ros(format!("publish: {e:?}")))?;
+        p.objs.publish(o).map_err(|e| Error::ros("publish", e))?;
         sent.insert(stamp, (ts, to));
     }
     // Collect what is still in flight (the tail is decided at the node's shutdown flush and

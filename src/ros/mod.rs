@@ -327,9 +327,9 @@ pub fn domain_id() -> Result<u16> {
 pub fn context(domain: u16) -> Result<Context> {
     let dp = rustdds::DomainParticipantBuilder::new(domain)
         .build()
-        .map_err(|e| Error::Ros(format!("DDS participant on domain {domain}: {e:?}")))?;
+        .map_err(|e| Error::ros(format!("DDS participant on domain {domain}"), e))?;
     Context::from_domain_participant(dp)
-        .map_err(|e| Error::Ros(format!("ROS 2 context on domain {domain}: {e:?}")))
+        .map_err(|e| Error::ros(format!("ROS 2 context on domain {domain}"), e))
 }
 
 /// A node named `name` in `namespace` (no rosout, no parameter services: the node is
@@ -343,15 +343,13 @@ pub fn new_node(ctx: &Context, namespace: &str, name: &str) -> Result<Node> {
             .enable_rosout(false)
             .start_parameter_services(false),
     )
-    .map_err(|e| Error::Ros(format!("creating node {name}: {e:?}")))
+    .map_err(|e| Error::ros(format!("creating node {name}"), e))
 }
 
 /// Runs the node's spinner (discovery and matching bookkeeping, needed for publisher and
 /// subscription counts) on its own thread; it ends when the node is dropped.
 pub fn spawn_spinner(node: &mut Node) -> Result<std::thread::JoinHandle<()>> {
-    let spinner = node
-        .spinner()
-        .map_err(|e| Error::Ros(format!("node spinner: {e:?}")))?;
+    let spinner = node.spinner().map_err(|e| Error::ros("node spinner", e))?;
     std::thread::Builder::new()
         .name("ros-spinner".into())
         .spawn(move || {
@@ -359,7 +357,7 @@ pub fn spawn_spinner(node: &mut Node) -> Result<std::thread::JoinHandle<()>> {
                 tracing::warn!("ROS spinner ended: {e:?}");
             }
         })
-        .map_err(|e| Error::Ros(format!("spawning the spinner thread: {e}")))
+        .map_err(|e| Error::ros("spawning the spinner thread", e))
 }
 
 /// Waits until `count()` is positive or `timeout` passes; returns whether it became positive.
@@ -399,9 +397,9 @@ pub fn publisher<M: RosMessage>(
     let q = qos.profile();
     let t = node
         .create_topic(&topic_name(topic)?, type_name::<M>(), &q)
-        .map_err(|e| Error::Ros(format!("topic {topic}: {e:?}")))?;
+        .map_err(|e| Error::ros(format!("topic {topic}"), e))?;
     node.create_publisher(&t, Some(q))
-        .map_err(|e| Error::Ros(format!("publisher on {topic}: {e:?}")))
+        .map_err(|e| Error::ros(format!("publisher on {topic}"), e))
 }
 
 /// Creates a typed subscription on `topic`.
@@ -413,9 +411,9 @@ pub fn subscription<M: RosMessage + 'static>(
     let q = qos.profile();
     let t = node
         .create_topic(&topic_name(topic)?, type_name::<M>(), &q)
-        .map_err(|e| Error::Ros(format!("topic {topic}: {e:?}")))?;
+        .map_err(|e| Error::ros(format!("topic {topic}"), e))?;
     node.create_subscription(&t, Some(q))
-        .map_err(|e| Error::Ros(format!("subscription on {topic}: {e:?}")))
+        .map_err(|e| Error::ros(format!("subscription on {topic}"), e))
 }
 
 /// Whether this process runs in a network namespace whose only interface is loopback.

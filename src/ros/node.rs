@@ -63,7 +63,7 @@ impl NodeHandle {
         let thread = std::thread::Builder::new()
             .name("owas-node".into())
             .spawn(move || run_node(&cfg, &layout, pipeline, flag, Some(tx)))
-            .map_err(|e| Error::Ros(format!("spawning the node thread: {e}")))?;
+            .map_err(|e| Error::ros("spawning the node thread", e))?;
         match rx.recv_timeout(Duration::from_secs(30)) {
             Ok(()) => Ok(NodeHandle {
                 stop,
@@ -180,13 +180,13 @@ pub fn run_node(
         errors: 0,
     };
 
-    let mut poll = Poll::new().map_err(|e| Error::Ros(format!("mio poll: {e}")))?;
+    let mut poll = Poll::new().map_err(|e| Error::ros("mio poll", e))?;
     poll.registry()
         .register(&mut skel_sub, SKELETON, Interest::READABLE)
-        .map_err(|e| Error::Ros(format!("registering the skeleton subscription: {e}")))?;
+        .map_err(|e| Error::ros("registering the skeleton subscription", e))?;
     poll.registry()
         .register(&mut obj_sub, OBJECTS, Interest::READABLE)
-        .map_err(|e| Error::Ros(format!("registering the objects subscription: {e}")))?;
+        .map_err(|e| Error::ros("registering the objects subscription", e))?;
 
     let bp = cfg.backpressure;
     let queue = Arc::new(InputQueue::new(
@@ -203,7 +203,7 @@ pub fn run_node(
         std::thread::Builder::new()
             .name("owas-infer".into())
             .spawn(move || inference_loop(&cfg, core, outs, &queue, &hw))
-            .map_err(|e| Error::Ros(format!("spawning the inference thread: {e}")))?
+            .map_err(|e| Error::ros("spawning the inference thread", e))?
     };
 
     tracing::info!(
