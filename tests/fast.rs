@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
 use owas::model::fast::FastEpgcn;
-use owas::model::{Config, DecoderKind, Mode, Model};
+use owas::model::{names, Config, DecoderKind, Mode, Model};
 use owas::Layout;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal, Uniform};
@@ -53,7 +53,7 @@ fn perturb(m: &Model, seed: u64) {
         let is_bn = name.contains("bn.")
             || name.contains("bn_")
             || name.contains(".1.")
-            || name.starts_with("encoder.data_bn");
+            || name.starts_with(names::data_bn().as_str());
         let bn_like = is_bn && !name.ends_with("PA");
         let value = if bn_like && (name.ends_with(".weight") || name.ends_with(".running_var")) {
             let v: Vec<f32> = (0..n).map(|_| u.sample(&mut rng)).collect();
@@ -164,12 +164,16 @@ fn rejects_bad_input() {
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().clone()))
         .collect();
+    let fuse = names::tpp()
+        .pp(names::TPP_FUSE)
+        .pp(names::SEQ_CONV)
+        .leaf(names::WEIGHT);
     vars.insert(
-        "tpp.fuse.0.weight".into(),
+        fuse.clone(),
         Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap(),
     );
     assert!(FastEpgcn::from_named(m.net.config(), &vars).is_err());
-    vars.remove("tpp.fuse.0.weight");
+    vars.remove(&fuse);
     assert!(FastEpgcn::from_named(m.net.config(), &vars).is_err());
 }
 

@@ -4,6 +4,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::encoder::Taps;
+use super::names;
 use super::nn::{resize_t, softmax, BatchNorm, ConvBn, Mode, NodeConv, TimeConv};
 
 /// Depthwise 3×1 conv + BN, pointwise conv + BN, ReLU (one JPU branch).
@@ -19,8 +20,8 @@ impl SepConv {
     /// A separable branch `c_in → c_out`.
     pub fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            dw: TimeConv::depthwise(c_in, 3, vb.pp("dw"))?,
-            dw_bn: BatchNorm::new(c_in, 1.0, vb.pp("dw_bn"))?,
+            dw: TimeConv::depthwise(c_in, 3, vb.pp(names::SEP_DW))?,
+            dw_bn: BatchNorm::new(c_in, 1.0, vb.pp(names::SEP_DW_BN))?,
             pw: TimeConv::new(
                 c_in,
                 c_out,
@@ -28,9 +29,9 @@ impl SepConv {
                 1,
                 false,
                 super::nn::ConvInit::Default,
-                vb.pp("pw"),
+                vb.pp(names::SEP_PW),
             )?,
-            bn: BatchNorm::new(c_out, 1.0, vb.pp("bn"))?,
+            bn: BatchNorm::new(c_out, 1.0, vb.pp(names::BN))?,
         })
     }
 
@@ -53,10 +54,10 @@ impl Jpu {
     /// `in_chs` are the tap widths, `width` the per-tap projection width.
     pub fn new(in_chs: [usize; 3], width: usize, vb: VarBuilder) -> Result<Self> {
         let proj = (0..3)
-            .map(|i| ConvBn::new(in_chs[i], width, 3, true, vb.pp(format!("proj.{i}"))))
+            .map(|i| ConvBn::new(in_chs[i], width, 3, true, vb.pp(names::jpu_proj(i))))
             .collect::<Result<Vec<_>>>()?;
         let sep = (0..4)
-            .map(|i| SepConv::new(3 * width, width, vb.pp(format!("sep.{i}"))))
+            .map(|i| SepConv::new(3 * width, width, vb.pp(names::jpu_sep(i))))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { proj, sep })
     }
@@ -101,10 +102,10 @@ impl Teu {
     pub fn new(in_chs: [usize; 3], width: usize, vb: VarBuilder) -> Result<Self> {
         let cin: usize = in_chs.iter().sum();
         Ok(Self {
-            conv_a: ConvBn::new(cin, width, 1, false, vb.pp("conv_a"))?,
-            conv_b: ConvBn::new(cin, width, 1, false, vb.pp("conv_b"))?,
-            conv_d: ConvBn::new(cin, width, 1, false, vb.pp("conv_d"))?,
-            conv_dt: ConvBn::new(width, width, 1, false, vb.pp("conv_dt"))?,
+            conv_a: ConvBn::new(cin, width, 1, false, vb.pp(names::TEU_CONV_A))?,
+            conv_b: ConvBn::new(cin, width, 1, false, vb.pp(names::TEU_CONV_B))?,
+            conv_d: ConvBn::new(cin, width, 1, false, vb.pp(names::TEU_CONV_D))?,
+            conv_dt: ConvBn::new(width, width, 1, false, vb.pp(names::TEU_CONV_DT))?,
             width,
         })
     }
@@ -170,14 +171,20 @@ impl Tpp {
         let c_out = c_in / 4;
         let branches = (0..bins.len())
             .map(|i| {
-                let p = vb.pp(format!("branches.{i}"));
+                let p = vb.pp(names::tpp_branch(i));
                 Ok((
-                    NodeConv::new(c_in, c_out, v, false, p.pp("0"))?,
-                    BatchNorm::new(c_out, 1.0, p.pp("1"))?,
+                    NodeConv::new(c_in, c_out, v, false, p.pp(names::SEQ_CONV))?,
+                    BatchNorm::new(c_out, 1.0, p.pp(names::SEQ_BN))?,
                 ))
             })
             .collect::<Result<Vec<_>>>()?;
-        let fuse = ConvBn::new(c_in + bins.len() * c_out, c_out, 3, true, vb.pp("fuse"))?;
+        let fuse = ConvBn::new(
+            c_in + bins.len() * c_out,
+            c_out,
+            3,
+            true,
+            vb.pp(names::TPP_FUSE),
+        )?;
         Ok(Self {
             branches,
             fuse,

@@ -4,6 +4,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use super::names;
 use super::nn::{BatchNorm, ConvInit, Mode, TimeConv};
 
 /// Adaptive graph convolution with `K = 3` partition subsets (the authors' `unit_gcn`).
@@ -33,7 +34,7 @@ impl AdaptiveGraphConv {
     pub fn new(c_in: usize, c_out: usize, a: &Tensor, vb: VarBuilder) -> Result<Self> {
         let (k, v, _) = a.dims3()?;
         let ce = c_out / 4;
-        let pa = vb.get_with_hints((k, v, v), "PA", Init::Const(1e-6))?;
+        let pa = vb.get_with_hints((k, v, v), names::PA, Init::Const(1e-6))?;
         let theta = TimeConv::new(
             c_in,
             k * ce,
@@ -41,7 +42,7 @@ impl AdaptiveGraphConv {
             1,
             true,
             ConvInit::KaimingFanOut,
-            vb.pp("theta"),
+            vb.pp(names::THETA),
         )?;
         let phi = TimeConv::new(
             c_in,
@@ -50,20 +51,20 @@ impl AdaptiveGraphConv {
             1,
             true,
             ConvInit::KaimingFanOut,
-            vb.pp("phi"),
+            vb.pp(names::PHI),
         )?;
-        let s = vb.get_with_hints(k, "s", Init::Const(1.0))?;
+        let s = vb.get_with_hints(k, names::ATT_SCALE, Init::Const(1.0))?;
         let wstd = (2.0 / (c_out * c_in * k) as f64).sqrt();
         let w = vb.get_with_hints(
             (c_out, k * c_in, 1, 1),
-            "w",
+            names::GCN_WEIGHT,
             Init::Randn {
                 mean: 0.0,
                 stdev: wstd,
             },
         )?;
-        let b = vb.get_with_hints((k, c_out), "b", Init::Const(0.0))?;
-        let bn = BatchNorm::new(c_out, 1e-6, vb.pp("bn"))?;
+        let b = vb.get_with_hints((k, c_out), names::GCN_BIAS, Init::Const(0.0))?;
+        let bn = BatchNorm::new(c_out, 1e-6, vb.pp(names::BN))?;
         let down = if c_in != c_out {
             let conv = TimeConv::new(
                 c_in,
@@ -72,9 +73,9 @@ impl AdaptiveGraphConv {
                 1,
                 true,
                 ConvInit::KaimingFanOut,
-                vb.pp("down.0"),
+                vb.pp(names::DOWN_CONV),
             )?;
-            Some((conv, BatchNorm::new(c_out, 1.0, vb.pp("down.1"))?))
+            Some((conv, BatchNorm::new(c_out, 1.0, vb.pp(names::DOWN_BN))?))
         } else {
             None
         };
@@ -153,9 +154,9 @@ impl TemporalConv {
             stride,
             true,
             ConvInit::KaimingFanOut,
-            vb.pp("conv"),
+            vb.pp(names::CONV),
         )?;
-        let bn = BatchNorm::new(c_out, 1.0, vb.pp("bn"))?;
+        let bn = BatchNorm::new(c_out, 1.0, vb.pp(names::BN))?;
         Ok(Self { conv, bn })
     }
 
@@ -203,14 +204,20 @@ impl GcnBlock {
         residual: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let gcn = AdaptiveGraphConv::new(c_in, c_out, a, vb.pp("gcn"))?;
-        let tcn = TemporalConv::new(c_out, c_out, 9, stride, vb.pp("tcn"))?;
+        let gcn = AdaptiveGraphConv::new(c_in, c_out, a, vb.pp(names::GCN))?;
+        let tcn = TemporalConv::new(c_out, c_out, 9, stride, vb.pp(names::TCN))?;
         let res = if !residual {
             Residual::None
         } else if c_in == c_out && stride == 1 {
             Residual::Identity
         } else {
-            Residual::Conv(TemporalConv::new(c_in, c_out, 1, stride, vb.pp("res"))?)
+            Residual::Conv(TemporalConv::new(
+                c_in,
+                c_out,
+                1,
+                stride,
+                vb.pp(names::RES),
+            )?)
         };
         Ok(Self { gcn, tcn, res })
     }
@@ -262,13 +269,12 @@ impl Encoder {
     /// `a` is the partition `[3, V, V]`; `widths` the three stage widths (64, 128, 256 at full size).
     pub fn new(in_channels: usize, widths: [usize; 3], a: &Tensor, vb: VarBuilder) -> Result<Self> {
         let v = a.dim(1)?;
-        let data_bn = BatchNorm::new(in_channels * v, 1.0, vb.pp("data_bn"))?.pinning_untrained();
+        let data_bn =
+            BatchNorm::new(in_channels * v, 1.0, vb.pp(names::DATA_BN))?.pinning_untrained();
         let blocks = block_spec(in_channels, widths)
             .into_iter()
             .enumerate()
-            .map(|(i, (ci, co, s))| {
-                GcnBlock::new(ci, co, a, s, i != 0, vb.pp(format!("blocks.{i}")))
-            })
+            .map(|(i, (ci, co, s))| GcnBlock::new(ci, co, a, s, i != 0, vb.pp(names::block(i))))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { data_bn, blocks })
     }

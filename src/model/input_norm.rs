@@ -1,6 +1,6 @@
 //! Input normalisation that a node without training variance cannot saturate.
 //!
-//! The input BatchNorm (`encoder.data_bn`) divides every coordinate channel by its running
+//! The input BatchNorm ([`names::data_bn`](super::names::data_bn)) divides every coordinate channel by its running
 //! standard deviation. A node that never varied in training (an object that never appeared,
 //! a joint that was never detected) has a running variance that has decayed to ~0, so any
 //! value it shows at run time is multiplied by up to `1/sqrt(eps)` (or far more, when the

@@ -3,13 +3,14 @@
 //! `x ∈ R^{N×3×T×V}` → encoder taps (G4, G7, G10) → decoder (TEU for EPGCN, JPU for PGCN) →
 //! TPP → classifier, giving per-frame `logits [N, K, T]`, the decoder features `feat [N, Cd, T]`
 //! (clustered for novel classes and used by the temporal clustering loss) and `feat_head`.
-//! Parameter names follow the reference PyTorch implementation one to one.
+//! Parameter names follow the reference PyTorch implementation one to one ([`names`]).
 
 pub mod decoder;
 pub mod encoder;
 pub mod fast;
 pub(crate) mod gemm;
 pub mod input_norm;
+pub mod names;
 pub mod nn;
 pub mod ops;
 pub mod runner;
@@ -198,25 +199,26 @@ impl Epgcn {
         let v = layout.num_nodes();
         let a = Tensor::from_vec(layout.partition(), (3, v, v), vb.device())?;
         let w = cfg.encoder_widths;
-        let encoder = Encoder::new(cfg.in_channels, w, &a, vb.pp("encoder"))?;
+        let encoder = Encoder::new(cfg.in_channels, w, &a, vb.pp(names::ENCODER))?;
         let decoder = match cfg.decoder {
-            DecoderKind::Pgcn => Dec::Jpu(Jpu::new(w, cfg.jpu_width, vb.pp("decoder"))?),
-            DecoderKind::Teu => Dec::Teu(Teu::new(w, cfg.teu_width, vb.pp("decoder"))?),
+            DecoderKind::Pgcn => Dec::Jpu(Jpu::new(w, cfg.jpu_width, vb.pp(names::DECODER))?),
+            DecoderKind::Teu => Dec::Teu(Teu::new(w, cfg.teu_width, vb.pp(names::DECODER))?),
         };
         let cd = cfg.feat_dim();
-        let tpp = Tpp::new(cd, v, vb.pp("tpp"))?;
+        let tpp = Tpp::new(cd, v, vb.pp(names::TPP))?;
         let ch = tpp.c_out();
         let k = cfg.num_classes();
         let cls = match cfg.classifier_kind() {
             ClassifierKind::Joint => {
-                Classifier::Joint(nn::NodeConv::new(ch, k, v, true, vb.pp("cls"))?)
+                Classifier::Joint(nn::NodeConv::new(ch, k, v, true, vb.pp(names::CLS))?)
             }
             ClassifierKind::Mean1x1 => {
                 let b = 1.0 / (ch as f64).sqrt();
                 let init = candle_nn::Init::Uniform { lo: -b, up: b };
+                let vb = vb.pp(names::CLS);
                 Classifier::Mean1x1 {
-                    weight: vb.pp("cls").get_with_hints((k, ch, 1), "weight", init)?,
-                    bias: vb.pp("cls").get_with_hints(k, "bias", init)?,
+                    weight: vb.get_with_hints((k, ch, 1), names::WEIGHT, init)?,
+                    bias: vb.get_with_hints(k, names::BIAS, init)?,
                 }
             }
         };
@@ -382,7 +384,7 @@ impl candle_nn::var_builder::SimpleBackend for SeededInit {
 
 /// True for variables that are statistics, not trained parameters.
 pub fn is_buffer(name: &str) -> bool {
-    name.ends_with(".running_mean") || name.ends_with(".running_var")
+    names::is_statistic(name)
 }
 
 /// A model with its variables, ready to train or run.

@@ -9,6 +9,8 @@
 use candle_core::{DType, Module, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder};
 
+use super::names;
+
 /// BatchNorm eps used everywhere (PyTorch default).
 pub const BN_EPS: f64 = 1e-5;
 /// BatchNorm running-statistics momentum (PyTorch default).
@@ -44,10 +46,10 @@ pub struct BatchNorm {
 impl BatchNorm {
     /// `weight_init` is the initial scale (1 normally; 1e-6 where a block starts as identity).
     pub fn new(channels: usize, weight_init: f64, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints(channels, "weight", Init::Const(weight_init))?;
-        let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
-        let rm = vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?;
-        let rv = vb.get_with_hints(channels, "running_var", Init::Const(1.0))?;
+        let weight = vb.get_with_hints(channels, names::WEIGHT, Init::Const(weight_init))?;
+        let bias = vb.get_with_hints(channels, names::BIAS, Init::Const(0.0))?;
+        let rm = vb.get_with_hints(channels, names::RUNNING_MEAN, Init::Const(0.0))?;
+        let rv = vb.get_with_hints(channels, names::RUNNING_VAR, Init::Const(1.0))?;
         Ok(Self {
             weight,
             bias,
@@ -223,9 +225,9 @@ impl TimeConv {
             ConvInit::Default => (default_init(c_in * k), default_init(c_in * k)),
             ConvInit::KaimingFanOut => (kaiming_fan_out(c_out * k), Init::Const(0.0)),
         };
-        let weight = vb.get_with_hints((c_out, c_in, k, 1), "weight", winit)?;
+        let weight = vb.get_with_hints((c_out, c_in, k, 1), names::WEIGHT, winit)?;
         let bias = if bias {
-            Some(vb.get_with_hints(c_out, "bias", binit)?)
+            Some(vb.get_with_hints(c_out, names::BIAS, binit)?)
         } else {
             None
         };
@@ -242,7 +244,7 @@ impl TimeConv {
 
     /// A depthwise `k × 1` conv (groups = channels), no bias.
     pub fn depthwise(c: usize, k: usize, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints((c, 1, k, 1), "weight", default_init(k))?;
+        let weight = vb.get_with_hints((c, 1, k, 1), names::WEIGHT, default_init(k))?;
         Ok(Self {
             weight,
             bias: None,
@@ -377,9 +379,9 @@ impl NodeConv {
     /// A `(1, V)` conv `c_in → c_out`.
     pub fn new(c_in: usize, c_out: usize, v: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
         let init = default_init(c_in * v);
-        let weight = vb.get_with_hints((c_out, c_in, 1, v), "weight", init)?;
+        let weight = vb.get_with_hints((c_out, c_in, 1, v), names::WEIGHT, init)?;
         let bias = if bias {
-            Some(vb.get_with_hints(c_out, "bias", init)?)
+            Some(vb.get_with_hints(c_out, names::BIAS, init)?)
         } else {
             None
         };
@@ -415,8 +417,16 @@ pub struct ConvBn {
 impl ConvBn {
     /// A `k × 1` conv without bias, then BN, then ReLU when `relu`.
     pub fn new(c_in: usize, c_out: usize, k: usize, relu: bool, vb: VarBuilder) -> Result<Self> {
-        let conv = TimeConv::new(c_in, c_out, k, 1, false, ConvInit::Default, vb.pp("0"))?;
-        let bn = BatchNorm::new(c_out, 1.0, vb.pp("1"))?;
+        let conv = TimeConv::new(
+            c_in,
+            c_out,
+            k,
+            1,
+            false,
+            ConvInit::Default,
+            vb.pp(names::SEQ_CONV),
+        )?;
+        let bn = BatchNorm::new(c_out, 1.0, vb.pp(names::SEQ_BN))?;
         Ok(Self { conv, bn, relu })
     }
 

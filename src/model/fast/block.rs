@@ -5,6 +5,7 @@ use gemm::Parallelism;
 use super::fold::{Lin, Params, TConv};
 use super::kernels::{fill_rows, relu};
 use crate::model::gemm::{mm, rm, split_phases, take, View};
+use crate::model::names::{self, Path};
 
 /// Graph partition subsets.
 const K_SUB: usize = 3;
@@ -50,29 +51,33 @@ pub(super) struct BlockWs {
 }
 
 impl Block {
+    /// Loads the block at `at` with shape `(cin, cout, stride)` (see
+    /// [`block_spec`](crate::model::encoder::block_spec)); `first` has no residual, `a` is the
+    /// layout's partition `[K, V, V]`.
     pub(super) fn load(
         p: &Params,
-        pre: &str,
+        at: &Path,
         (cin, cout, stride): (usize, usize, usize),
         first: bool,
         a: &[f32],
         v: usize,
     ) -> crate::Result<Self> {
+        let gcn = at.pp(names::GCN);
         let ce = cout / 4;
         let kc = K_SUB * ce;
-        let th = p.lin_bn(&format!("{pre}.gcn.theta"), true, None, kc, cin)?;
-        let ph = p.lin_bn(&format!("{pre}.gcn.phi"), true, None, kc, cin)?;
+        let th = p.lin_bn(&gcn.pp(names::THETA), true, None, kc, cin)?;
+        let ph = p.lin_bn(&gcn.pp(names::PHI), true, None, kc, cin)?;
         let thph = Lin {
             w: [th.w, ph.w].concat(),
             b: [th.b, ph.b].concat(),
             cin,
         };
-        let sv = p.get(&format!("{pre}.gcn.s"), &[K_SUB])?;
-        let pa = p.get(&format!("{pre}.gcn.PA"), &[K_SUB, v, v])?;
+        let sv = p.get(&gcn.leaf(names::ATT_SCALE), &[K_SUB])?;
+        let pa = p.get(&gcn.leaf(names::PA), &[K_SUB, v, v])?;
         let apa = a.iter().zip(&pa).map(|(x, y)| x + y).collect();
-        let w = p.get(&format!("{pre}.gcn.w"), &[cout, K_SUB * cin, 1, 1])?;
-        let bk = p.get(&format!("{pre}.gcn.b"), &[K_SUB, cout])?;
-        let (scale, shift) = p.bn(&format!("{pre}.gcn.bn"), cout)?;
+        let w = p.get(&gcn.leaf(names::GCN_WEIGHT), &[cout, K_SUB * cin, 1, 1])?;
+        let bk = p.get(&gcn.leaf(names::GCN_BIAS), &[K_SUB, cout])?;
+        let (scale, shift) = p.bn(&gcn.pp(names::BN), cout)?;
         let mut gwv = vec![0f32; cout * K_SUB * cin];
         let mut gb = vec![0f32; cout];
         for o in 0..cout {
@@ -84,9 +89,9 @@ impl Block {
         }
         let down = if cin != cout {
             let d = p.lin_bn(
-                &format!("{pre}.gcn.down.0"),
+                &gcn.pp(names::DOWN_CONV),
                 true,
-                Some(&format!("{pre}.gcn.down.1")),
+                Some(&gcn.pp(names::DOWN_BN)),
                 cout,
                 cin,
             )?;
@@ -102,10 +107,11 @@ impl Block {
             b: gb,
             cin: K_SUB * cin,
         };
+        let tcn_at = at.pp(names::TCN);
         let mut tcn = p.conv_bn(
-            &format!("{pre}.tcn.conv"),
+            &tcn_at.pp(names::CONV),
             true,
-            Some(&format!("{pre}.tcn.bn")),
+            Some(&tcn_at.pp(names::BN)),
             (cout, cout, 9),
         )?;
         let res = if first {
@@ -113,10 +119,11 @@ impl Block {
         } else if cin == cout && stride == 1 {
             Res::Identity
         } else {
+            let res = at.pp(names::RES);
             let r = p.lin_bn(
-                &format!("{pre}.res.conv"),
+                &res.pp(names::CONV),
                 true,
-                Some(&format!("{pre}.res.bn")),
+                Some(&res.pp(names::BN)),
                 cout,
                 cin,
             )?;

@@ -6,6 +6,7 @@ use rayon::prelude::*;
 use super::fold::{Lin, Params, TConv};
 use super::kernels::{fill_rows, flush_denormals, relu, resize_into, softmax_row};
 use crate::model::gemm::{mm, rm, take, View};
+use crate::model::names::{self, Path};
 
 /// TEU with its BatchNorms folded.
 #[derive(Debug, Clone)]
@@ -78,17 +79,18 @@ pub(super) struct TapsRef<'a> {
 }
 
 impl FastTeu {
-    pub(super) fn load(p: &Params, w: [usize; 3], c: usize) -> crate::Result<Self> {
+    /// Loads the TEU at `at` on taps of widths `w`, with width `c`.
+    pub(super) fn load(p: &Params, at: &Path, w: [usize; 3], c: usize) -> crate::Result<Self> {
         let cin: usize = w.iter().sum();
-        let a = p.lin_bn("decoder.conv_a.0", false, Some("decoder.conv_a.1"), c, cin)?;
-        let b = p.lin_bn("decoder.conv_b.0", false, Some("decoder.conv_b.1"), c, cin)?;
+        let a = p.seq_lin_bn(&at.pp(names::TEU_CONV_A), c, cin)?;
+        let b = p.seq_lin_bn(&at.pp(names::TEU_CONV_B), c, cin)?;
         let ab = Lin {
             w: [a.w, b.w].concat(),
             b: [a.b, b.b].concat(),
             cin,
         };
-        let d = p.lin_bn("decoder.conv_d.0", false, Some("decoder.conv_d.1"), c, cin)?;
-        let dt = p.lin_bn("decoder.conv_dt.0", false, Some("decoder.conv_dt.1"), c, c)?;
+        let d = p.seq_lin_bn(&at.pp(names::TEU_CONV_D), c, cin)?;
+        let dt = p.seq_lin_bn(&at.pp(names::TEU_CONV_DT), c, c)?;
         Ok(Self { ab, d, dt, c })
     }
 
@@ -318,32 +320,27 @@ impl FastTeu {
 }
 
 impl FastJpu {
-    pub(super) fn load(p: &Params, w: [usize; 3], width: usize) -> crate::Result<Self> {
+    /// Loads the JPU at `at` on taps of widths `w`, with projection width `width`.
+    pub(super) fn load(p: &Params, at: &Path, w: [usize; 3], width: usize) -> crate::Result<Self> {
         let proj = (0..3)
-            .map(|i| {
-                p.conv_bn(
-                    &format!("decoder.proj.{i}.0"),
-                    false,
-                    Some(&format!("decoder.proj.{i}.1")),
-                    (width, w[i], 3),
-                )
-            })
+            .map(|i| p.seq_conv_bn(&at.pp(names::jpu_proj(i)), (width, w[i], 3)))
             .collect::<crate::Result<Vec<_>>>()?;
         let cf = 3 * width;
         let mut dw = Vec::new();
         let mut pw = Vec::new();
         for i in 0..4 {
-            let raw = p.get(&format!("decoder.sep.{i}.dw.weight"), &[cf, 1, 3, 1])?;
-            let (sc, sh) = p.bn(&format!("decoder.sep.{i}.dw_bn"), cf)?;
+            let sep = at.pp(names::jpu_sep(i));
+            let raw = p.get(&sep.pp(names::SEP_DW).leaf(names::WEIGHT), &[cf, 1, 3, 1])?;
+            let (sc, sh) = p.bn(&sep.pp(names::SEP_DW_BN), cf)?;
             let wf = (0..cf * 3)
                 .map(|j| (raw[j] as f64 * sc[j / 3]) as f32)
                 .collect();
             let bf = sh.iter().map(|&x| x as f32).collect();
             dw.push((wf, bf));
             pw.push(p.lin_bn(
-                &format!("decoder.sep.{i}.pw"),
+                &sep.pp(names::SEP_PW),
                 false,
-                Some(&format!("decoder.sep.{i}.bn")),
+                Some(&sep.pp(names::BN)),
                 width,
                 cf,
             )?);
@@ -430,13 +427,18 @@ impl FastJpu {
 }
 
 impl FastTpp {
-    pub(super) fn load(p: &Params, c_in: usize, v: usize) -> crate::Result<Self> {
+    /// Loads the TPP at `at` on a map of `c_in` channels over `v` nodes.
+    pub(super) fn load(p: &Params, at: &Path, c_in: usize, v: usize) -> crate::Result<Self> {
         let bins = [1, 2, 3, 6];
         let c_out = c_in / 4;
         let branches = (0..4)
             .map(|i| {
-                let w = p.get(&format!("tpp.branches.{i}.0.weight"), &[c_out, c_in, 1, v])?;
-                let (sc, sh) = p.bn(&format!("tpp.branches.{i}.1"), c_out)?;
+                let br = at.pp(names::tpp_branch(i));
+                let w = p.get(
+                    &br.pp(names::SEQ_CONV).leaf(names::WEIGHT),
+                    &[c_out, c_in, 1, v],
+                )?;
+                let (sc, sh) = p.bn(&br.pp(names::SEQ_BN), c_out)?;
                 let w = (0..c_out * c_in * v)
                     .map(|j| (w[j] as f64 * sc[j / (c_in * v)]) as f32)
                     .collect();
@@ -447,12 +449,7 @@ impl FastTpp {
                 })
             })
             .collect::<crate::Result<Vec<_>>>()?;
-        let fuse = p.conv_bn(
-            "tpp.fuse.0",
-            false,
-            Some("tpp.fuse.1"),
-            (c_out, c_in + 4 * c_out, 3),
-        )?;
+        let fuse = p.seq_conv_bn(&at.pp(names::TPP_FUSE), (c_out, c_in + 4 * c_out, 3))?;
         Ok(Self {
             branches,
             fuse,

@@ -1,13 +1,15 @@
 //! Parameter loading with every BatchNorm folded into the conv in front of it, and the folded
 //! layers it produces.
 
-use std::collections::HashMap;
+use std::cell::RefCell;
+use std::collections::{BTreeSet, HashMap};
 
 use candle_core::{DType, Tensor};
 use gemm::Parallelism;
 
 use crate::error::Error;
 use crate::model::gemm::{mm, rm};
+use crate::model::names::{self, Path};
 
 const BN_EPS: f64 = crate::model::nn::BN_EPS;
 
@@ -76,10 +78,26 @@ impl TConv {
 
 /// Fetches named parameters and folds BatchNorms.
 pub(super) struct Params<'a> {
-    pub(super) vars: &'a HashMap<String, Tensor>,
+    vars: &'a HashMap<String, Tensor>,
+    /// Every name fetched, so that tests can hold the loader to the candle model's variables.
+    read: RefCell<BTreeSet<String>>,
 }
 
-impl Params<'_> {
+impl<'a> Params<'a> {
+    pub(super) fn new(vars: &'a HashMap<String, Tensor>) -> Self {
+        Self {
+            vars,
+            read: RefCell::default(),
+        }
+    }
+
+    /// The names fetched so far.
+    #[cfg(test)]
+    pub(super) fn read_names(&self) -> BTreeSet<String> {
+        self.read.borrow().clone()
+    }
+
+    /// Parameter `name` as a flat vector, checked to have `shape`.
     pub(super) fn get(&self, name: &str, shape: &[usize]) -> crate::Result<Vec<f32>> {
         let t = self
             .vars
@@ -91,15 +109,16 @@ impl Params<'_> {
                 t.dims()
             )));
         }
+        self.read.borrow_mut().insert(name.to_string());
         Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
     }
 
-    /// Eval-mode `(scale, shift)` of the BatchNorm at `prefix`.
-    pub(super) fn bn(&self, prefix: &str, c: usize) -> crate::Result<(Vec<f64>, Vec<f64>)> {
-        let g = self.get(&format!("{prefix}.weight"), &[c])?;
-        let b = self.get(&format!("{prefix}.bias"), &[c])?;
-        let m = self.get(&format!("{prefix}.running_mean"), &[c])?;
-        let v = self.get(&format!("{prefix}.running_var"), &[c])?;
+    /// Eval-mode `(scale, shift)` of the BatchNorm at `at`.
+    pub(super) fn bn(&self, at: &Path, c: usize) -> crate::Result<(Vec<f64>, Vec<f64>)> {
+        let g = self.get(&at.leaf(names::WEIGHT), &[c])?;
+        let b = self.get(&at.leaf(names::BIAS), &[c])?;
+        let m = self.get(&at.leaf(names::RUNNING_MEAN), &[c])?;
+        let v = self.get(&at.leaf(names::RUNNING_VAR), &[c])?;
         let scale: Vec<f64> = (0..c)
             .map(|i| g[i] as f64 / (v[i] as f64 + BN_EPS).sqrt())
             .collect();
@@ -109,18 +128,18 @@ impl Params<'_> {
         Ok((scale, shift))
     }
 
-    /// A conv weight `[cout, cin, k, 1]` (or `[cout, cin, 1, 1]`), optional bias, followed by
-    /// the BN at `bn`, folded into taps `[k][cout][cin]`.
+    /// A conv weight `[cout, cin, k, 1]` (or `[cout, cin, 1, 1]`) at `conv`, optional bias,
+    /// followed by the BN at `bn`, folded into taps `[k][cout][cin]`.
     pub(super) fn conv_bn(
         &self,
-        conv: &str,
+        conv: &Path,
         bias: bool,
-        bn: Option<&str>,
+        bn: Option<&Path>,
         (cout, cin, k): (usize, usize, usize),
     ) -> crate::Result<TConv> {
-        let w = self.get(&format!("{conv}.weight"), &[cout, cin, k, 1])?;
+        let w = self.get(&conv.leaf(names::WEIGHT), &[cout, cin, k, 1])?;
         let b = if bias {
-            self.get(&format!("{conv}.bias"), &[cout])?
+            self.get(&conv.leaf(names::BIAS), &[cout])?
         } else {
             vec![0.0; cout]
         };
@@ -149,11 +168,12 @@ impl Params<'_> {
         })
     }
 
+    /// [`conv_bn`](Self::conv_bn) for a 1×1 conv.
     pub(super) fn lin_bn(
         &self,
-        conv: &str,
+        conv: &Path,
         bias: bool,
-        bn: Option<&str>,
+        bn: Option<&Path>,
         cout: usize,
         cin: usize,
     ) -> crate::Result<Lin> {
@@ -163,5 +183,23 @@ impl Params<'_> {
             b: t.b,
             cin,
         })
+    }
+
+    /// The bias-free conv and BN of a `Sequential(conv, bn)` at `at` ([`ConvBn`]), folded.
+    ///
+    /// [`ConvBn`]: crate::model::nn::ConvBn
+    pub(super) fn seq_conv_bn(
+        &self,
+        at: &Path,
+        dims: (usize, usize, usize),
+    ) -> crate::Result<TConv> {
+        let bn = at.pp(names::SEQ_BN);
+        self.conv_bn(&at.pp(names::SEQ_CONV), false, Some(&bn), dims)
+    }
+
+    /// [`seq_conv_bn`](Self::seq_conv_bn) for a 1×1 conv.
+    pub(super) fn seq_lin_bn(&self, at: &Path, cout: usize, cin: usize) -> crate::Result<Lin> {
+        let bn = at.pp(names::SEQ_BN);
+        self.lin_bn(&at.pp(names::SEQ_CONV), false, Some(&bn), cout, cin)
     }
 }

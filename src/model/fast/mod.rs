@@ -33,6 +33,7 @@ use candle_core::{DType, Device, Tensor};
 use gemm::Parallelism;
 
 use super::gemm::{mm, rm, take, View};
+use super::names::{self, Path};
 use super::{ClassifierKind, Config, DecoderKind, Model};
 use crate::error::Error;
 use crate::layout::Layout;
@@ -48,6 +49,78 @@ enum FastCls {
     Joint(Lin),
     /// `[K, C]` and bias, on the node mean.
     Mean(Lin),
+}
+
+impl FastCls {
+    /// Loads a `kind` classifier at `at` from `ch` channels over `v` nodes to `k` classes.
+    fn load(
+        p: &Params,
+        at: &Path,
+        kind: ClassifierKind,
+        k: usize,
+        ch: usize,
+        v: usize,
+    ) -> crate::Result<Self> {
+        let weight = at.leaf(names::WEIGHT);
+        let (w, cin) = match kind {
+            ClassifierKind::Joint => (p.get(&weight, &[k, ch, 1, v])?, ch * v),
+            ClassifierKind::Mean1x1 => (p.get(&weight, &[k, ch, 1])?, ch),
+        };
+        let lin = Lin {
+            w,
+            b: p.get(&at.leaf(names::BIAS), &[k])?,
+            cin,
+        };
+        Ok(match kind {
+            ClassifierKind::Joint => FastCls::Joint(lin),
+            ClassifierKind::Mean1x1 => FastCls::Mean(lin),
+        })
+    }
+
+    /// Logits `[K, T]` into `lg` from the TPP output `h [ch, T, V]` and its node mean
+    /// `hm [ch, T]`.
+    fn forward(&self, h: &[f32], hm: &[f32], ch: usize, t: usize, v: usize, lg: &mut [f32]) {
+        let tv = t * v;
+        match self {
+            FastCls::Mean(l) => {
+                let kc = l.b.len();
+                fill_rows(lg, t, t, &l.b);
+                mm(
+                    Parallelism::None,
+                    (kc, t, ch),
+                    lg,
+                    rm(0, t),
+                    true,
+                    &l.w,
+                    rm(0, ch),
+                    hm,
+                    rm(0, t),
+                );
+            }
+            FastCls::Joint(l) => {
+                let kc = l.b.len();
+                fill_rows(lg, t, t, &l.b);
+                // One GEMM per channel over the nodes, reading `h` transposed in place.
+                for ci in 0..ch {
+                    mm(
+                        Parallelism::None,
+                        (kc, t, v),
+                        lg,
+                        rm(0, t),
+                        true,
+                        &l.w,
+                        rm(ci * v, ch * v),
+                        h,
+                        View {
+                            off: ci * tv,
+                            rs: 1,
+                            cs: v,
+                        },
+                    );
+                }
+            }
+        }
+    }
 }
 
 /// What [`FastEpgcn::forward`] returns (the eval-mode outputs of `Epgcn::forward_t`).
@@ -113,21 +186,25 @@ impl FastEpgcn {
         Self::from_named(m.net.config(), &vars)
     }
 
-    /// Builds the fast path from named parameters (the model's variable names, as in a
-    /// checkpoint) and a configuration.
+    /// Builds the fast path from named parameters (the model's variable names, see
+    /// [`names`](super::names), as in a checkpoint) and a configuration.
     pub fn from_named(cfg: &Config, vars: &HashMap<String, Tensor>) -> crate::Result<Self> {
+        Self::from_params(cfg, &Params::new(vars))
+    }
+
+    fn from_params(cfg: &Config, p: &Params) -> crate::Result<Self> {
         cfg.validate()?;
         let layout = Layout::by_name(&cfg.layout)?;
         let v = layout.num_nodes();
         let a = layout.partition();
-        let p = Params { vars };
         let cin = cfg.in_channels;
-        let (mut sc, mut sh) = p.bn("encoder.data_bn", cin * v)?;
+        let data_bn_at = names::data_bn();
+        let (mut sc, mut sh) = p.bn(&data_bn_at, cin * v)?;
         super::input_norm::pin_untrained(
             &mut sc,
             &mut sh,
-            &p.get("encoder.data_bn.running_var", &[cin * v])?,
-            &p.get("encoder.data_bn.bias", &[cin * v])?,
+            &p.get(&data_bn_at.leaf(names::RUNNING_VAR), &[cin * v])?,
+            &p.get(&data_bn_at.leaf(names::BIAS), &[cin * v])?,
         );
         let data_bn = (
             sc.iter().map(|&x| x as f32).collect(),
@@ -136,35 +213,23 @@ impl FastEpgcn {
         let blocks = super::encoder::block_spec(cin, cfg.encoder_widths)
             .into_iter()
             .enumerate()
-            .map(|(i, spec)| Block::load(&p, &format!("encoder.blocks.{i}"), spec, i == 0, &a, v))
+            .map(|(i, spec)| Block::load(p, &names::encoder_block(i), spec, i == 0, &a, v))
             .collect::<crate::Result<Vec<_>>>()?;
         let w = cfg.encoder_widths;
+        let dec_at = names::decoder();
         let dec = match cfg.decoder {
-            DecoderKind::Teu => FastDec::Teu(FastTeu::load(&p, w, cfg.teu_width)?),
-            DecoderKind::Pgcn => FastDec::Jpu(FastJpu::load(&p, w, cfg.jpu_width)?),
+            DecoderKind::Teu => FastDec::Teu(FastTeu::load(p, &dec_at, w, cfg.teu_width)?),
+            DecoderKind::Pgcn => FastDec::Jpu(FastJpu::load(p, &dec_at, w, cfg.jpu_width)?),
         };
-        let cd = cfg.feat_dim();
-        let tpp = FastTpp::load(&p, cd, v)?;
-        let ch = tpp.c_out;
-        let k = cfg.num_classes();
-        let cls = match cfg.classifier_kind() {
-            ClassifierKind::Joint => {
-                let w = p.get("cls.weight", &[k, ch, 1, v])?;
-                FastCls::Joint(Lin {
-                    w,
-                    b: p.get("cls.bias", &[k])?,
-                    cin: ch * v,
-                })
-            }
-            ClassifierKind::Mean1x1 => {
-                let w = p.get("cls.weight", &[k, ch, 1])?;
-                FastCls::Mean(Lin {
-                    w,
-                    b: p.get("cls.bias", &[k])?,
-                    cin: ch,
-                })
-            }
-        };
+        let tpp = FastTpp::load(p, &names::tpp(), cfg.feat_dim(), v)?;
+        let cls = FastCls::load(
+            p,
+            &names::cls(),
+            cfg.classifier_kind(),
+            cfg.num_classes(),
+            tpp.c_out,
+            v,
+        )?;
         let threads = rayon::current_num_threads().max(1);
         Ok(Self {
             cfg: cfg.clone(),
@@ -293,42 +358,7 @@ impl FastEpgcn {
             let hm = take(&mut dws.hm, ch * tp);
             node_mean_into(h, ch, tp, v, hm, tp);
             let mut lg = vec![0f32; kc * tp];
-            match &self.cls {
-                FastCls::Mean(l) => {
-                    fill_rows(&mut lg, tp, tp, &l.b);
-                    mm(
-                        Parallelism::None,
-                        (kc, tp, ch),
-                        &mut lg,
-                        rm(0, tp),
-                        true,
-                        &l.w,
-                        rm(0, ch),
-                        hm,
-                        rm(0, tp),
-                    );
-                }
-                FastCls::Joint(l) => {
-                    fill_rows(&mut lg, tp, tp, &l.b);
-                    for ci in 0..ch {
-                        mm(
-                            Parallelism::None,
-                            (kc, tp, v),
-                            &mut lg,
-                            rm(0, tp),
-                            true,
-                            &l.w,
-                            rm(ci * v, ch * v),
-                            h,
-                            View {
-                                off: ci * tv,
-                                rs: 1,
-                                cs: v,
-                            },
-                        );
-                    }
-                }
-            }
+            self.cls.forward(h, hm, ch, tp, v, &mut lg);
             // Outputs, cropped to t frames.
             let crop = |src: &[f32], rows: usize, dst: &mut [f32]| {
                 for r in 0..rows {
@@ -349,5 +379,39 @@ impl FastEpgcn {
             feat: Tensor::from_vec(feat, (n, cd, t), &dev)?,
             feat_head: Tensor::from_vec(feat_head, (n, ch, t), &dev)?,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeSet;
+
+    use super::*;
+
+    /// The loader and the candle constructors spell the same parameter set: every variable of
+    /// the candle model is read, and nothing else is, for each decoder and classifier.
+    #[test]
+    fn loader_reads_exactly_the_model_variables() {
+        let layout = Layout::bimacs();
+        for decoder in [DecoderKind::Teu, DecoderKind::Pgcn] {
+            for kind in [ClassifierKind::Joint, ClassifierKind::Mean1x1] {
+                let mut cfg = Config::epgcn("bimacs", layout.class_names[..5].to_vec());
+                cfg.decoder = decoder;
+                cfg.classifier = Some(kind);
+                cfg.encoder_widths = [8, 8, 16];
+                cfg.teu_width = 8;
+                cfg.jpu_width = 8;
+                let m = Model::init(&cfg, &Device::Cpu).unwrap();
+                let vars: HashMap<String, Tensor> = m
+                    .named_vars()
+                    .into_iter()
+                    .map(|(k, v)| (k, v.as_tensor().clone()))
+                    .collect();
+                let p = Params::new(&vars);
+                FastEpgcn::from_params(&cfg, &p).unwrap();
+                let want: BTreeSet<String> = vars.keys().cloned().collect();
+                assert_eq!(p.read_names(), want, "{decoder:?} {kind:?}");
+            }
+        }
     }
 }
