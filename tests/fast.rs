@@ -7,8 +7,9 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
+use owas::checkpoint::{self, ModelMeta};
 use owas::model::fast::FastEpgcn;
-use owas::model::{names, Config, DecoderKind, Mode, Model};
+use owas::model::{names, ClassifierKind, Config, DecoderKind, Mode, Model};
 use owas::Layout;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal, Uniform};
@@ -147,6 +148,81 @@ fn full_width_matches_candle() {
         perturb(&m, 3);
         let x = randn(&mut rng, &[1, 3, 30, v], 1.0);
         compare(&m, &x, 1e-5, &format!("full {layout} {dec:?} T=30"));
+    }
+}
+
+/// A model whose classifier is not its decoder's default and whose classes are a subset of the
+/// layout's (as a run that holds classes out trains it), with the classifier's weights replaced
+/// after construction: the fast path reads that classifier, directly and through a checkpoint.
+#[test]
+fn classifier_override_matches_candle() {
+    let dir = tempfile::tempdir().unwrap();
+    for (i, (layout, dec, kind)) in [
+        ("bimacs", DecoderKind::Teu, ClassifierKind::Joint),
+        ("h2o", DecoderKind::Pgcn, ClassifierKind::Mean1x1),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let l = Layout::by_name(layout).unwrap();
+        let mut c = cfg(layout, dec, true);
+        c.classes = l
+            .known_classes()
+            .iter()
+            .map(|&k| l.class_names[k].clone())
+            .collect();
+        c.classifier = Some(kind);
+        let k = c.num_classes();
+        assert!(k < l.num_classes());
+        let default = Config {
+            classifier: None,
+            ..c.clone()
+        };
+        assert_ne!(kind, default.classifier_kind(), "not the decoder's own");
+        let m = Model::init(&c, &Device::Cpu).unwrap();
+        perturb(&m, 40 + i as u64);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(41 + i as u64);
+        let v = l.num_nodes();
+        // Running statistics from training-mode passes keep the eval-mode activations O(1)
+        // (perturbed statistics alone let them grow to ~1e13, where a wrong classifier bias
+        // would be lost in the relative error).
+        for _ in 0..30 {
+            let xt = randn(&mut rng, &[4, 3, 16, v], 1.0);
+            m.net.forward_t(&xt, Mode::Train).unwrap();
+        }
+        let cls = names::cls();
+        for leaf in [names::WEIGHT, names::BIAS] {
+            let name = cls.leaf(leaf);
+            let dims = m
+                .named_vars()
+                .into_iter()
+                .find(|(n, _)| *n == name)
+                .unwrap()
+                .1
+                .dims()
+                .to_vec();
+            m.set_var(&name, &randn(&mut rng, &dims, 0.5)).unwrap();
+        }
+        let x = randn(&mut rng, &[2, 3, 13, v], 1.0);
+        let what = format!("{layout} {dec:?} {kind:?} K={k}");
+        compare(&m, &x, 1e-5, &what);
+
+        let path = dir.path().join(format!("{layout}.safetensors"));
+        checkpoint::save(&path, &m, &ModelMeta::new(c.clone()), &[]).unwrap();
+        let loaded = checkpoint::load(&path, &Device::Cpu).unwrap();
+        assert_eq!(loaded.model.net.config().classifier_kind(), kind);
+        let got = FastEpgcn::from_model(&loaded.model)
+            .unwrap()
+            .forward(&x)
+            .unwrap();
+        let want = m.net.forward_t(&x, Mode::Eval).unwrap();
+        assert_eq!(got.logits.dims(), &[2, k, 13]);
+        let e = rel_err(&got.logits, &want.logits);
+        eprintln!("{what:<32} checkpoint rel err {e:.2e}");
+        assert!(
+            e <= 1e-5,
+            "{what} after a checkpoint: relative error {e:.3e}"
+        );
     }
 }
 
