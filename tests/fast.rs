@@ -1,7 +1,8 @@
 //! The fast eval path (`model::fast`) computes the same function as the candle model in eval
 //! mode: on random weights (every parameter and BN statistic perturbed, so that no folded term
 //! is trivially zero or one) at small and full width, for both decoders and both layouts, on
-//! frame counts that need padding; and on the golden tensors of the PyTorch reference.
+//! frame counts that need padding; with a classifier other than the decoder's own over a
+//! subset of the classes; and on the golden tensors of the PyTorch reference.
 
 use std::collections::HashMap;
 use std::path::PathBuf;

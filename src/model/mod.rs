@@ -140,7 +140,7 @@ impl Config {
                 self.encoder_widths
             ));
         }
-        if self.feat_dim() % 4 != 0 {
+        if !self.feat_dim().is_multiple_of(4) {
             return bad(format!(
                 "decoder width {} must be a multiple of 4",
                 self.feat_dim()

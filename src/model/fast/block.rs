@@ -95,8 +95,8 @@ impl Block {
                 cout,
                 cin,
             )?;
-            for o in 0..cout {
-                gb[o] += d.b[o];
+            for (g, b) in gb.iter_mut().zip(&d.b) {
+                *g += b;
             }
             Some(d)
         } else {
@@ -197,8 +197,9 @@ impl Block {
         let norm = 1.0 / (ce * t) as f32;
         for k in 0..K_SUB {
             let sc = self.s[k] * norm;
-            for i in k * v * v..(k + 1) * v * v {
-                att[i] = 1.0 / (1.0 + (-(att[i] * sc)).exp()) + self.apa[i];
+            let r = k * v * v..(k + 1) * v * v;
+            for (a, p) in att[r.clone()].iter_mut().zip(&self.apa[r]) {
+                *a = 1.0 / (1.0 + (-(*a * sc)).exp()) + p;
             }
         }
         // xa[k] = x [cin·T, V] · adj_k, subset-major: [K, cin, T, V].

@@ -187,7 +187,7 @@ impl FastEpgcn {
     }
 
     /// Builds the fast path from named parameters (the model's variable names, see
-    /// [`names`](super::names), as in a checkpoint) and a configuration.
+    /// [`names`], as in a checkpoint) and a configuration.
     pub fn from_named(cfg: &Config, vars: &HashMap<String, Tensor>) -> crate::Result<Self> {
         Self::from_params(cfg, &Params::new(vars))
     }
