@@ -1172,6 +1172,7 @@ mod tests {
 
     use crate::layout::Layout;
     use crate::model::encoder::GcnBlock;
+    use crate::model::names::{RUNNING_VAR, WEIGHT};
     use crate::model::nn::{BatchNorm, ConvInit, Mode, TimeConv};
 
     fn rel(a: &Tensor, b: &Tensor) -> f64 {
@@ -1241,7 +1242,7 @@ mod tests {
                 // variances around 1, so that no gradient is trivially zero.
                 let val = randn(v.dims(), 100 + i as u64, 0.3);
                 let bn_scale =
-                    k.ends_with("running_var") || (k.ends_with("weight") && v.dims().len() == 1);
+                    k.ends_with(RUNNING_VAR) || (k.ends_with(WEIGHT) && v.dims().len() == 1);
                 let val = if bn_scale {
                     (val + 1.0).unwrap().abs().unwrap()
                 } else {
