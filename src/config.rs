@@ -97,15 +97,15 @@ impl RuntimeConfig {
     /// Parses and validates YAML text; `origin` names it in errors.
     pub fn from_yaml(text: &str, origin: &str) -> Result<Self> {
         let bad = |e: String| Error::Config(format!("{origin}: {e}"));
-        let mut value: serde_yaml::Value =
-            serde_yaml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        let mut value: serde_norway::Value =
+            serde_norway::from_str(text).map_err(|e| bad(e.to_string()))?;
         if value.is_null() {
-            value = serde_yaml::Value::Mapping(Default::default());
+            value = serde_norway::Value::Mapping(Default::default());
         }
         if let Some(cluster) = value.get_mut("cluster") {
             prepare_cluster(cluster).map_err(bad)?;
         }
-        let cfg: RuntimeConfig = serde_yaml::from_value(value).map_err(|e| bad(e.to_string()))?;
+        let cfg: RuntimeConfig = serde_norway::from_value(value).map_err(|e| bad(e.to_string()))?;
         cfg.validate().map_err(|e| bad(e.to_string()))?;
         Ok(cfg)
     }
@@ -212,11 +212,11 @@ pub fn class_sets(layout: &Layout, meta: &ModelMeta) -> Result<ClassSets> {
 /// `ClusterConfig` accepts unknown keys and defaults a missing `m` to its own default; here an
 /// unknown key is an error and a missing `m` means "the model's novel classes" (0). The known
 /// keys are read off a serialised default, so fields added later are accepted automatically.
-fn prepare_cluster(v: &mut serde_yaml::Value) -> std::result::Result<(), String> {
+fn prepare_cluster(v: &mut serde_norway::Value) -> std::result::Result<(), String> {
     if v.is_null() {
-        *v = serde_yaml::Value::Mapping(Default::default());
+        *v = serde_norway::Value::Mapping(Default::default());
     }
-    let known = serde_yaml::to_value(ClusterConfig::default()).map_err(|e| e.to_string())?;
+    let known = serde_norway::to_value(ClusterConfig::default()).map_err(|e| e.to_string())?;
     let known: Vec<String> = known
         .as_mapping()
         .map(|m| {

@@ -201,7 +201,7 @@ impl TrainConfig {
     /// Reads and checks a YAML config.
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let cfg: TrainConfig = serde_yaml::from_str(&text)
+        let cfg: TrainConfig = serde_norway::from_str(&text)
             .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
         cfg.validate()
             .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;

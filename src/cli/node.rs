@@ -63,7 +63,7 @@ pub fn effective_config(args: &Args) -> anyhow::Result<RuntimeConfig> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = effective_config(&args)?;
     if args.print_config {
-        print!("{}", serde_yaml::to_string(&cfg.node)?);
+        print!("{}", serde_norway::to_string(&cfg.node)?);
         return Ok(());
     }
     let rt = Runtime::load(&cfg, args.model.as_deref())?;

@@ -55,7 +55,7 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = effective_config(&args)?;
     if args.print_config {
-        print!("{}", serde_yaml::to_string(&cfg)?);
+        print!("{}", serde_norway::to_string(&cfg)?);
         return Ok(());
     }
     if let Some(out) = &args.out {
@@ -78,10 +78,10 @@ fn effective_config(args: &Args) -> anyhow::Result<SynthConfig> {
         }
         None => String::new(),
     };
-    let mut value: serde_yaml::Value = if text.trim().is_empty() {
-        serde_yaml::Value::Mapping(Default::default())
+    let mut value: serde_norway::Value = if text.trim().is_empty() {
+        serde_norway::Value::Mapping(Default::default())
     } else {
-        serde_yaml::from_str(&text).context("config is not YAML")?
+        serde_norway::from_str(&text).context("config is not YAML")?
     };
     let map = value
         .as_mapping_mut()
@@ -93,7 +93,7 @@ fn effective_config(args: &Args) -> anyhow::Result<SynthConfig> {
     {
         bail!("--layout {} contradicts the config's layout", args.layout);
     }
-    let mut put = |k: &str, v: serde_yaml::Value| {
+    let mut put = |k: &str, v: serde_norway::Value| {
         map.insert(k.into(), v);
     };
     if let Some(s) = args.seed {
@@ -106,17 +106,17 @@ fn effective_config(args: &Args) -> anyhow::Result<SynthConfig> {
         put("takes_per_task", (s as u64).into());
     }
     if let Some(t) = &args.tasks {
-        put("tasks", serde_yaml::to_value(t)?);
+        put("tasks", serde_norway::to_value(t)?);
     }
     for kv in &args.set {
         let (k, v) = kv
             .split_once('=')
             .with_context(|| format!("--set `{kv}`: expected KEY=VALUE"))?;
-        let v: serde_yaml::Value =
-            serde_yaml::from_str(v).with_context(|| format!("--set `{kv}`: value is not YAML"))?;
+        let v: serde_norway::Value = serde_norway::from_str(v)
+            .with_context(|| format!("--set `{kv}`: value is not YAML"))?;
         put(k.trim(), v);
     }
-    let text = serde_yaml::to_string(&value)?;
+    let text = serde_norway::to_string(&value)?;
     Ok(SynthConfig::from_yaml(&text, &args.layout)?)
 }
 

@@ -137,11 +137,11 @@ impl SynthConfig {
     /// Parses a YAML config. Missing keys take the defaults of the file's `layout` (or of
     /// `default_layout` when the file names none); unknown keys are an error.
     pub fn from_yaml(text: &str, default_layout: &str) -> Result<SynthConfig> {
-        let value: serde_yaml::Value = serde_yaml::from_str(text)
+        let value: serde_norway::Value = serde_norway::from_str(text)
             .map_err(|e| Error::Config(format!("synth config is not YAML: {e}")))?;
         let value = match value {
-            serde_yaml::Value::Null => serde_yaml::Value::Mapping(Default::default()),
-            v @ serde_yaml::Value::Mapping(_) => v,
+            serde_norway::Value::Null => serde_norway::Value::Mapping(Default::default()),
+            v @ serde_norway::Value::Mapping(_) => v,
             _ => return Err(Error::Config("synth config must be a mapping".into())),
         };
         let layout = value
@@ -149,18 +149,18 @@ impl SynthConfig {
             .and_then(|v| v.as_str())
             .unwrap_or(default_layout)
             .to_string();
-        let defaults = serde_yaml::to_value(Self::for_layout(&layout)?)
+        let defaults = serde_norway::to_value(Self::for_layout(&layout)?)
             .map_err(|e| Error::Config(e.to_string()))?;
         let mut merged = match defaults {
-            serde_yaml::Value::Mapping(m) => m,
+            serde_norway::Value::Mapping(m) => m,
             _ => return Err(Error::Config("defaults are not a mapping".into())),
         };
-        if let serde_yaml::Value::Mapping(m) = value {
+        if let serde_norway::Value::Mapping(m) = value {
             for (k, v) in m {
                 merged.insert(k, v);
             }
         }
-        let cfg: SynthConfig = serde_yaml::from_value(serde_yaml::Value::Mapping(merged))
+        let cfg: SynthConfig = serde_norway::from_value(serde_norway::Value::Mapping(merged))
             .map_err(|e| Error::Config(format!("synth config: {e}")))?;
         cfg.validate()?;
         Ok(cfg)

@@ -482,7 +482,7 @@ mod tests {
 
     #[test]
     fn config_parses_from_yaml_with_defaults() {
-        let c: NodeConfig = serde_yaml::from_str(
+        let c: NodeConfig = serde_norway::from_str(
             "name: arm\ninput_qos: {reliability: reliable}\nbackpressure: {policy: drop_oldest}\n",
         )
         .unwrap();
@@ -491,7 +491,7 @@ mod tests {
         assert_eq!(c.input_qos.depth, 10);
         assert_eq!(c.backpressure.policy, Overload::DropOldest);
         assert_eq!(c.output_qos, QosConfig::reliable());
-        assert!(serde_yaml::from_str::<NodeConfig>("nmae: x\n").is_err());
+        assert!(serde_norway::from_str::<NodeConfig>("nmae: x\n").is_err());
         let bad = NodeConfig {
             name: "9bad".into(),
             ..Default::default()
