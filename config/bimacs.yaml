@@ -3,13 +3,15 @@
 #   owas replay BAGS... --model MODEL --config config/bimacs.yaml
 # Every key is optional: a missing key takes the value shown here (the built-in default).
 # Unknown keys are errors. Times are in nanoseconds, lengths in frames.
+# Any key can be overridden on the command line: --set pipeline.hop=8 --set node.name=owas2
 
 # Layout the deployment expects. A model trained for another layout is refused.
 # Leave it out (or null) to accept whatever layout the model file names.
 layout: bimacs
 
 # Model file (self-describing safetensors: layout, classes, novel classes, calibrated
-# threshold). Relative paths are relative to the working directory. `--model` overrides it.
+# threshold). Relative paths are relative to the working directory. `--model` (shorthand
+# for --set model=PATH) overrides it.
 # The shipped model (see README):
 model: models/epgcn_bimacs_small.safetensors
 

@@ -4,6 +4,7 @@
 #   owas replay BAGS... --model MODEL --config config/h2o.yaml
 # Every key is optional: a missing key takes the value shown here (the built-in default).
 # Unknown keys are errors. Times are in nanoseconds, lengths in frames.
+# Any key can be overridden on the command line: --set pipeline.hop=8 --set node.name=owas2
 
 # Layout the deployment expects. A model trained for another layout is refused.
 # Leave it out (or null) to accept whatever layout the model file names.

@@ -2,7 +2,8 @@
 # centres; mm; camera frame x right, y up, z = -depth; 15 fps).
 #   owas synth --layout bimacs --config config/synth_bimacs.yaml --out DIR
 # Every key is optional: a missing key takes the value shown here (the built-in default).
-# Lengths are in millimetres, times in seconds.
+# Lengths are in millimetres, times in seconds. Any key can be overridden on the command
+# line: --set noise_mm=[2,4] --set tasks=[cooking]
 
 layout: bimacs
 

@@ -4,6 +4,7 @@
 #   owas synth --layout h2o --config config/synth_h2o.yaml --out DIR
 # Every key is optional: a missing key takes the value shown here (the built-in default).
 # Lengths below are in millimetres (converted to metres on output), times in seconds.
+# Any key can be overridden on the command line: --set noise_mm=[1,3] --set subjects=5
 
 layout: h2o
 

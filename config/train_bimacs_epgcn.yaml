@@ -5,6 +5,7 @@
 # frames every 10 frames. Data: the synthetic benchmark (`owas synth --layout bimacs --out
 # data/synth_bimacs`) or an imported dataset (`owas import ...`).
 # Train:  owas train --config config/train_bimacs_epgcn.yaml
+# Any key can be overridden: owas train --config ... --set optim.batch_size=8
 
 # Graph layout: bimacs (26 nodes) or h2o (50 nodes).
 layout: bimacs

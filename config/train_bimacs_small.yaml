@@ -3,6 +3,8 @@
 #   owas synth --layout bimacs --out data/synth_bimacs
 # Same recipe as the paper (config/train_bimacs_epgcn.yaml) at reduced widths and epochs, so
 # that it trains on a 2-core CPU in well under an hour.
+# Any key can be overridden: owas train --config config/train_bimacs_small.yaml \
+#   --set data.train.0=other/train --set optim.epochs=5
 
 # Graph layout: bimacs (26 nodes) or h2o (50 nodes).
 layout: bimacs

@@ -1,16 +1,25 @@
-//! The runtime configuration shared by `owas replay`, `owas eval` and the ROS 2 node
-//! (`config/bimacs.yaml`, `config/h2o.yaml` are the documented examples).
+//! Reading config files, and the runtime configuration shared by `owas replay`, `owas eval`
+//! and the ROS 2 node (`config/bimacs.yaml`, `config/h2o.yaml` are the documented examples).
 //!
-//! Every key is optional. A model file carries its own layout, classes and calibrated novelty
-//! threshold, so the config only states what the deployment decides: window and hop, sync
-//! tolerances, which novelty score to threshold (and optionally a threshold override), the
-//! pseudo-class clusterer and the output frame id.
+//! Every config file of owas (runtime, training, synthetic data) is read by one loader,
+//! [`load`]: the YAML becomes a value tree, `--set KEY=VALUE` overrides ([`Override`]) are
+//! written onto that tree, the type's own preparation runs ([`Loadable::prepare`]), and the
+//! tree is deserialised and checked ([`Loadable::check`]). Overrides go onto the tree rather
+//! than onto the typed struct so that they are checked exactly like the file's own keys:
+//! unknown keys and values of the wrong type are errors naming the file and the key path.
 //!
-//! Unknown keys are errors, reported with the file, the key path and the line.
+//! In the runtime config every key is optional. A model file carries its own layout, classes
+//! and calibrated novelty threshold, so the config only states what the deployment decides:
+//! window and hop, sync tolerances, which novelty score to threshold (and optionally a
+//! threshold override), the pseudo-class clusterer and the output frame id.
 
+use std::fmt;
 use std::path::{Path, PathBuf};
+use std::str::FromStr;
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
+use serde_norway::Value;
 
 use crate::checkpoint::ModelMeta;
 use crate::error::{Error, Result};
@@ -18,6 +27,194 @@ use crate::layout::Layout;
 use crate::metrics::ClassSets;
 use crate::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
 use crate::stream::PipelineConfig;
+
+/// A config type that [`load`] can read.
+pub trait Loadable: DeserializeOwned {
+    /// Adjusts the value tree (file plus overrides) before it is deserialised, for defaults
+    /// that serde attributes cannot express, e.g. ones that depend on another key. The error
+    /// text is prefixed with the config's origin.
+    fn prepare(_tree: &mut Value) -> std::result::Result<(), String> {
+        Ok(())
+    }
+
+    /// Checks the deserialised values for consistency.
+    fn check(&self) -> Result<()>;
+}
+
+/// One override of a config key: a dotted key path (`pipeline.hop`; a number indexes a list
+/// the file holds, `data.train.0`) and a YAML value, written as `KEY=VALUE` on the command line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    key: String,
+    value: Value,
+}
+
+impl Override {
+    /// An override of `key` with a typed value, for command-line flags that are shorthands of
+    /// `--set`.
+    pub fn new(key: &str, value: impl Serialize) -> Result<Self> {
+        check_key(key)?;
+        let value = serde_norway::to_value(value)
+            .map_err(|e| Error::Config(format!("--set {key}: {e}")))?;
+        Ok(Override {
+            key: key.to_string(),
+            value,
+        })
+    }
+
+    /// The dotted key path.
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// The value written at the key.
+    pub fn value(&self) -> &Value {
+        &self.value
+    }
+
+    /// Writes the value into `tree`, creating the mappings on the way.
+    fn apply(&self, tree: &mut Value) -> std::result::Result<(), String> {
+        let mut node = tree;
+        for (i, seg) in self.key.split('.').enumerate() {
+            if node.is_null() {
+                *node = Value::Mapping(Default::default());
+            }
+            node = child(node, seg).map_err(|what| {
+                let parent = self.key.split('.').take(i).collect::<Vec<_>>().join(".");
+                format!("`{parent}` is {what}")
+            })?;
+        }
+        *node = self.value.clone();
+        Ok(())
+    }
+}
+
+/// The entry `seg` of a mapping (created as null when missing) or of a list (`seg` an index;
+/// one past the end appends); the error says what `node` is instead.
+fn child<'a>(node: &'a mut Value, seg: &str) -> std::result::Result<&'a mut Value, String> {
+    match node {
+        Value::Mapping(m) => Ok(m
+            .entry(Value::String(seg.to_string()))
+            .or_insert(Value::Null)),
+        Value::Sequence(list) => {
+            let len = list.len();
+            match seg.parse::<usize>() {
+                Ok(idx) if idx <= len => {
+                    if idx == len {
+                        list.push(Value::Null);
+                    }
+                    Ok(&mut list[idx])
+                }
+                _ => Err(format!(
+                    "a list of {len}; `{seg}` is not an index 0..={len}"
+                )),
+            }
+        }
+        other => Err(format!(
+            "{}, not a mapping with key `{seg}`",
+            kind_of(other)
+        )),
+    }
+}
+
+impl FromStr for Override {
+    type Err = Error;
+
+    /// Parses `KEY=VALUE`; the value is YAML (`3`, `[2, 4]`, `{a: 1}`, `~`; empty is null).
+    fn from_str(s: &str) -> Result<Self> {
+        let (key, value) = s
+            .split_once('=')
+            .ok_or_else(|| Error::Config(format!("--set `{s}`: expected KEY=VALUE")))?;
+        let key = key.trim();
+        check_key(key)?;
+        let value: Value = serde_norway::from_str(value)
+            .map_err(|e| Error::Config(format!("--set {key}: the value is not YAML: {e}")))?;
+        Ok(Override {
+            key: key.to_string(),
+            value,
+        })
+    }
+}
+
+impl fmt::Display for Override {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let v = serde_norway::to_string(&self.value).unwrap_or_default();
+        write!(f, "{}={}", self.key, v.trim_end())
+    }
+}
+
+fn check_key(key: &str) -> Result<()> {
+    if key.is_empty() || key.split('.').any(str::is_empty) {
+        return Err(Error::Config(format!(
+            "--set `{key}`: a key is names joined by dots, e.g. pipeline.hop"
+        )));
+    }
+    Ok(())
+}
+
+fn kind_of(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Sequence(_) => "a list",
+        Value::Mapping(_) => "a mapping",
+        Value::Tagged(_) => "a tagged value",
+    }
+}
+
+/// Reads the config at `path` (none: every key takes its default), applies `sets` in order,
+/// then prepares, deserialises and checks it. Errors name the file and the key.
+pub fn load<T: Loadable>(path: Option<&Path>, sets: &[Override]) -> Result<T> {
+    match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
+            load_str(&text, &p.display().to_string(), sets)
+        }
+        None => load_str("", "the built-in defaults", sets),
+    }
+}
+
+/// [`load`] from YAML text; `origin` names it in errors.
+pub fn load_str<T: Loadable>(text: &str, origin: &str, sets: &[Override]) -> Result<T> {
+    let bad = |e: String| Error::Config(format!("{origin}: {e}"));
+    let mut tree: Value = serde_norway::from_str(text).map_err(|e| bad(e.to_string()))?;
+    match &tree {
+        Value::Null => tree = Value::Mapping(Default::default()),
+        Value::Mapping(_) => {}
+        other => {
+            return Err(bad(format!(
+                "expected a mapping of keys, found {}",
+                kind_of(other)
+            )))
+        }
+    }
+    for s in sets {
+        s.apply(&mut tree)
+            .map_err(|e| bad(format!("--set {}: {e}", s.key)))?;
+    }
+    T::prepare(&mut tree).map_err(bad)?;
+    let cfg: T = serde_path_to_error::deserialize(tree).map_err(|e| {
+        let path = e.path().to_string();
+        // An error below a key that an override wrote is the override's doing.
+        let culprit = sets.iter().rev().find(|s| {
+            let k = s.key.as_str();
+            path == k || path.starts_with(&format!("{k}.")) || k.starts_with(&format!("{path}."))
+        });
+        let msg = e.into_inner().to_string();
+        match culprit {
+            Some(s) => bad(format!("--set {s}: {path}: {msg}")),
+            None if path == "." => bad(msg),
+            None => bad(format!("{path}: {msg}")),
+        }
+    })?;
+    cfg.check().map_err(|e| match e {
+        Error::Config(m) => bad(m),
+        other => bad(other.to_string()),
+    })?;
+    Ok(cfg)
+}
 
 /// Novelty decision settings.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -88,26 +285,14 @@ impl Default for RuntimeConfig {
 }
 
 impl RuntimeConfig {
-    /// Reads and validates a YAML config file; errors name the file, the key and the line.
+    /// Reads and validates a YAML config file ([`load`] without overrides).
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        Self::from_yaml(&text, &path.display().to_string())
+        load(Some(path), &[])
     }
 
     /// Parses and validates YAML text; `origin` names it in errors.
     pub fn from_yaml(text: &str, origin: &str) -> Result<Self> {
-        let bad = |e: String| Error::Config(format!("{origin}: {e}"));
-        let mut value: serde_norway::Value =
-            serde_norway::from_str(text).map_err(|e| bad(e.to_string()))?;
-        if value.is_null() {
-            value = serde_norway::Value::Mapping(Default::default());
-        }
-        if let Some(cluster) = value.get_mut("cluster") {
-            prepare_cluster(cluster).map_err(bad)?;
-        }
-        let cfg: RuntimeConfig = serde_norway::from_value(value).map_err(|e| bad(e.to_string()))?;
-        cfg.validate().map_err(|e| bad(e.to_string()))?;
-        Ok(cfg)
+        load_str(text, origin, &[])
     }
 
     /// Checks the values for consistency.
@@ -209,47 +394,182 @@ pub fn class_sets(layout: &Layout, meta: &ModelMeta) -> Result<ClassSets> {
     Ok(ClassSets { known, novel })
 }
 
-/// `ClusterConfig` accepts unknown keys and defaults a missing `m` to its own default; here an
-/// unknown key is an error and a missing `m` means "the model's novel classes" (0). The known
-/// keys are read off a serialised default, so fields added later are accepted automatically.
-fn prepare_cluster(v: &mut serde_norway::Value) -> std::result::Result<(), String> {
-    if v.is_null() {
-        *v = serde_norway::Value::Mapping(Default::default());
+impl Loadable for RuntimeConfig {
+    fn prepare(tree: &mut Value) -> std::result::Result<(), String> {
+        if let Some(cluster) = tree.get_mut("cluster") {
+            prepare_cluster(cluster);
+        }
+        Ok(())
     }
-    let known = serde_norway::to_value(ClusterConfig::default()).map_err(|e| e.to_string())?;
-    let known: Vec<String> = known
-        .as_mapping()
-        .map(|m| {
-            m.keys()
-                .filter_map(|k| k.as_str().map(str::to_string))
-                .collect()
-        })
-        .unwrap_or_default();
-    let Some(map) = v.as_mapping_mut() else {
-        return Err("cluster: expected a mapping".into());
-    };
-    for k in map.keys() {
-        let name = k.as_str().unwrap_or("<non-string key>");
-        if !known.iter().any(|n| n == name) {
-            return Err(format!(
-                "cluster: unknown field `{name}`, expected one of {}",
-                known
-                    .iter()
-                    .map(|n| format!("`{n}`"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ));
+
+    fn check(&self) -> Result<()> {
+        self.validate()
+    }
+}
+
+impl Loadable for crate::train::TrainConfig {
+    fn check(&self) -> Result<()> {
+        self.validate()
+    }
+}
+
+/// A missing `cluster.m` means "the model's novel classes" (0), not `ClusterConfig`'s own
+/// default, which serves callers that state the clusterer in code.
+fn prepare_cluster(v: &mut Value) {
+    if v.is_null() {
+        *v = Value::Mapping(Default::default());
+    }
+    if let Value::Mapping(map) = v {
+        if !map.contains_key("m") {
+            map.insert("m".into(), 0u64.into());
         }
     }
-    if !map.contains_key("m") {
-        map.insert("m".into(), 0u64.into());
-    }
-    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn sets(s: &[&str]) -> Vec<Override> {
+        s.iter().map(|s| s.parse().unwrap()).collect()
+    }
+
+    #[test]
+    fn set_writes_nested_keys_over_the_file() {
+        let c: RuntimeConfig = load_str(
+            "pipeline:\n  window: 32\n  hop: 16\n",
+            "f.yaml",
+            &sets(&[
+                "pipeline.hop=8",
+                "pipeline.sync.slop_ns=5",
+                "novelty.threshold=0.25",
+            ]),
+        )
+        .unwrap();
+        assert_eq!((c.pipeline.window, c.pipeline.hop), (32, 8));
+        assert_eq!(c.pipeline.sync.slop_ns, 5);
+        assert_eq!(c.novelty.threshold, Some(0.25));
+        // A later override of the same key wins; `~` is null.
+        let c: RuntimeConfig = load_str(
+            "novelty: {threshold: 1}\n",
+            "f.yaml",
+            &sets(&["novelty.threshold=~"]),
+        )
+        .unwrap();
+        assert_eq!(c.novelty.threshold, None);
+        let c: RuntimeConfig = load_str("", "t", &sets(&["frame_id=a", "frame_id=b"])).unwrap();
+        assert_eq!(c.frame_id, "b");
+    }
+
+    #[test]
+    fn set_takes_lists_and_list_indices() {
+        let text = "layout: h2o\nsubjects: 5\nscale: [0.9, 1.1]\nleft_handed: [3]\n";
+        let c: crate::data::synth::SynthConfig = load_str(
+            text,
+            "s.yaml",
+            &sets(&["noise_mm=[2, 4]", "left_handed=[]"]),
+        )
+        .unwrap();
+        assert_eq!(c.noise_mm, [2.0, 4.0]);
+        assert!(c.left_handed.is_empty());
+        // The rest still comes from the file's layout defaults.
+        assert_eq!(c.camera_motion, 1.0);
+        // A number indexes a list of the file; one past its end appends.
+        let c: crate::data::synth::SynthConfig =
+            load_str(text, "t", &sets(&["scale.1=1.5", "left_handed.1=2"])).unwrap();
+        assert_eq!(c.scale, [0.9, 1.5]);
+        assert_eq!(c.left_handed, vec![3, 2]);
+        let e = load_str::<crate::data::synth::SynthConfig>(text, "t", &sets(&["scale.5=1"]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("scale") && e.contains("list of 2"), "{e}");
+    }
+
+    #[test]
+    fn set_of_an_unknown_key_names_key_and_file() {
+        let file = "pipeline:\n  window: 32\n";
+        for key in [
+            "pipeline.windw",
+            "framid",
+            "cluster.mm",
+            "pipeline.sync.slopp_ns",
+        ] {
+            let e = load_str::<RuntimeConfig>(file, "f.yaml", &sets(&[&format!("{key}=3")]))
+                .unwrap_err()
+                .to_string();
+            let last = key.rsplit('.').next().unwrap();
+            assert!(
+                e.contains("f.yaml") && e.contains(&format!("`{last}`")),
+                "{e}"
+            );
+            assert!(e.contains(&format!("--set {key}")), "{e}");
+        }
+        // A key below a scalar is refused before deserialising.
+        let e = load_str::<RuntimeConfig>(file, "f.yaml", &sets(&["pipeline.window.x=1"]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("f.yaml") && e.contains("`pipeline.window` is a number"),
+            "{e}"
+        );
+        // An unknown key of the file itself is not blamed on an override.
+        let e = load_str::<RuntimeConfig>(
+            "pipeline:\n  windw: 3\n",
+            "g.yaml",
+            &sets(&["pipeline.hop=8"]),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("g.yaml") && e.contains("windw") && !e.contains("--set"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn set_of_a_bad_value_names_key_and_file() {
+        let e = load_str::<RuntimeConfig>("", "f.yaml", &sets(&["pipeline.hop=fast"]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("f.yaml") && e.contains("pipeline.hop"), "{e}");
+        assert!(e.contains("invalid type"), "{e}");
+        // Values that deserialise but fail the checks are named by the checks.
+        let e = load_str::<RuntimeConfig>("", "f.yaml", &sets(&["pipeline.hop=0"]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("f.yaml") && e.contains("hop"), "{e}");
+        // Not YAML, or not KEY=VALUE at all.
+        let e = "a.b=[1".parse::<Override>().unwrap_err().to_string();
+        assert!(e.contains("a.b") && e.contains("not YAML"), "{e}");
+        assert!("novalue".parse::<Override>().is_err());
+        assert!("a..b=1".parse::<Override>().is_err());
+        assert!("=1".parse::<Override>().is_err());
+    }
+
+    #[test]
+    fn typed_overrides_and_display() {
+        let o = Override::new("model", Path::new("m.safetensors")).unwrap();
+        assert_eq!(o.to_string(), "model=m.safetensors");
+        let c: RuntimeConfig = load(None, &[o]).unwrap();
+        assert_eq!(c.model.as_deref(), Some(Path::new("m.safetensors")));
+        let o: Override = "pipeline.hop = 4".parse().unwrap();
+        assert_eq!(
+            (o.key(), o.to_string().as_str()),
+            ("pipeline.hop", "pipeline.hop=4")
+        );
+    }
+
+    #[test]
+    fn a_missing_file_is_named() {
+        let e = load::<RuntimeConfig>(Some(Path::new("/nonexistent/x.yaml")), &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("/nonexistent/x.yaml"), "{e}");
+        let e = load_str::<RuntimeConfig>("[1, 2]", "l.yaml", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("l.yaml") && e.contains("mapping"), "{e}");
+    }
 
     #[test]
     fn empty_text_gives_defaults() {

@@ -468,7 +468,7 @@ pub fn hungarian_accuracy(clusters: &[usize], truth: &[usize]) -> (f64, Vec<(usi
 
 /// Settings of the pseudo-class clustering.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ClusterConfig {
     /// Number of pseudo-classes M (the number of novel classes in the paper's protocol).
     pub m: usize,

@@ -198,14 +198,9 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// Reads and checks a YAML config.
+    /// Reads and checks a YAML config ([`crate::config::load`] without overrides).
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let cfg: TrainConfig = serde_norway::from_str(&text)
-            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
-        cfg.validate()
-            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
-        Ok(cfg)
+        crate::config::load(Some(path), &[])
     }
 
     /// Consistency checks with messages that name the field.

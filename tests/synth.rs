@@ -3,7 +3,9 @@
 //! (classes differ in motion, yet a per-frame centroid on raw coordinates is far from right).
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
 
+use owas::config::{load, load_str};
 use owas::data::baseline;
 use owas::data::synth::{self, Hand, SynthConfig};
 use owas::data::{Split, Take};
@@ -518,22 +520,73 @@ fn h2o_frame_centroid_is_far_from_perfect() {
 
 #[test]
 fn yaml_config_overlays_layout_defaults_and_rejects_unknown_keys() {
-    let c = SynthConfig::from_yaml("layout: h2o\nseed: 3\n", "bimacs").unwrap();
+    let yaml = |text: &str| load_str::<SynthConfig>(text, "synth.yaml", &[]);
+    let c = yaml("layout: h2o\nseed: 3\n").unwrap();
     assert_eq!(c.seed, 3);
     assert_eq!(c.subjects, SynthConfig::for_layout("h2o").unwrap().subjects);
-    assert!(SynthConfig::from_yaml("nosie_mm: [1, 2]\n", "bimacs").is_err());
-    assert!(SynthConfig::from_yaml("test_subject: 9\n", "bimacs").is_err());
-    assert!(SynthConfig::from_yaml("tasks: [juggling]\n", "bimacs").is_err());
+    assert_eq!(
+        yaml("").unwrap(),
+        SynthConfig::for_layout("bimacs").unwrap()
+    );
+    assert!(yaml("nosie_mm: [1, 2]\n").is_err());
+    assert!(yaml("test_subject: 9\n").is_err());
+    assert!(yaml("tasks: [juggling]\n").is_err());
     // The shipped config files parse and equal the documented defaults.
     for layout in ["bimacs", "h2o"] {
         let path = format!("{}/config/synth_{layout}.yaml", env!("CARGO_MANIFEST_DIR"));
-        let text = std::fs::read_to_string(&path).unwrap();
         assert_eq!(
-            SynthConfig::from_yaml(&text, layout).unwrap(),
+            load::<SynthConfig>(Some(Path::new(&path)), &[]).unwrap(),
             SynthConfig::for_layout(layout).unwrap(),
             "{path}"
         );
     }
+}
+
+#[test]
+fn cli_set_overrides_the_config_and_names_unknown_keys() {
+    let owas = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
+            .arg("synth")
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let config = format!("{}/config/synth_h2o.yaml", env!("CARGO_MANIFEST_DIR"));
+    let o = owas(&[
+        "--config",
+        &config,
+        "--seed",
+        "5",
+        "--set",
+        "noise_mm=[2, 4]",
+        "--set",
+        "seed=11",
+        "--print-config",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let printed = String::from_utf8_lossy(&o.stdout);
+    let c = load_str::<SynthConfig>(&printed, "printed", &[]).unwrap();
+    // `--set` comes after the shorthand `--seed`, so it wins; other keys stay the file's.
+    let mut want = SynthConfig::for_layout("h2o").unwrap();
+    want.seed = 11;
+    want.noise_mm = [2.0, 4.0];
+    assert_eq!(c, want);
+
+    let o = owas(&[
+        "--config",
+        &config,
+        "--set",
+        "nosie_mm=[1, 2]",
+        "--print-config",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("synth_h2o.yaml")
+            && err.contains("--set nosie_mm")
+            && err.contains("`nosie_mm`"),
+        "{err}"
+    );
 }
 
 #[test]

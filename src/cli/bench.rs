@@ -92,6 +92,9 @@ pub struct TrainArgs {
     /// on the synthetic benchmark is `config/train_bimacs_small.yaml`).
     #[arg(long)]
     pub epoch_config: Option<std::path::PathBuf>,
+    /// Overrides of the epoch's training config.
+    #[command(flatten)]
+    pub sets: super::SetArgs,
     /// Run at most this many batches of that epoch and extrapolate to the whole epoch.
     #[arg(long)]
     pub epoch_batches: Option<usize>,
@@ -504,7 +507,8 @@ fn train_bench(
     }
     report.push(row);
     if let Some(path) = &ta.epoch_config {
-        let cfg = crate::train::TrainConfig::from_file(path)?;
+        let cfg: crate::train::TrainConfig =
+            ta.sets.load(Some(path), super::Shorthands::default())?;
         eprintln!("training epoch of {}", path.display());
         let e = crate::train::time_epoch(&cfg, &candle_core::Device::Cpu, ta.epoch_batches)?;
         println!(
@@ -601,6 +605,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     runs: 3,
                     epoch_config: None,
                     epoch_batches: None,
+                    sets: Default::default(),
                 },
                 &mut torch,
                 &mut report,

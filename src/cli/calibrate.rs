@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
+use super::{SetArgs, Shorthands};
 use crate::bag::BagReader;
 use crate::config::RuntimeConfig;
 use crate::data::Split;
@@ -29,6 +30,8 @@ pub struct Args {
     /// are measured; defaults apply without it.
     #[arg(long, short)]
     pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub sets: SetArgs,
     /// Output model file (default: overwrite --model).
     #[arg(long, short)]
     pub out: Option<PathBuf>,
@@ -54,10 +57,9 @@ fn parse_score(s: &str) -> Result<ScoreKind, String> {
 
 /// Runs `owas calibrate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cfg = match &args.config {
-        Some(p) => RuntimeConfig::from_file(p)?,
-        None => RuntimeConfig::default(),
-    };
+    let cfg: RuntimeConfig = args
+        .sets
+        .load(args.config.as_deref(), Shorthands::default())?;
     let train = find_bags(&args.data)?;
     let val = find_bags(&args.val)?;
     if train.is_empty() || val.is_empty() {

@@ -12,6 +12,7 @@
 
 use std::path::PathBuf;
 
+use super::{SetArgs, Shorthands};
 use crate::config::RuntimeConfig;
 use crate::metrics::TABLE_HEADER;
 use crate::replay::{replay_bags, test_bags, ReplayOptions, Runtime};
@@ -21,7 +22,7 @@ use crate::train::find_bags;
 /// Arguments of `owas eval`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Model file (overrides `model:` of the config).
+    /// Model file (shorthand for `--set model=PATH`).
     #[arg(long, short)]
     pub model: Option<PathBuf>,
     /// Folder of bags (searched recursively); its test-split takes are evaluated.
@@ -30,19 +31,21 @@ pub struct Args {
     /// Runtime config (YAML); defaults apply without it.
     #[arg(long, short)]
     pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub sets: SetArgs,
     /// Folder for report.json, report.md and plots/.
     #[arg(long, short, default_value = "eval_out")]
     pub out: PathBuf,
     /// Evaluate every bag, not only the test split.
     #[arg(long)]
     pub all: bool,
-    /// Override the pipeline window (frames).
+    /// Pipeline window in frames (shorthand for `--set pipeline.window=N`).
     #[arg(long)]
     pub window: Option<usize>,
-    /// Override the pipeline hop (frames between inferences).
+    /// Pipeline hop, frames between inferences (shorthand for `--set pipeline.hop=N`).
     #[arg(long)]
     pub hop: Option<usize>,
-    /// Override the novelty threshold.
+    /// Novelty threshold (shorthand for `--set novelty.threshold=X`).
     #[arg(long)]
     pub threshold: Option<f32>,
     /// Do not draw plots.
@@ -56,21 +59,13 @@ pub struct Args {
 
 /// Runs `owas eval`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let mut cfg = match &args.config {
-        Some(p) => RuntimeConfig::from_file(p)?,
-        None => RuntimeConfig::default(),
-    };
-    if let Some(w) = args.window {
-        cfg.pipeline.window = w;
-    }
-    if let Some(h) = args.hop {
-        cfg.pipeline.hop = h;
-    }
-    if let Some(t) = args.threshold {
-        cfg.novelty.threshold = Some(t);
-    }
-    cfg.validate()?;
-    let rt = Runtime::load(&cfg, args.model.as_deref())?;
+    let flags = Shorthands::default()
+        .flag("model", args.model.as_ref())?
+        .flag("pipeline.window", args.window)?
+        .flag("pipeline.hop", args.hop)?
+        .flag("novelty.threshold", args.threshold)?;
+    let cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
+    let rt = Runtime::load(&cfg, None)?;
     let all = find_bags(std::slice::from_ref(&args.data))?;
     let bags = if args.all {
         all.clone()

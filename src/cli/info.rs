@@ -13,6 +13,9 @@ use crate::train::TrainConfig;
 pub struct Args {
     /// A model file (`*.safetensors`) or a training config (`*.yaml`).
     pub path: PathBuf,
+    /// Overrides of a training config (e.g. `--set model.encoder_widths=[32,32,64]`).
+    #[command(flatten)]
+    pub sets: super::SetArgs,
 }
 
 fn summary(cfg: &Config) -> anyhow::Result<()> {
@@ -49,11 +52,16 @@ fn summary(cfg: &Config) -> anyhow::Result<()> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let ext = args.path.extension().and_then(|e| e.to_str()).unwrap_or("");
     if ext == "yaml" || ext == "yml" {
-        let cfg = TrainConfig::from_file(&args.path)?;
+        let cfg: TrainConfig = args
+            .sets
+            .load(Some(&args.path), super::Shorthands::default())?;
         println!("training config {}", args.path.display());
         summary(&cfg.model_config()?)?;
         println!("novel classes: {}", cfg.novel_classes()?.join(", "));
         return Ok(());
+    }
+    if !args.sets.set.is_empty() {
+        anyhow::bail!("--set applies to a training config, not to a model file");
     }
     let meta = checkpoint::read_meta(&args.path)?;
     println!("model file {}", args.path.display());

@@ -11,7 +11,11 @@ pub mod replay;
 pub mod synth;
 pub mod train;
 
+use std::path::Path;
+
 use clap::{Parser, Subcommand};
+
+use crate::config::{Loadable, Override};
 
 /// Open-world action segmentation for robots (EPGCN).
 #[derive(Debug, Parser)]
@@ -59,5 +63,54 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Node(a) => node::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Bag(a) => bag::run(a),
+    }
+}
+
+/// `--set KEY=VALUE`, flattened into every command that reads a config file.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct SetArgs {
+    /// Override a config key: a dotted key (`pipeline.hop=8`, `data.train.0=bags/train`) and
+    /// a YAML value (`noise_mm=[2,4]`, `novelty.threshold=~`). Repeatable; applied in order,
+    /// after the config file and the command's dedicated flags, so a later one wins.
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_override)]
+    pub set: Vec<Override>,
+}
+
+fn parse_override(s: &str) -> Result<Override, String> {
+    s.parse().map_err(|e| match e {
+        crate::Error::Config(m) => m,
+        other => other.to_string(),
+    })
+}
+
+impl SetArgs {
+    /// Loads the config at `path` (none: the defaults) with the command's dedicated flags
+    /// (`shorthands`, each the same as a `--set`) and then the `--set` overrides applied.
+    pub(crate) fn load<T: Loadable>(
+        &self,
+        path: Option<&Path>,
+        shorthands: Shorthands,
+    ) -> anyhow::Result<T> {
+        let mut sets = shorthands.0;
+        sets.extend(self.set.iter().cloned());
+        Ok(crate::config::load(path, &sets)?)
+    }
+}
+
+/// The dedicated flags of a command that were given, as the overrides they stand for.
+#[derive(Debug, Default)]
+pub(crate) struct Shorthands(Vec<Override>);
+
+impl Shorthands {
+    /// Adds `key=value` when the flag was given.
+    pub(crate) fn flag<V: serde::Serialize>(
+        mut self,
+        key: &str,
+        value: Option<V>,
+    ) -> anyhow::Result<Self> {
+        if let Some(v) = value {
+            self.0.push(Override::new(key, v)?);
+        }
+        Ok(self)
     }
 }

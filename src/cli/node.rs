@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
+use super::{SetArgs, Shorthands};
 use crate::config::RuntimeConfig;
 use crate::replay::Runtime;
 
@@ -15,19 +16,21 @@ pub struct Args {
     /// Runtime config (YAML, e.g. config/bimacs.yaml); its `node:` section configures the node.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Model file (overrides `model:` in the config).
+    #[command(flatten)]
+    pub sets: SetArgs,
+    /// Model file (shorthand for `--set model=PATH`).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Node name (overrides `node.name`).
+    /// Node name (shorthand for `--set node.name=NAME`).
     #[arg(long)]
     pub name: Option<String>,
-    /// Node namespace (overrides `node.namespace`).
+    /// Node namespace (shorthand for `--set node.namespace=NS`).
     #[arg(long)]
     pub namespace: Option<String>,
     /// Topic remap `from:=to` (repeatable; added to `node.remap`).
     #[arg(long = "remap", value_name = "FROM:=TO")]
     pub remap: Vec<String>,
-    /// DDS domain (overrides `node.domain_id` and ROS_DOMAIN_ID).
+    /// DDS domain, before ROS_DOMAIN_ID (shorthand for `--set node.domain_id=N`).
     #[arg(long)]
     pub domain_id: Option<u16>,
     /// Print the effective node config as YAML and exit.
@@ -37,20 +40,13 @@ pub struct Args {
 
 /// The runtime config with the command line applied.
 pub fn effective_config(args: &Args) -> anyhow::Result<RuntimeConfig> {
-    let mut cfg = match &args.config {
-        Some(p) => RuntimeConfig::from_file(p)?,
-        None => RuntimeConfig::default(),
-    };
+    let flags = Shorthands::default()
+        .flag("model", args.model.as_ref())?
+        .flag("node.name", args.name.as_ref())?
+        .flag("node.namespace", args.namespace.as_ref())?
+        .flag("node.domain_id", args.domain_id)?;
+    let mut cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
     let n = &mut cfg.node;
-    if let Some(name) = &args.name {
-        n.name = name.clone();
-    }
-    if let Some(ns) = &args.namespace {
-        n.namespace = ns.clone();
-    }
-    if let Some(d) = args.domain_id {
-        n.domain_id = Some(d);
-    }
     n.add_remaps(args.remap.iter().map(String::as_str))?;
     if n.frame_id.is_empty() {
         n.frame_id = cfg.frame_id.clone();
@@ -66,7 +62,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         print!("{}", serde_norway::to_string(&cfg.node)?);
         return Ok(());
     }
-    let rt = Runtime::load(&cfg, args.model.as_deref())?;
+    let rt = Runtime::load(&cfg, None)?;
     let pipeline = rt.pipeline()?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {

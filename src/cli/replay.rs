@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
+use super::{SetArgs, Shorthands};
 use crate::config::RuntimeConfig;
 use crate::replay::{replay_bags, ReplayOptions, Runtime};
 use crate::report;
@@ -16,12 +17,14 @@ pub struct Args {
     /// Bags, or folders searched recursively for `*.mcap`, replayed in sorted order.
     #[arg(required = true, value_name = "BAG_OR_DIR")]
     pub inputs: Vec<PathBuf>,
-    /// Model file (overrides `model:` of the config).
+    /// Model file (shorthand for `--set model=PATH`).
     #[arg(long, short)]
     pub model: Option<PathBuf>,
     /// Runtime config (YAML, see config/bimacs.yaml); defaults apply without it.
     #[arg(long, short)]
     pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub sets: SetArgs,
     /// Output folder: one output bag per input (inputs copied, plus /owas/actions and
     /// /owas/segments), report.json, report.md and plots/.
     #[arg(long, short, default_value = "replay_out")]
@@ -29,7 +32,8 @@ pub struct Args {
     /// Also write one CSV row per frame to this file.
     #[arg(long, value_name = "frames.csv")]
     pub export_frames: Option<PathBuf>,
-    /// Override the novelty threshold (novel iff score > threshold).
+    /// Novelty threshold, novel iff score > threshold (shorthand for
+    /// `--set novelty.threshold=X`).
     #[arg(long)]
     pub threshold: Option<f32>,
     /// Do not draw plots (the report is still written).
@@ -53,14 +57,11 @@ pub struct Args {
 
 /// Runs `owas replay`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let mut cfg = match &args.config {
-        Some(p) => RuntimeConfig::from_file(p)?,
-        None => RuntimeConfig::default(),
-    };
-    if let Some(t) = args.threshold {
-        cfg.novelty.threshold = Some(t);
-    }
-    let rt = Runtime::load(&cfg, args.model.as_deref())?;
+    let flags = Shorthands::default()
+        .flag("model", args.model.as_ref())?
+        .flag("novelty.threshold", args.threshold)?;
+    let cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
+    let rt = Runtime::load(&cfg, None)?;
     let bags = find_bags(&args.inputs)?;
     if bags.is_empty() {
         anyhow::bail!("no *.mcap bags in {:?}", args.inputs);

@@ -8,6 +8,7 @@ use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
+use super::{SetArgs, Shorthands};
 use crate::data::baseline::{self, BaselineReport};
 use crate::data::synth::{self, SynthConfig};
 use crate::layout::Layout;
@@ -15,30 +16,31 @@ use crate::layout::Layout;
 /// Arguments of `owas synth`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Layout to generate.
-    #[arg(long, default_value = "bimacs")]
-    pub layout: String,
+    /// Layout to generate (shorthand for `--set layout=NAME`); default: the config's, else
+    /// bimacs. Keys that the config and the overrides leave out take this layout's defaults.
+    #[arg(long)]
+    pub layout: Option<String>,
     /// Output folder: `<split>/<take>.mcap` and `manifest.json` are written there.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// YAML config (see `config/synth_<layout>.yaml`); missing keys take the layout defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Master seed (overrides the config).
+    /// Master seed (shorthand for `--set seed=N`).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Number of subjects.
+    /// Number of subjects (shorthand for `--set subjects=N`).
     #[arg(long)]
     pub subjects: Option<usize>,
-    /// Recordings per task and subject.
+    /// Recordings per task and subject (shorthand for `--set takes_per_task=N`).
     #[arg(long)]
     pub takes_per_task: Option<usize>,
-    /// Comma-separated task names to generate (default: all).
+    /// Comma-separated task names to generate (default: all; shorthand for
+    /// `--set tasks=[a,b]`).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Option<Vec<String>>,
-    /// Any config key, as `key=value` (value in YAML, e.g. `noise_mm=[2,4]`); repeatable.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    #[command(flatten)]
+    pub sets: SetArgs,
     /// Replace an existing output folder's contents.
     #[arg(long)]
     pub force: bool,
@@ -62,7 +64,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         generate_to(&cfg, out, args.force)?;
     }
     match (&args.baseline, &args.out) {
-        (Some(Some(dir)), _) => run_baseline(dir, &args.layout)?,
+        (Some(Some(dir)), _) => run_baseline(dir, &cfg.layout)?,
         (Some(None), Some(out)) => run_baseline(out, &cfg.layout)?,
         (Some(None), None) => bail!("--baseline needs a folder (or --out)"),
         (None, None) => bail!("nothing to do: give --out DIR (and/or --baseline DIR)"),
@@ -72,52 +74,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn effective_config(args: &Args) -> anyhow::Result<SynthConfig> {
-    let text = match &args.config {
-        Some(p) => {
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
-        }
-        None => String::new(),
-    };
-    let mut value: serde_norway::Value = if text.trim().is_empty() {
-        serde_norway::Value::Mapping(Default::default())
-    } else {
-        serde_norway::from_str(&text).context("config is not YAML")?
-    };
-    let map = value
-        .as_mapping_mut()
-        .context("config must be a YAML mapping")?;
-    if args.config.is_none() || !map.contains_key("layout") {
-        map.insert("layout".into(), args.layout.clone().into());
-    } else if map.get("layout").and_then(|v| v.as_str()) != Some(args.layout.as_str())
-        && args.layout != "bimacs"
-    {
-        bail!("--layout {} contradicts the config's layout", args.layout);
-    }
-    let mut put = |k: &str, v: serde_norway::Value| {
-        map.insert(k.into(), v);
-    };
-    if let Some(s) = args.seed {
-        put("seed", s.into());
-    }
-    if let Some(s) = args.subjects {
-        put("subjects", (s as u64).into());
-    }
-    if let Some(s) = args.takes_per_task {
-        put("takes_per_task", (s as u64).into());
-    }
-    if let Some(t) = &args.tasks {
-        put("tasks", serde_norway::to_value(t)?);
-    }
-    for kv in &args.set {
-        let (k, v) = kv
-            .split_once('=')
-            .with_context(|| format!("--set `{kv}`: expected KEY=VALUE"))?;
-        let v: serde_norway::Value = serde_norway::from_str(v)
-            .with_context(|| format!("--set `{kv}`: value is not YAML"))?;
-        put(k.trim(), v);
-    }
-    let text = serde_norway::to_string(&value)?;
-    Ok(SynthConfig::from_yaml(&text, &args.layout)?)
+    let flags = Shorthands::default()
+        .flag("layout", args.layout.as_ref())?
+        .flag("seed", args.seed)?
+        .flag("subjects", args.subjects)?
+        .flag("takes_per_task", args.takes_per_task)?
+        .flag("tasks", args.tasks.as_ref())?;
+    args.sets.load(args.config.as_deref(), flags)
 }
 
 /// Generates the whole plan into `out`, with a progress bar, and writes `manifest.json`.

@@ -6,6 +6,7 @@ use anyhow::Context;
 
 use owas_train::{device_by_name, RunOptions, TrainConfig};
 
+use super::{SetArgs, Shorthands};
 use crate::train as owas_train;
 
 /// Arguments of `owas train`.
@@ -20,15 +21,17 @@ pub struct Args {
     /// Compute device: cpu, cuda or cuda:N (cuda needs a build with --features cuda).
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Override the config's output folder.
+    /// Output folder (shorthand for `--set output=DIR`).
     #[arg(long)]
     pub output: Option<PathBuf>,
-    /// Override the number of epochs.
+    /// Number of epochs (shorthand for `--set optim.epochs=N`).
     #[arg(long)]
     pub epochs: Option<usize>,
-    /// Override the seed.
+    /// Seed (shorthand for `--set seed=N`).
     #[arg(long)]
     pub seed: Option<u64>,
+    #[command(flatten)]
+    pub sets: SetArgs,
     /// Stop after this many epochs in total (resume later with --resume).
     #[arg(long)]
     pub stop_after: Option<usize>,
@@ -43,17 +46,11 @@ pub struct Args {
 
 /// Runs `owas train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let mut cfg = TrainConfig::from_file(&args.config)?;
-    if let Some(o) = args.output {
-        cfg.output = o;
-    }
-    if let Some(e) = args.epochs {
-        cfg.optim.epochs = e;
-    }
-    if let Some(s) = args.seed {
-        cfg.seed = s;
-    }
-    cfg.validate()?;
+    let flags = Shorthands::default()
+        .flag("output", args.output.as_ref())?
+        .flag("optim.epochs", args.epochs)?
+        .flag("seed", args.seed)?;
+    let cfg: TrainConfig = args.sets.load(Some(&args.config), flags)?;
     let device = device_by_name(&args.device)?;
     let opts = RunOptions {
         resume: args.resume,

@@ -85,6 +85,32 @@ impl Default for SynthConfig {
     }
 }
 
+/// Missing keys take the defaults of the config's `layout` (Bimacs when it names none), so a
+/// file, or `--set layout=h2o` alone, gives a complete config; unknown keys are an error.
+impl crate::config::Loadable for SynthConfig {
+    fn prepare(tree: &mut serde_norway::Value) -> std::result::Result<(), String> {
+        let layout = match tree.get("layout") {
+            None => "bimacs",
+            Some(v) => v.as_str().ok_or("layout: expected a layout name")?,
+        };
+        let defaults = Self::for_layout(layout).map_err(|e| e.to_string())?;
+        let serde_norway::Value::Mapping(mut merged) =
+            serde_norway::to_value(defaults).map_err(|e| e.to_string())?
+        else {
+            return Err("the layout defaults are not a mapping".into());
+        };
+        if let serde_norway::Value::Mapping(m) = std::mem::take(tree) {
+            merged.extend(m);
+        }
+        *tree = serde_norway::Value::Mapping(merged);
+        Ok(())
+    }
+
+    fn check(&self) -> Result<()> {
+        self.validate()
+    }
+}
+
 /// Bimacs defaults, written out so that `Default` needs no fallible lookup.
 fn unreachable_default() -> SynthConfig {
     SynthConfig {
@@ -132,38 +158,6 @@ impl SynthConfig {
             }),
             other => Err(Error::UnknownLayout(other.to_string())),
         }
-    }
-
-    /// Parses a YAML config. Missing keys take the defaults of the file's `layout` (or of
-    /// `default_layout` when the file names none); unknown keys are an error.
-    pub fn from_yaml(text: &str, default_layout: &str) -> Result<SynthConfig> {
-        let value: serde_norway::Value = serde_norway::from_str(text)
-            .map_err(|e| Error::Config(format!("synth config is not YAML: {e}")))?;
-        let value = match value {
-            serde_norway::Value::Null => serde_norway::Value::Mapping(Default::default()),
-            v @ serde_norway::Value::Mapping(_) => v,
-            _ => return Err(Error::Config("synth config must be a mapping".into())),
-        };
-        let layout = value
-            .get("layout")
-            .and_then(|v| v.as_str())
-            .unwrap_or(default_layout)
-            .to_string();
-        let defaults = serde_norway::to_value(Self::for_layout(&layout)?)
-            .map_err(|e| Error::Config(e.to_string()))?;
-        let mut merged = match defaults {
-            serde_norway::Value::Mapping(m) => m,
-            _ => return Err(Error::Config("defaults are not a mapping".into())),
-        };
-        if let serde_norway::Value::Mapping(m) = value {
-            for (k, v) in m {
-                merged.insert(k, v);
-            }
-        }
-        let cfg: SynthConfig = serde_norway::from_value(serde_norway::Value::Mapping(merged))
-            .map_err(|e| Error::Config(format!("synth config: {e}")))?;
-        cfg.validate()?;
-        Ok(cfg)
     }
 
     /// Checks ranges and cross-field consistency.
