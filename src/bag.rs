@@ -30,6 +30,7 @@ pub use repair::{inspect, repair, BagInfo, RepairSummary, TopicInfo};
 
 use crate::data::{Split, Take};
 use crate::error::{Error, Result};
+use crate::fsutil::AtomicFile;
 use crate::msg::{
     cdr, ActionSegment, ActionSegmentation, FrameLabel, Objects, RosMessage, Skeleton,
 };
@@ -77,10 +78,13 @@ impl Default for BagWriteOptions {
 }
 
 /// Streams messages into a ROS 2 MCAP bag. Call [`BagWriter::finish`] to write the summary; a
-/// writer dropped without it leaves a bag without summary (still readable up to its last chunk).
+/// writer dropped without it leaves a bag without summary (still readable up to its last
+/// chunk), or, made by [`BagWriter::create_atomic`], no file at all.
 pub struct BagWriter {
     path: PathBuf,
     writer: mcap::Writer<BufWriter<File>>,
+    /// The temporary file that `finish` moves to `path`, for an atomic writer.
+    pending: Option<AtomicFile>,
     schemas: HashMap<&'static str, u16>,
     channels: HashMap<String, (u16, &'static str)>,
     sequences: HashMap<u16, u32>,
@@ -95,6 +99,23 @@ impl BagWriter {
     /// Creates (truncates) `path` with the given options.
     pub fn create_with(path: &Path, opts: &BagWriteOptions) -> Result<Self> {
         let file = File::create(path).map_err(|e| Error::io(path, e))?;
+        Self::over(path, file, None, opts)
+    }
+
+    /// Writes to a temporary file next to `path` that [`BagWriter::finish`] moves into place,
+    /// so that `path` only ever holds a complete bag.
+    pub fn create_atomic(path: &Path, opts: &BagWriteOptions) -> Result<Self> {
+        let pending = AtomicFile::create(path)?;
+        let file = pending.try_clone_file()?;
+        Self::over(path, file, Some(pending), opts)
+    }
+
+    fn over(
+        path: &Path,
+        file: File,
+        pending: Option<AtomicFile>,
+        opts: &BagWriteOptions,
+    ) -> Result<Self> {
         let writer = mcap::WriteOptions::new()
             .profile("ros2")
             .library(concat!("owas ", env!("CARGO_PKG_VERSION")))
@@ -109,6 +130,7 @@ impl BagWriter {
         Ok(BagWriter {
             path: path.to_path_buf(),
             writer,
+            pending,
             schemas: HashMap::new(),
             channels: HashMap::new(),
             sequences: HashMap::new(),
@@ -151,6 +173,9 @@ impl BagWriter {
             .map_err(|e| bag_err(&self.path, format!("cannot finish MCAP: {e}")))?;
         let mut inner = self.writer.into_inner();
         std::io::Write::flush(&mut inner).map_err(|e| Error::io(&self.path, e))?;
+        if let Some(p) = self.pending.take() {
+            p.commit()?;
+        }
         Ok(())
     }
 
@@ -1472,7 +1497,7 @@ pub fn write_take(path: &Path, take: &Take) -> Result<()> {
 
 /// [`write_take`] with explicit writer options.
 pub fn write_take_with(path: &Path, take: &Take, opts: &BagWriteOptions) -> Result<()> {
-    let mut w = BagWriter::create_with(path, opts)?;
+    let mut w = BagWriter::create_atomic(path, opts)?;
     w.write_metadata(OWAS_METADATA, &take_metadata(take))?;
     // (stamp, topic order, index): a stable merge keeps each topic's own order.
     let mut order: Vec<(u64, u8, usize)> =

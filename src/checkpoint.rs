@@ -9,7 +9,7 @@
 //! `novelty.` prefix, described by [`ModelMeta::feature_stats`].
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -88,8 +88,7 @@ impl ModelMeta {
 }
 
 /// Writes `model` with `meta` (and optional extra tensors, named `train.*`) to `path`
-/// atomically: a temporary file in the same folder is renamed over the target, so a kill
-/// never leaves a half-written model.
+/// atomically ([`crate::fsutil`]), so a kill never leaves a half-written model.
 pub fn save(
     path: &Path,
     model: &Model,
@@ -142,27 +141,7 @@ pub fn save_with_stats(
         .collect::<Result<_>>()?;
     let bytes = safetensors::serialize(views.iter().map(|(n, t)| (n.as_str(), t)), Some(md))
         .map_err(|e| Error::Other(format!("serialising {}: {e}", path.display())))?;
-    write_atomic(path, &bytes)
-}
-
-/// Writes `bytes` to `path` through a temporary file and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let name = path
-        .file_name()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp: PathBuf = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
-    f.sync_all().map_err(|e| Error::io(&tmp, e))?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    crate::fsutil::write_atomic(path, &bytes)
 }
 
 fn not_a_model(path: &Path, reason: impl Into<String>) -> Error {
@@ -326,8 +305,8 @@ mod tests {
 
     #[test]
     fn round_trip_keeps_weights_and_meta() {
-        let dir = tempdir();
-        let p = dir.join("m.safetensors");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.safetensors");
         let m = Model::init(&tiny("bimacs"), &Device::Cpu).unwrap();
         let mut meta = ModelMeta::new(m.net.config().clone());
         meta.novel_classes = vec!["screw".into()];
@@ -366,15 +345,15 @@ mod tests {
 
     #[test]
     fn other_layout_and_non_models_are_clear_errors() {
-        let dir = tempdir();
-        let p = dir.join("m.safetensors");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.safetensors");
         let m = Model::init(&tiny("h2o"), &Device::Cpu).unwrap();
         save(&p, &m, &ModelMeta::new(m.net.config().clone()), &[]).unwrap();
         let e = load_for_layout(&p, "bimacs", &Device::Cpu).err().unwrap();
         assert!(matches!(e, Error::LayoutMismatch { .. }), "{e}");
         assert!(e.to_string().contains("h2o") && e.to_string().contains("bimacs"));
 
-        let junk = dir.join("junk.safetensors");
+        let junk = dir.path().join("junk.safetensors");
         std::fs::write(&junk, b"definitely not a model").unwrap();
         assert!(matches!(
             load(&junk, &Device::Cpu).err().unwrap(),
@@ -382,20 +361,10 @@ mod tests {
         ));
 
         // A valid safetensors file without owas metadata.
-        let plain = dir.join("plain.safetensors");
+        let plain = dir.path().join("plain.safetensors");
         let t = Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap();
         candle_core::safetensors::save(&HashMap::from([("w".to_string(), t)]), &plain).unwrap();
         let e = load(&plain, &Device::Cpu).err().unwrap();
         assert!(e.to_string().contains("not an owas model"), "{e}");
-    }
-
-    fn tempdir() -> PathBuf {
-        let d = std::env::temp_dir().join(format!(
-            "owas-ckpt-{}-{}",
-            std::process::id(),
-            rand::random::<u64>()
-        ));
-        std::fs::create_dir_all(&d).unwrap();
-        d
     }
 }

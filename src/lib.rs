@@ -11,6 +11,7 @@ pub mod cli;
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod fsutil;
 pub mod layout;
 pub mod loss;
 pub mod metrics;

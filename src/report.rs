@@ -309,7 +309,7 @@ pub fn write_json(path: &Path, report: &EvalReport) -> Result<()> {
     let mut s = serde_json::to_string_pretty(report)
         .map_err(|e| Error::Other(format!("serialising the report: {e}")))?;
     s.push('\n');
-    std::fs::write(path, s).map_err(|e| Error::io(path, e))
+    crate::fsutil::write_atomic(path, s)
 }
 
 /// Reads a `report.json` back.
@@ -614,7 +614,8 @@ pub const FRAMES_CSV_COLUMNS: [&str; 12] = [
 /// pseudo-class (−1 when known). Floats are written in their shortest exact form.
 pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> Result<()> {
     let e = |x: csv::Error| Error::Other(format!("writing {}: {x}", path.display()));
-    let mut w = csv::Writer::from_path(path).map_err(e)?;
+    let mut file = crate::fsutil::AtomicFile::create(path)?;
+    let mut w = csv::Writer::from_writer(std::io::BufWriter::new(file.file()));
     for r in results {
         for f in &r.frames {
             let truth_name = if f.truth >= 0 {
@@ -650,7 +651,9 @@ pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -
             .map_err(e)?;
         }
     }
-    w.flush().map_err(|x| Error::io(path, x))
+    w.flush().map_err(|x| Error::io(path, x))?;
+    drop(w);
+    file.commit().map(drop)
 }
 
 /// A file-name-safe version of a sequence name.
@@ -914,6 +917,6 @@ pub fn write_all(
         Vec::new()
     };
     let md: PathBuf = dir.join("report.md");
-    std::fs::write(&md, markdown(&report, &plots)).map_err(|e| Error::io(&md, e))?;
+    crate::fsutil::write_atomic(&md, markdown(&report, &plots))?;
     Ok(report)
 }

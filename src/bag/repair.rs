@@ -2,7 +2,6 @@
 //! read from a damaged one.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
@@ -10,6 +9,7 @@ use mcap::records::MessageHeader;
 
 use super::{bag_err, BagLayout, BagReader, RawMessage, Salvage};
 use crate::error::{Error, Result};
+use crate::fsutil::AtomicFile;
 
 /// One topic of a bag.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -103,7 +103,8 @@ pub struct RepairSummary {
 /// Writes every readable message of `input` (payloads as they are, with their schemas,
 /// channels, sequence numbers and times, and the metadata records) into a new bag at `output`
 /// with zstd chunks, message indexes and a full summary. The output is written under a
-/// temporary name and renamed into place when complete. Attachments are not copied.
+/// temporary name and moved into place when complete ([`AtomicFile`]). Attachments are not
+/// copied.
 pub fn repair(input: &Path, output: &Path) -> Result<RepairSummary> {
     if super::same_file(input, output) {
         return Err(Error::Input(format!(
@@ -112,13 +113,8 @@ pub fn repair(input: &Path, output: &Path) -> Result<RepairSummary> {
         )));
     }
     let mut reader = BagReader::open(input)?;
-    let name = output
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "repaired.mcap".into());
-    let tmp = output.with_file_name(format!(".{name}.partial"));
-    let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let mut guard = super::TmpGuard(Some(tmp.clone()));
+    let pending = AtomicFile::create(output)?;
+    let file = pending.try_clone_file()?;
     let profile = reader
         .layout()
         .profile
@@ -192,10 +188,9 @@ pub fn repair(input: &Path, output: &Path) -> Result<RepairSummary> {
     }
     w.finish().map_err(werr)?;
     let mut inner = w.into_inner();
-    std::io::Write::flush(&mut inner).map_err(|e| Error::io(&tmp, e))?;
+    std::io::Write::flush(&mut inner).map_err(|e| Error::io(output, e))?;
     drop(inner);
-    std::fs::rename(&tmp, output).map_err(|e| Error::io(output, e))?;
-    guard.0 = None;
+    pending.commit()?;
     Ok(RepairSummary {
         salvage: reader.salvage(),
         messages_written,

@@ -106,30 +106,25 @@ struct Torch {
     stdin: ChildStdin,
     stdout: BufReader<ChildStdout>,
     version: String,
-    _script: tempfile_path::TempScript,
-}
-
-mod tempfile_path {
-    /// A file that is removed when dropped.
-    pub struct TempScript(pub std::path::PathBuf);
-    impl Drop for TempScript {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_file(&self.0);
-        }
-    }
+    /// The script the process runs, removed when dropped.
+    _script: tempfile::NamedTempFile,
 }
 
 impl Torch {
     /// Starts the reference; `passive` sets `OMP_WAIT_POLICY=PASSIVE` for it, otherwise it runs
     /// at its own defaults (or whatever the caller's environment sets).
     fn start(python: &Path, reference: &Path, passive: bool) -> anyhow::Result<Self> {
-        let script =
-            std::env::temp_dir().join(format!("owas-torch-bench-{}.py", std::process::id()));
-        std::fs::write(&script, TORCH_SCRIPT)
-            .with_context(|| format!("writing {}", script.display()))?;
-        let guard = tempfile_path::TempScript(script.clone());
+        let mut script = tempfile::Builder::new()
+            .prefix("owas-torch-bench-")
+            .suffix(".py")
+            .tempfile()
+            .context("creating the PyTorch script")?;
+        script
+            .write_all(TORCH_SCRIPT.as_bytes())
+            .and_then(|()| script.flush())
+            .with_context(|| format!("writing {}", script.path().display()))?;
         let mut cmd = Command::new(python);
-        cmd.arg(&script)
+        cmd.arg(script.path())
             .arg(reference)
             .env("OMP_NUM_THREADS", "2")
             .stdin(Stdio::piped())
@@ -158,7 +153,7 @@ impl Torch {
             stdin,
             stdout,
             version: String::new(),
-            _script: guard,
+            _script: script,
         };
         let hello = t.read()?;
         t.version = hello["torch"].as_str().unwrap_or("?").to_string();
@@ -645,8 +640,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     head["loadavg_end"] = json!(loadavg());
     if let Some(p) = &args.json {
         head["rows"] = json!(report);
-        std::fs::write(p, serde_json::to_string_pretty(&head)?)
-            .with_context(|| format!("writing {}", p.display()))?;
+        crate::fsutil::write_atomic(p, serde_json::to_string_pretty(&head)?)?;
         println!("wrote {}", p.display());
     }
     Ok(())

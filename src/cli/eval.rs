@@ -14,6 +14,7 @@ use std::path::PathBuf;
 
 use super::{SetArgs, Shorthands};
 use crate::config::RuntimeConfig;
+use crate::fsutil::write_atomic;
 use crate::metrics::TABLE_HEADER;
 use crate::replay::{replay_bags, test_bags, ReplayOptions, Runtime};
 use crate::report;
@@ -94,9 +95,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let rep = if args.no_plots {
         let r = report::build(&rt, &results)?;
-        std::fs::create_dir_all(&args.out)?;
         report::write_json(&args.out.join("report.json"), &r)?;
-        std::fs::write(args.out.join("report.md"), report::markdown(&r, &[]))?;
+        write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
         r
     } else {
         report::write_all(&args.out, &rt, &results, points)?

@@ -7,6 +7,7 @@ use anyhow::Context;
 
 use super::{SetArgs, Shorthands};
 use crate::config::RuntimeConfig;
+use crate::fsutil::write_atomic;
 use crate::replay::{replay_bags, ReplayOptions, Runtime};
 use crate::report;
 use crate::train::find_bags;
@@ -81,9 +82,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let rep = if args.no_plots {
         let r = report::build(&rt, &results)?;
         report::write_json(&args.out.join("report.json"), &r)?;
-        let md = args.out.join("report.md");
-        std::fs::write(&md, report::markdown(&r, &[]))
-            .with_context(|| format!("writing {}", md.display()))?;
+        write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
         r
     } else {
         report::write_all(&args.out, &rt, &results, points)?

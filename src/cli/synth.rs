@@ -11,6 +11,7 @@ use serde_json::json;
 use super::{SetArgs, Shorthands};
 use crate::data::baseline::{self, BaselineReport};
 use crate::data::synth::{self, SynthConfig};
+use crate::fsutil::write_atomic;
 use crate::layout::Layout;
 
 /// Arguments of `owas synth`.
@@ -175,12 +176,10 @@ pub fn generate_to(cfg: &SynthConfig, out: &Path, force: bool) -> anyhow::Result
         "class_frames": class_frames,
         "takes": entries,
     });
-    std::fs::create_dir_all(out)?;
-    std::fs::write(
+    write_atomic(
         &manifest_path,
         serde_json::to_string_pretty(&manifest)? + "\n",
-    )
-    .with_context(|| format!("writing {}", manifest_path.display()))?;
+    )?;
     tracing::info!(takes = specs.len(), out = %out.display(), "synthetic data set written");
     Ok(())
 }
@@ -195,8 +194,7 @@ fn run_baseline(dir: &Path, layout_arg: &str) -> anyhow::Result<()> {
     let layout = Layout::by_name(&layout_name)?;
     let report: BaselineReport = baseline::evaluate_dir(&layout, dir)?;
     let text = serde_json::to_string_pretty(&report)? + "\n";
-    std::fs::write(dir.join("baseline.json"), &text)
-        .with_context(|| format!("writing {}", dir.join("baseline.json").display()))?;
+    write_atomic(&dir.join("baseline.json"), &text)?;
     let pct = |c: &baseline::Count| {
         if c.total == 0 {
             "n/a".to_string()
