@@ -1,8 +1,11 @@
 //! MCAP bags: take round trip, the streaming reader, the on-disk format (checked with mcap's
 //! own whole-file reader), and damage handling (truncation and corruption).
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::sync::OnceLock;
 
 use owas::bag::{self, BagMessage, BagReader, BagWriteOptions, BagWriter, Decoded};
 use owas::data::{Split, Take};
@@ -12,10 +15,11 @@ use owas::msg::{
 };
 use owas::Error;
 
+/// A path in this test binary's scratch folder, shared by its tests (files have unique names).
 fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("owas-bag-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("tmp dir");
-    dir.join(name)
+    // A static is never dropped, so the folder outlives every test.
+    static DIR: OnceLock<common::TestDir> = OnceLock::new();
+    DIR.get_or_init(|| common::tempdir("bag-test")).join(name)
 }
 
 fn t(ns: i64) -> Time {
@@ -870,12 +874,7 @@ fn repair_writes_a_valid_bag_of_the_salvaged_messages() {
 
 #[test]
 fn bag_info_and_repair_commands() {
-    let owas = |args: &[&std::ffi::OsStr]| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
-            .args(args)
-            .output()
-            .unwrap()
-    };
+    let owas = |args: &[&std::ffi::OsStr]| common::owas().args(args).output().unwrap();
     let p = tmp("cli-src.mcap");
     bag::write_take_with(&p, &sample_take(120), &small_chunks(true)).expect("write");
     let bytes = std::fs::read(&p).unwrap();

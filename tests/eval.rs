@@ -1,106 +1,28 @@
 //! `owas eval`: the test split only, the Table I row, and the same numbers as a replay of the
 //! same bags (one implementation).
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-use candle_core::Device;
+use common::{cut, tempdir};
 use owas::bag;
-use owas::checkpoint::{self, ModelMeta};
-use owas::data::synth::{self, SynthConfig};
-use owas::data::{Split, Take};
-use owas::layout::Layout;
+use owas::data::synth;
+use owas::data::Split;
 use owas::metrics::TABLE_HEADER;
-use owas::model::{Config, Model};
-use owas::openworld::{NoveltyDetector, ScoreKind};
 use owas::report;
-
-/// Removes a test folder when the test passes (a failing test keeps it for inspection).
-struct Cleanup(PathBuf);
-
-impl Drop for Cleanup {
-    fn drop(&mut self) {
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-}
-
-fn tempdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("owas-eval-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn tiny_model(dir: &Path) -> PathBuf {
-    let l = Layout::bimacs();
-    let names = l
-        .known_classes()
-        .iter()
-        .map(|&i| l.class_names[i].clone())
-        .collect();
-    let mut c = Config::epgcn("bimacs", names);
-    c.encoder_widths = [8, 8, 16];
-    c.teu_width = 8;
-    let m = Model::init(&c, &Device::Cpu).unwrap();
-    let mut meta = ModelMeta::new(c);
-    meta.novel_classes = l
-        .novel_classes
-        .iter()
-        .map(|&i| l.class_names[i].clone())
-        .collect();
-    meta.novelty = Some(NoveltyDetector {
-        kind: ScoreKind::MaxSoftmax,
-        threshold: 1e-6,
-    });
-    let p = dir.join("tiny_bimacs.safetensors");
-    checkpoint::save(&p, &m, &meta, &[]).unwrap();
-    p
-}
-
-/// Keeps `frames` skeletons centred on the first novel label (if any).
-fn cut(t: &mut Take, frames: usize) {
-    let n = t.skeletons.len();
-    if n <= frames {
-        return;
-    }
-    let novel = Layout::bimacs().novel_classes;
-    let centre = t
-        .labels
-        .iter()
-        .find(|l| l.label_id >= 0 && novel.contains(&(l.label_id as usize)))
-        .map(|l| t.skeletons.partition_point(|s| s.header.stamp < l.stamp))
-        .unwrap_or(0);
-    let start = centre.saturating_sub(frames / 2).min(n - frames);
-    let lo = t.skeletons[start].header.stamp.to_nanos();
-    let hi = t.skeletons[start + frames - 1].header.stamp.to_nanos();
-    t.skeletons = t.skeletons[start..start + frames].to_vec();
-    t.objects
-        .retain(|o| (lo..=hi).contains(&o.header.stamp.to_nanos()));
-    t.labels.retain(|l| (lo..=hi).contains(&l.stamp.to_nanos()));
-}
 
 /// Two test takes of the test subject (with the novel `drink`), one validation and one
 /// training take of the other subject, as bags under `dir/data/<split>/`.
 fn data(dir: &Path) -> (PathBuf, Vec<(Split, PathBuf)>) {
-    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
-    cfg.subjects = 2;
-    cfg.takes_per_task = 2;
-    cfg.tasks = vec!["pouring".into()];
-    cfg.both_hands = false;
+    let cfg = common::pouring(2);
     let root = dir.join("data");
-    let mut out = Vec::new();
-    for spec in synth::plan(&cfg).unwrap() {
+    let takes = synth::plan(&cfg).unwrap().into_iter().map(|spec| {
         let mut t = synth::generate_take(&cfg, &spec).unwrap();
         cut(&mut t, 120);
-        let split = t.split.unwrap();
-        let d = root.join(split.as_str());
-        std::fs::create_dir_all(&d).unwrap();
-        let p = d.join(format!("{}.mcap", t.name));
-        bag::write_take(&p, &t).unwrap();
-        out.push((split, p));
-    }
+        t
+    });
+    let out = common::write_split_bags(&root, takes);
     (root, out)
 }
 
@@ -115,16 +37,17 @@ fn config(dir: &Path) -> PathBuf {
 }
 
 fn owas(args: &[&std::ffi::OsStr]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_owas"))
-        .args(args)
-        .output()
-        .unwrap()
+    common::owas().args(args).output().unwrap()
+}
+
+/// The tiny model of these tests, with a threshold that flags almost nothing.
+fn tiny_model(dir: &Path) -> PathBuf {
+    common::tiny_model(&dir.join("tiny_bimacs.safetensors"), "bimacs", Some(1e-6))
 }
 
 #[test]
 fn eval_runs_the_protocol_on_the_test_split() {
     let dir = tempdir("protocol");
-    let _cleanup = Cleanup(dir.clone());
     let (root, bags) = data(&dir);
     let model = tiny_model(&dir);
     let cfg = config(&dir);
@@ -210,7 +133,6 @@ fn eval_runs_the_protocol_on_the_test_split() {
 #[test]
 fn eval_without_test_bags_says_so() {
     let dir = tempdir("notest");
-    let _cleanup = Cleanup(dir.clone());
     let (root, _) = data(&dir);
     std::fs::remove_dir_all(root.join("test")).unwrap();
     let model = tiny_model(&dir);
@@ -231,7 +153,6 @@ fn eval_without_test_bags_says_so() {
 #[test]
 fn eval_goes_on_past_a_damaged_test_bag() {
     let dir = tempdir("damaged");
-    let _cleanup = Cleanup(dir.clone());
     let (root, bags) = data(&dir);
     let tests: Vec<PathBuf> = bags
         .iter()

@@ -3,33 +3,18 @@
 //! is trivially zero or one) at small and full width, for both decoders and both layouts, on
 //! frame counts that need padding; and on the golden tensors of the PyTorch reference.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
+use common::rel_err;
 use owas::model::fast::FastEpgcn;
 use owas::model::{Config, DecoderKind, Mode, Model};
 use owas::Layout;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal, Uniform};
-
-/// max |a − b| / max |b|.
-fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
-    assert_eq!(a.dims(), b.dims(), "shape mismatch");
-    let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-    let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-    let diff = a
-        .iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs() as f64)
-        .fold(0.0, f64::max);
-    let scale = b
-        .iter()
-        .map(|y| y.abs() as f64)
-        .fold(0.0, f64::max)
-        .max(1e-12);
-    diff / scale
-}
 
 fn randn(rng: &mut rand_chacha::ChaCha8Rng, shape: &[usize], std: f32) -> Tensor {
     let n: usize = shape.iter().product();

@@ -2,10 +2,13 @@
 //! (`../shared/golden/`, or `OWAS_GOLDEN_DIR`): eval and train outputs, encoder taps, losses
 //! and the gradient of the total loss for every parameter.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
+use common::rel_err;
 use owas::loss::{self, TcConfig, TemporalClustering};
 use owas::model::{Config, DecoderKind, Mode, Model};
 use owas::Layout;
@@ -21,24 +24,6 @@ fn golden_dir() -> PathBuf {
         }
     }
     panic!("golden tensors not found: set OWAS_GOLDEN_DIR or place them in ../shared/golden")
-}
-
-/// Relative error: max |a − b| / max |b|.
-fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
-    assert_eq!(a.dims(), b.dims(), "shape mismatch");
-    let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-    let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-    let diff = a
-        .iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs() as f64)
-        .fold(0.0, f64::max);
-    let scale = b
-        .iter()
-        .map(|y| y.abs() as f64)
-        .fold(0.0, f64::max)
-        .max(1e-12);
-    diff / scale
 }
 
 fn max_abs(t: &Tensor) -> f64 {

@@ -2,6 +2,9 @@
 //! it (wrong joint count, NaN/Inf, unknown object labels, stamps going backwards, a stream
 //! that stops and restarts), each visible in the diagnostics.
 
+mod common;
+
+use common::MeanX;
 use owas::layout::Layout;
 use owas::msg::{ActionSegmentation, FrameAction, Header, Object, Objects, Point, Skeleton, Time};
 use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
@@ -9,37 +12,7 @@ use owas::ros::core::{objects_input, skeleton_input};
 use owas::ros::queue::{Input, QueueStats};
 use owas::ros::std_msgs::{DiagnosticArray, Marker};
 use owas::ros::{NodeConfig, NodeCore};
-use owas::stream::{Pipeline, PipelineConfig, StreamInput, WindowModel, WindowOutput};
-
-/// A deterministic stand-in for the network: class scores follow the frame's mean x, so
-/// different frames get different decisions (some novel), and features are the mean x and y.
-struct Fake;
-
-impl WindowModel for Fake {
-    fn infer(&mut self, coords: &[f32], t: usize) -> owas::Result<WindowOutput> {
-        let v = coords.len() / (3 * t);
-        let k = 3;
-        let mut logits = vec![0.0; k * t];
-        let mut feat = vec![0.0; 2 * t];
-        for f in 0..t {
-            let frame = &coords[f * v * 3..(f + 1) * v * 3];
-            let mx = frame.chunks(3).map(|p| p[0]).sum::<f32>() / v as f32;
-            let my = frame.chunks(3).map(|p| p[1]).sum::<f32>() / v as f32;
-            for c in 0..k {
-                logits[c * t + f] = -((mx - 10.0 * c as f32).powi(2)) / 20.0;
-            }
-            feat[f] = mx;
-            feat[t + f] = my;
-        }
-        Ok(WindowOutput { logits, feat })
-    }
-    fn num_classes(&self) -> usize {
-        3
-    }
-    fn feat_dim(&self) -> usize {
-        2
-    }
-}
+use owas::stream::{Pipeline, PipelineConfig, StreamInput};
 
 fn pipeline(layout: &Layout) -> Pipeline {
     let cfg = PipelineConfig {
@@ -54,7 +27,7 @@ fn pipeline(layout: &Layout) -> Pipeline {
     };
     Pipeline::new(
         layout,
-        Box::new(Fake),
+        Box::new(MeanX::default()),
         vec!["a".into(), "b".into(), "c".into()],
         NoveltyDetector {
             kind: ScoreKind::MaxSoftmax,

@@ -6,14 +6,17 @@
 //! (`scripts/ci_ros.sh`); outside one it refuses, failing when `OWAS_REQUIRE_DDS=1` and
 //! otherwise reporting the skip.
 
+mod common;
+
 use std::time::{Duration, Instant};
 
+use common::MeanX;
 use owas::layout::Layout;
 use owas::msg::{ActionSegmentation, FrameAction, Header, Object, Objects, Point, Skeleton, Time};
 use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
 use owas::ros::std_msgs::DiagnosticArray;
 use owas::ros::{self, NodeConfig, NodeHandle, NodeReport, Overload, QosConfig, Reliability};
-use owas::stream::{Pipeline, PipelineConfig, WindowModel, WindowOutput};
+use owas::stream::{Pipeline, PipelineConfig};
 
 fn dds_allowed() -> bool {
     if ros::in_loopback_namespace() {
@@ -27,40 +30,10 @@ fn dds_allowed() -> bool {
     false
 }
 
-/// Class scores follow the frame's mean x; `delay` makes inference slow on purpose.
-struct Fake {
-    delay: Duration,
-}
-
-impl WindowModel for Fake {
-    fn infer(&mut self, coords: &[f32], t: usize) -> owas::Result<WindowOutput> {
-        std::thread::sleep(self.delay);
-        let v = coords.len() / (3 * t);
-        let mut logits = vec![0.0; 3 * t];
-        let mut feat = vec![0.0; 2 * t];
-        for f in 0..t {
-            let frame = &coords[f * v * 3..(f + 1) * v * 3];
-            let mx = frame.chunks(3).map(|p| p[0]).sum::<f32>() / v as f32;
-            for c in 0..3 {
-                logits[c * t + f] = -((mx - 10.0 * c as f32).powi(2)) / 20.0;
-            }
-            feat[f] = mx;
-            feat[t + f] = 1.0;
-        }
-        Ok(WindowOutput { logits, feat })
-    }
-    fn num_classes(&self) -> usize {
-        3
-    }
-    fn feat_dim(&self) -> usize {
-        2
-    }
-}
-
 fn pipeline(layout: &Layout, hop: usize, delay: Duration) -> Pipeline {
     Pipeline::new(
         layout,
-        Box::new(Fake { delay }),
+        Box::new(MeanX { delay }),
         vec!["a".into(), "b".into(), "c".into()],
         NoveltyDetector {
             kind: ScoreKind::MaxSoftmax,

@@ -9,19 +9,15 @@
 //! otherwise reporting the skip. It needs the rclpy venv of `scripts/ros_venv.sh`
 //! (`OWAS_ROS_VENV`, default `/work/venvs/ros`).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-use candle_core::Device;
 use owas::bag::{self, BagReader, Decoded};
-use owas::checkpoint::{self, ModelMeta};
-use owas::data::synth::{self, SynthConfig};
-use owas::layout::Layout;
-use owas::model::{Config, Model};
+use owas::data::synth;
 use owas::msg::FrameAction;
-
-const OWAS: &str = env!("CARGO_BIN_EXE_owas");
 
 /// `None` (with the reason printed) when the test must not run here.
 fn dds_allowed() -> Option<PathBuf> {
@@ -44,43 +40,9 @@ fn dds_allowed() -> Option<PathBuf> {
     Some(venv)
 }
 
-fn tempdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("owas-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// A small random-weight Bimacs model (the parity does not need a trained one).
-fn tiny_model(dir: &Path) -> PathBuf {
-    let l = Layout::bimacs();
-    let names = l
-        .known_classes()
-        .iter()
-        .map(|&i| l.class_names[i].clone())
-        .collect();
-    let mut c = Config::epgcn("bimacs", names);
-    c.encoder_widths = [8, 8, 16];
-    c.teu_width = 8;
-    let m = Model::init(&c, &Device::Cpu).unwrap();
-    let mut meta = ModelMeta::new(c);
-    meta.novel_classes = l
-        .novel_classes
-        .iter()
-        .map(|&i| l.class_names[i].clone())
-        .collect();
-    let p = dir.join("model.safetensors");
-    checkpoint::save(&p, &m, &meta, &[]).unwrap();
-    p
-}
-
 /// One synthetic take cut to `frames` frames, as a bag.
 fn synth_bag(dir: &Path, frames: usize) -> PathBuf {
-    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
-    cfg.subjects = 2;
-    cfg.takes_per_task = 1;
-    cfg.tasks = vec!["pouring".into()];
-    cfg.both_hands = false;
+    let cfg = common::pouring(1);
     let spec = &synth::plan(&cfg).unwrap()[0];
     let mut t = synth::generate_take(&cfg, spec).unwrap();
     t.skeletons.truncate(frames);
@@ -118,7 +80,7 @@ fn replay(dir: &Path, cfg: &Path, model: &Path, bag_path: &Path) -> (Vec<FrameAc
         "replay-{}",
         cfg.file_stem().unwrap().to_string_lossy()
     ));
-    let st = Command::new(OWAS)
+    let st = common::owas()
         .args(["replay", "--no-plots", "-c"])
         .arg(cfg)
         .arg("-m")
@@ -207,8 +169,9 @@ fn rclpy_publisher_to_node_matches_replay() {
         .and_then(|s| s.parse().ok())
         .filter(|&d| d != 0)
         .unwrap_or(77);
-    let dir = tempdir("node-rclpy");
-    let model = tiny_model(&dir);
+    let dir = common::tempdir("node-rclpy");
+    // A random-weight model without a threshold: the configs give one.
+    let model = common::tiny_model(&dir.join("model.safetensors"), "bimacs", None);
     let bag_path = synth_bag(&dir, 90);
 
     // A threshold at the median novelty of this model on this bag, so that both known and
@@ -258,7 +221,7 @@ fn rclpy_publisher_to_node_matches_replay() {
     );
     let node_log = std::fs::File::create(dir.join("node.log")).unwrap();
     let mut node = Kill(
-        Command::new(OWAS)
+        common::owas()
             .args(["node", "--config"])
             .arg(&cfg)
             .arg("--model")

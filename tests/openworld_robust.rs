@@ -3,13 +3,16 @@
 //! feature-based novelty scores are measured, stored, calibrated and applied at the frame
 //! positions the pipeline decides.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use candle_core::Device;
+use common::{tempdir, TestDir};
 use owas::checkpoint;
 use owas::config::{Engine, RuntimeConfig};
-use owas::data::synth::{self, SynthConfig};
+use owas::data::synth;
 use owas::layout::Layout;
 use owas::loss::TcConfig;
 use owas::model::input_norm::untrained_channels;
@@ -27,15 +30,9 @@ use owas::train::{
 /// The sponge: node 12 + 10 of the Bimacs layout, used only by the `wiping` task.
 const SPONGE: usize = 22;
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("owas-robust-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 struct Trained {
-    dir: PathBuf,
+    /// Kept for the whole test binary: a static is never dropped.
+    dir: TestDir,
     model: PathBuf,
 }
 
@@ -44,19 +41,9 @@ struct Trained {
 fn trained() -> &'static Trained {
     static T: OnceLock<Trained> = OnceLock::new();
     T.get_or_init(|| {
-        let dir = tmp("data");
-        let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
-        cfg.seed = 5;
-        cfg.subjects = 3;
-        cfg.test_subject = 1;
-        cfg.takes_per_task = 2;
-        cfg.tasks = vec!["cooking".into(), "pouring".into()];
-        cfg.both_hands = false;
-        for take in synth::generate(&cfg).unwrap() {
-            let d = dir.join(take.split.unwrap().as_str());
-            std::fs::create_dir_all(&d).unwrap();
-            owas::bag::write_take(&d.join(format!("{}.mcap", take.name)), &take).unwrap();
-        }
+        let dir = tempdir("robust-data");
+        let cfg = common::cooking_and_pouring(5);
+        common::write_split_bags(&dir, synth::generate(&cfg).unwrap());
         let tc = TrainConfig {
             layout: "bimacs".into(),
             seed: 2,
@@ -326,7 +313,7 @@ fn calibrate_adds_the_statistics_to_a_file_without_them() {
     bare.thresholds.clear();
     bare.score_selection = None;
     bare.novelty = None;
-    let dir = tmp("calibrate");
+    let dir = tempdir("robust-calibrate");
     let plain = dir.join("plain.safetensors");
     checkpoint::save(&plain, &l.model, &bare, &[]).unwrap();
     // Without statistics a feature score is refused, with a clear message.

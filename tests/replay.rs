@@ -1,14 +1,16 @@
 //! `owas replay`: determinism, the per-frame export against the report, output bag contents,
 //! clear errors (wrong layout, missing model, truncated bag) and bad input that is counted.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use candle_core::Device;
+use common::{cut, owas, tempdir, TestDir};
 use owas::bag::{self, BagReader, Decoded};
 use owas::checkpoint::{self, ModelMeta};
 use owas::config::RuntimeConfig;
-use owas::data::synth::{self, SynthConfig};
+use owas::data::synth;
 use owas::data::{Split, Take};
 use owas::layout::Layout;
 use owas::metrics::{self, ClassSets, FrameRecord, SequenceRecords};
@@ -19,59 +21,19 @@ use owas::replay::{decide_messages, replay_bags, ReplayOptions, Runtime};
 use owas::report;
 use owas::stream::{assemble_take, take_inputs};
 
-/// Removes a test folder when the test passes (a failing test keeps it for inspection).
-struct Cleanup(PathBuf);
-
-impl Drop for Cleanup {
-    fn drop(&mut self) {
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-}
-
-fn tempdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("owas-replay-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 /// A tiny random-weight model for `layout` with a given threshold on max-softmax novelty.
 fn tiny_model(dir: &Path, layout: &str, threshold: Option<f32>) -> PathBuf {
-    let l = Layout::by_name(layout).unwrap();
-    let names = l
-        .known_classes()
-        .iter()
-        .map(|&i| l.class_names[i].clone())
-        .collect();
-    let mut c = Config::epgcn(layout, names);
-    c.encoder_widths = [8, 8, 16];
-    c.teu_width = 8;
-    let m = Model::init(&c, &Device::Cpu).unwrap();
-    let mut meta = ModelMeta::new(c);
-    meta.novel_classes = l
-        .novel_classes
-        .iter()
-        .map(|&i| l.class_names[i].clone())
-        .collect();
-    meta.novelty = threshold.map(|t| NoveltyDetector {
-        kind: ScoreKind::MaxSoftmax,
-        threshold: t,
-    });
-    let p = dir.join(format!("{layout}.safetensors"));
-    checkpoint::save(&p, &m, &meta, &[]).unwrap();
-    p
+    common::tiny_model(
+        &dir.join(format!("{layout}.safetensors")),
+        layout,
+        threshold,
+    )
 }
 
 /// Two short synthetic Bimacs takes: the test subject's pouring (with the novel `drink`) and a
 /// training subject's, cut to `frames` frames each.
 fn takes(frames: usize) -> Vec<Take> {
-    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
-    cfg.subjects = 2;
-    cfg.takes_per_task = 1;
-    cfg.tasks = vec!["pouring".into()];
-    cfg.both_hands = false;
+    let cfg = common::pouring(1);
     synth::plan(&cfg)
         .unwrap()
         .iter()
@@ -81,29 +43,6 @@ fn takes(frames: usize) -> Vec<Take> {
             t
         })
         .collect()
-}
-
-/// Keeps `frames` skeletons (with their objects and labels), centred on the first novel
-/// label when the take has one, so that short takes still hold known and novel frames.
-fn cut(t: &mut Take, frames: usize) {
-    let n = t.skeletons.len();
-    if n <= frames {
-        return;
-    }
-    let novel = Layout::bimacs().novel_classes;
-    let centre = t
-        .labels
-        .iter()
-        .find(|l| l.label_id >= 0 && novel.contains(&(l.label_id as usize)))
-        .map(|l| t.skeletons.partition_point(|s| s.header.stamp < l.stamp))
-        .unwrap_or(0);
-    let start = centre.saturating_sub(frames / 2).min(n - frames);
-    let lo = t.skeletons[start].header.stamp.to_nanos();
-    let hi = t.skeletons[start + frames - 1].header.stamp.to_nanos();
-    t.skeletons = t.skeletons[start..start + frames].to_vec();
-    t.objects
-        .retain(|o| (lo..=hi).contains(&o.header.stamp.to_nanos()));
-    t.labels.retain(|l| (lo..=hi).contains(&l.stamp.to_nanos()));
 }
 
 fn small_config(dir: &Path, threshold: Option<f32>) -> PathBuf {
@@ -121,7 +60,7 @@ fn small_config(dir: &Path, threshold: Option<f32>) -> PathBuf {
 /// Writes the takes as bags; a median novelty threshold from a first pass so that both
 /// decisions occur with random weights.
 struct Fixture {
-    dir: PathBuf,
+    dir: TestDir,
     bags: Vec<PathBuf>,
     takes: Vec<Take>,
     model: PathBuf,
@@ -162,10 +101,6 @@ fn fixture(tag: &str) -> Fixture {
     }
 }
 
-fn owas() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_owas"))
-}
-
 fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
     let o = owas()
         .arg("replay")
@@ -190,7 +125,6 @@ fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
 #[test]
 fn replay_end_to_end() {
     let f = fixture("e2e");
-    let _cleanup = Cleanup(f.dir.clone());
     let (a, b) = (f.dir.join("out_a"), f.dir.join("out_b"));
     let stdout = run_replay(&f, &a, &f.dir.join("a.csv"));
     run_replay(&f, &b, &f.dir.join("b.csv"));
@@ -341,7 +275,6 @@ fn replay_end_to_end() {
 #[test]
 fn labels_match_assemble_take() {
     let dir = tempdir("labels");
-    let _cleanup = Cleanup(dir.clone());
     let takes = takes(120);
     let model = tiny_model(&dir, "bimacs", Some(0.5));
     let mut cfg = RuntimeConfig::default();
@@ -369,7 +302,6 @@ fn labels_match_assemble_take() {
 #[test]
 fn fast_and_candle_engines_decide_alike() {
     let dir = tempdir("engines");
-    let _cleanup = Cleanup(dir.clone());
     let take = takes(96).remove(0);
     let model = tiny_model(&dir, "bimacs", Some(0.5));
     let mut cfg = RuntimeConfig::default();
@@ -405,7 +337,6 @@ fn replay_err(args: &[&std::ffi::OsStr]) -> String {
 #[test]
 fn clear_errors() {
     let dir = tempdir("errors");
-    let _cleanup = Cleanup(dir.clone());
     let t = &takes(40)[0];
     let bag = dir.join("take.mcap");
     bag::write_take(&bag, t).unwrap();
@@ -558,7 +489,6 @@ fn bag_with_garbage(path: &Path, take: &Take) {
 #[test]
 fn bad_messages_are_counted_and_replay_finishes() {
     let dir = tempdir("bad");
-    let _cleanup = Cleanup(dir.clone());
     let mut t = takes(60).remove(0);
     // Wrong joint count, a NaN joint, a repeated stamp.
     t.skeletons[10].positions.pop();
@@ -616,12 +546,7 @@ fn bad_messages_are_counted_and_replay_finishes() {
 #[ignore]
 fn replay_speed_full_size() {
     let dir = tempdir("speed");
-    let _cleanup = Cleanup(dir.clone());
-    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
-    cfg.subjects = 2;
-    cfg.takes_per_task = 1;
-    cfg.tasks = vec!["pouring".into()];
-    cfg.both_hands = false;
+    let cfg = common::pouring(1);
     let spec = synth::plan(&cfg).unwrap().remove(0);
     let take = synth::generate_take(&cfg, &spec).unwrap();
     let bag = dir.join("take.mcap");
@@ -690,7 +615,6 @@ fn chunk_messages(bytes: &[u8]) -> Vec<(u64, u64, usize)> {
 #[test]
 fn a_damaged_bag_costs_only_its_damaged_part() {
     let f = fixture("corpus");
-    let _cleanup = Cleanup(f.dir.clone());
     let corpus = f.dir.join("corpus");
     std::fs::create_dir_all(&corpus).unwrap();
     let opts = bag::BagWriteOptions {

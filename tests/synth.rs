@@ -2,6 +2,8 @@
 //! left-hand sequences, rigid object carrying, message conventions, and the difficulty claim
 //! (classes differ in motion, yet a per-frame centroid on raw coordinates is far from right).
 
+mod common;
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
@@ -544,13 +546,7 @@ fn yaml_config_overlays_layout_defaults_and_rejects_unknown_keys() {
 
 #[test]
 fn cli_set_overrides_the_config_and_names_unknown_keys() {
-    let owas = |args: &[&str]| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
-            .arg("synth")
-            .args(args)
-            .output()
-            .unwrap()
-    };
+    let owas = |args: &[&str]| common::owas().arg("synth").args(args).output().unwrap();
     let config = format!("{}/config/synth_h2o.yaml", env!("CARGO_MANIFEST_DIR"));
     let o = owas(&[
         "--config",

@@ -1,11 +1,14 @@
 //! Training through the library on a tiny synthetic set: the loss falls, a stated accuracy is
 //! reached, novel frames never reach training, and a resumed run equals an uninterrupted one.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use candle_core::Device;
+use common::tempdir;
 use owas::checkpoint;
-use owas::data::synth::{self, SynthConfig};
+use owas::data::synth;
 use owas::loss::TcConfig;
 use owas::model::DecoderKind;
 use owas::train::{
@@ -13,28 +16,10 @@ use owas::train::{
     RunOptions, TcOn, TrainConfig,
 };
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("owas-train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 /// A few short synthetic Bimacs takes written as bags under `dir/<split>/`.
 fn make_data(dir: &Path) {
-    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
-    cfg.seed = 3;
-    cfg.subjects = 3;
-    cfg.test_subject = 1;
-    cfg.takes_per_task = 2;
-    cfg.tasks = vec!["cooking".into(), "pouring".into()];
-    cfg.both_hands = false;
-    for take in synth::generate(&cfg).unwrap() {
-        let split = take.split.unwrap().as_str();
-        let d = dir.join(split);
-        std::fs::create_dir_all(&d).unwrap();
-        owas::bag::write_take(&d.join(format!("{}.mcap", take.name)), &take).unwrap();
-    }
+    let cfg = common::cooking_and_pouring(3);
+    common::write_split_bags(dir, synth::generate(&cfg).unwrap());
 }
 
 fn config(data: &Path, out: &Path, epochs: usize) -> TrainConfig {
@@ -87,7 +72,7 @@ fn config(data: &Path, out: &Path, epochs: usize) -> TrainConfig {
 
 #[test]
 fn tiny_run_learns_drops_novel_windows_and_calibrates() {
-    let dir = tmp("learn");
+    let dir = tempdir("train-learn");
     make_data(&dir.join("data"));
     let cfg = config(&dir.join("data"), &dir.join("run"), 5);
     let s = train::run(&cfg, &Device::Cpu, &RunOptions::default()).unwrap();
@@ -129,7 +114,7 @@ fn tiny_run_learns_drops_novel_windows_and_calibrates() {
 
 #[test]
 fn resumed_run_equals_uninterrupted_run() {
-    let dir = tmp("resume");
+    let dir = tempdir("train-resume");
     make_data(&dir.join("data"));
     let full = config(&dir.join("data"), &dir.join("full"), 2);
     train::run(&full, &Device::Cpu, &RunOptions::default()).unwrap();
@@ -176,7 +161,7 @@ fn resumed_run_equals_uninterrupted_run() {
 
 #[test]
 fn bad_configs_are_rejected_with_the_field_named() {
-    let dir = tmp("bad");
+    let dir = tempdir("train-bad");
     let mut c = config(&dir, &dir.join("o"), 1);
     c.data.window = 30;
     assert!(c
@@ -199,7 +184,7 @@ fn bad_configs_are_rejected_with_the_field_named() {
 
 #[test]
 fn damaged_bags_are_salvaged_for_training() {
-    let dir = tmp("damaged");
+    let dir = tempdir("train-damaged");
     make_data(&dir);
     let train_dir = dir.join("train");
     let bags = train::find_bags(std::slice::from_ref(&train_dir)).unwrap();
