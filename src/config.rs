@@ -197,10 +197,13 @@ pub fn load_str<T: Loadable>(text: &str, origin: &str, sets: &[Override]) -> Res
     T::prepare(&mut tree).map_err(bad)?;
     let cfg: T = serde_path_to_error::deserialize(tree).map_err(|e| {
         let path = e.path().to_string();
-        // An error below a key that an override wrote is the override's doing.
+        // An error at or below a key that an override wrote is the override's doing (the
+        // path of an unknown key ends with that key; list items are `a[0]` in the path and
+        // `a.0` in a key).
+        let dotted = path.replace('[', ".").replace(']', "");
         let culprit = sets.iter().rev().find(|s| {
             let k = s.key.as_str();
-            path == k || path.starts_with(&format!("{k}.")) || k.starts_with(&format!("{path}."))
+            dotted == k || dotted.starts_with(&format!("{k}."))
         });
         let msg = e.into_inner().to_string();
         match culprit {
@@ -479,6 +482,13 @@ mod tests {
             load_str(text, "t", &sets(&["scale.1=1.5", "left_handed.1=2"])).unwrap();
         assert_eq!(c.scale, [0.9, 1.5]);
         assert_eq!(c.left_handed, vec![3, 2]);
+        let e = load_str::<crate::data::synth::SynthConfig>(text, "t", &sets(&["scale.1=big"]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--set scale.1=big") && e.contains("scale[1]"),
+            "{e}"
+        );
         let e = load_str::<crate::data::synth::SynthConfig>(text, "t", &sets(&["scale.5=1"]))
             .unwrap_err()
             .to_string();
