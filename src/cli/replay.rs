@@ -5,7 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
+use super::{SetArgs, Shorthands};
 use crate::config::RuntimeConfig;
+use crate::fsutil::write_atomic;
 use crate::replay::{replay_bags, ReplayOptions};
 use crate::report;
 use crate::runtime::Runtime;
@@ -17,12 +19,14 @@ pub struct Args {
     /// Bags, or folders searched recursively for `*.mcap`, replayed in sorted order.
     #[arg(required = true, value_name = "BAG_OR_DIR")]
     pub inputs: Vec<PathBuf>,
-    /// Model file (overrides `model:` of the config).
+    /// Model file (shorthand for `--set model=PATH`).
     #[arg(long, short)]
     pub model: Option<PathBuf>,
     /// Runtime config (YAML, see config/bimacs.yaml); defaults apply without it.
     #[arg(long, short)]
     pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub sets: SetArgs,
     /// Output folder: one output bag per input (inputs copied, plus /owas/actions and
     /// /owas/segments), report.json, report.md and plots/.
     #[arg(long, short, default_value = "replay_out")]
@@ -30,7 +34,8 @@ pub struct Args {
     /// Also write one CSV row per frame to this file.
     #[arg(long, value_name = "frames.csv")]
     pub export_frames: Option<PathBuf>,
-    /// Override the novelty threshold (novel iff score > threshold).
+    /// Novelty threshold, novel iff score > threshold (shorthand for
+    /// `--set novelty.threshold=X`).
     #[arg(long)]
     pub threshold: Option<f32>,
     /// Do not draw plots (the report is still written).
@@ -54,14 +59,11 @@ pub struct Args {
 
 /// Runs `owas replay`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let mut cfg = match &args.config {
-        Some(p) => RuntimeConfig::from_file(p)?,
-        None => RuntimeConfig::default(),
-    };
-    if let Some(t) = args.threshold {
-        cfg.novelty.threshold = Some(t);
-    }
-    let rt = Runtime::load(&cfg, args.model.as_deref())?;
+    let flags = Shorthands::default()
+        .flag("model", args.model.as_ref())?
+        .flag("novelty.threshold", args.threshold)?;
+    let cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
+    let rt = Runtime::load(&cfg, None)?;
     let bags = find_bags(&args.inputs)?;
     if bags.is_empty() {
         anyhow::bail!("no *.mcap bags in {:?}", args.inputs);
@@ -81,9 +83,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let rep = if args.no_plots {
         let r = report::build(&rt, &results)?;
         report::write_json(&args.out.join("report.json"), &r)?;
-        let md = args.out.join("report.md");
-        std::fs::write(&md, report::markdown(&r, &[]))
-            .with_context(|| format!("writing {}", md.display()))?;
+        write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
         r
     } else {
         report::write_all(&args.out, &rt, &results, points)?
