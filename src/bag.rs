@@ -1602,14 +1602,3 @@ pub fn same_file(a: &Path, b: &Path) -> bool {
         _ => false,
     }
 }
-
-/// Removes a partly written file when dropped, unless disarmed by taking the path out.
-pub(crate) struct TmpGuard(pub(crate) Option<PathBuf>);
-
-impl Drop for TmpGuard {
-    fn drop(&mut self) {
-        if let Some(p) = self.0.take() {
-            let _ = std::fs::remove_file(p);
-        }
-    }
-}

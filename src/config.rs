@@ -410,12 +410,6 @@ impl Loadable for RuntimeConfig {
     }
 }
 
-impl Loadable for crate::train::TrainConfig {
-    fn check(&self) -> Result<()> {
-        self.validate()
-    }
-}
-
 /// A missing `cluster.m` means "the model's novel classes" (0), not `ClusterConfig`'s own
 /// default, which serves callers that state the clusterer in code.
 fn prepare_cluster(v: &mut Value) {

@@ -6,6 +6,7 @@
 
 pub mod bag;
 pub mod bench;
+pub mod calibrate;
 pub mod checkpoint;
 pub mod cli;
 pub mod config;

@@ -21,7 +21,6 @@
 //! [`SELECTION_MARGIN`] points.
 
 use std::collections::HashMap;
-use std::path::Path;
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
@@ -677,74 +676,6 @@ fn select(
         frames: m,
         aurocs,
     })
-}
-
-/// Labelled frames of bags as the runtime's pipeline decides them, with model classes
-/// (unlabelled and novel-class frames left out).
-pub fn decided_frames(rt: &crate::runtime::Runtime, bags: &[std::path::PathBuf]) -> Result<Frames> {
-    let opts = crate::replay::ReplayOptions {
-        out_dir: None,
-        keep_features: true,
-        keep_logits: true,
-        progress: false,
-    };
-    let k = rt.class_names.len();
-    let dim = rt.meta.model.feat_dim();
-    let mut out = Frames::default();
-    for r in crate::replay::replay_bags(rt, bags, &opts)? {
-        let labelled = r.frames.iter().filter(|f| f.truth >= 0);
-        for (j, f) in labelled.enumerate() {
-            let Some(c) = rt.classes.known.iter().position(|&c| c as i64 == f.truth) else {
-                continue;
-            };
-            out.feats
-                .extend_from_slice(&r.features[j * dim..(j + 1) * dim]);
-            out.logits.extend_from_slice(&r.logits[j * k..(j + 1) * k]);
-            out.labels.push(c);
-        }
-    }
-    Ok(out)
-}
-
-/// Adds feature statistics, per-score thresholds and the chosen default score to the model
-/// at `model`, measured through the pipeline of `config` on `train` and `val` bags, and writes
-/// the result to `out` (which may be `model`). The weights are not changed.
-pub fn calibrate_model_file(
-    model: &Path,
-    out: &Path,
-    train: &[std::path::PathBuf],
-    val: &[std::path::PathBuf],
-    config: &crate::config::RuntimeConfig,
-    opts: &CalibrationOptions,
-) -> Result<Calibration> {
-    let mut cfg = config.clone();
-    // Collection flags nothing novel: 1 − max softmax never exceeds 1.
-    cfg.novelty.score = Some(ScoreKind::MaxSoftmax);
-    cfg.novelty.threshold = Some(1.0);
-    let rt = crate::runtime::Runtime::load(&cfg, Some(model))?;
-    let train_frames = decided_frames(&rt, train)?;
-    let val_frames = decided_frames(&rt, val)?;
-    tracing::info!(
-        train = train_frames.len(),
-        val = val_frames.len(),
-        "decided frames for the feature statistics"
-    );
-    let k = rt.class_names.len();
-    let dim = rt.meta.model.feat_dim();
-    let mut cal = calibrate(&train_frames, &val_frames, dim, k, opts)?;
-    cal.info.window = cfg.pipeline.window;
-    cal.info.hop = cfg.pipeline.hop;
-    cal.info.lookahead = cfg.pipeline.lookahead;
-    let loaded = crate::checkpoint::load(model, &Device::Cpu)?;
-    let mut meta = loaded.meta;
-    meta.feature_stats = Some(cal.info.clone());
-    meta.thresholds = cal.thresholds.clone();
-    meta.score_selection = Some(cal.selection.clone());
-    meta.novelty = Some(cal.default.clone());
-    meta.calibration_recall = Some(opts.target_id_recall);
-    let extra: Vec<(String, Tensor)> = loaded.extra.into_iter().collect();
-    crate::checkpoint::save_with_stats(out, &loaded.model, &meta, Some(&cal.stats), &extra)?;
-    Ok(cal)
 }
 
 #[cfg(test)]

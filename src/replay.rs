@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::bag::{
-    same_file, BagHealth, BagReader, BagStatus, BagWriter, Decoded, TmpGuard, ACTIONS_TOPIC,
+    same_file, BagHealth, BagReader, BagStatus, BagWriteOptions, BagWriter, Decoded, ACTIONS_TOPIC,
     LABELS_TOPIC, OBJECTS_TOPIC, OWAS_METADATA, SEGMENTS_TOPIC, SKELETON_TOPIC,
 };
 use crate::error::{Error, Result};
@@ -196,17 +196,16 @@ impl SequenceResult {
     }
 }
 
-/// Output bag being written to a temporary name, renamed into place by [`Output::commit`].
+/// Output bag being written to a temporary file beside its path, which it replaces only when
+/// [`Output::commit`] finishes it (a failed replay leaves no half-written bag).
 struct Output {
     writer: BagWriter,
-    tmp: PathBuf,
     path: PathBuf,
 }
 
 impl Output {
     fn commit(self) -> Result<PathBuf> {
         self.writer.finish()?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
         Ok(self.path)
     }
 }
@@ -250,7 +249,6 @@ pub fn replay_bag(
         .unwrap_or_else(stem);
     let split = meta.get("split").and_then(|s| Split::parse(s));
 
-    let mut guard = TmpGuard(None);
     let mut out = match &opts.out_dir {
         Some(dir) => {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
@@ -265,9 +263,7 @@ pub fn replay_bag(
                     path.display()
                 )));
             }
-            let tmp = dir.join(format!(".{}.partial", file.display()));
-            guard.0 = Some(tmp.clone());
-            let mut writer = BagWriter::create(&tmp)?;
+            let mut writer = BagWriter::create_atomic(&path, &BagWriteOptions::default())?;
             let mut md = meta.clone();
             if md.is_empty() {
                 md.insert("name".into(), name.clone());
@@ -275,7 +271,7 @@ pub fn replay_bag(
             }
             writer.write_metadata(OWAS_METADATA, &md)?;
             writer.write_metadata("owas.replay", &replay_metadata(rt))?;
-            Some(Output { writer, tmp, path })
+            Some(Output { writer, path })
         }
         None => None,
     };
@@ -372,10 +368,9 @@ pub fn replay_bag(
         );
         o.writer.write_metadata("owas.input", &md)?;
     }
-    // An unreadable bag gives no output bag (the guard removes the partial one).
+    // An unreadable bag gives no output bag (dropping the writer removes the partial one).
     if let Some(o) = out.filter(|_| res.health.status != BagStatus::Unreadable) {
         res.output_bag = Some(o.commit()?);
-        guard.0 = None;
     }
     Ok(res)
 }

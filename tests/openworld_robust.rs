@@ -10,6 +10,7 @@ use std::sync::OnceLock;
 
 use candle_core::Device;
 use common::{tempdir, TestDir};
+use owas::calibrate::calibrate_model_file;
 use owas::checkpoint;
 use owas::config::{Engine, RuntimeConfig};
 use owas::data::synth;
@@ -18,7 +19,7 @@ use owas::loss::TcConfig;
 use owas::model::input_norm::untrained_channels;
 use owas::model::DecoderKind;
 use owas::msg::Time;
-use owas::novelty::{calibrate_model_file, CalibrationOptions};
+use owas::novelty::CalibrationOptions;
 use owas::openworld::ScoreKind;
 use owas::replay::{replay_bags, ReplayOptions};
 use owas::runtime::Runtime;

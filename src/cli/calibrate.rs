@@ -7,8 +7,9 @@ use anyhow::Context;
 
 use super::{SetArgs, Shorthands};
 use crate::bag::BagReader;
+use crate::calibrate::calibrate_model_file;
 use crate::config::RuntimeConfig;
-use crate::novelty::{calibrate_model_file, CalibrationOptions};
+use crate::novelty::CalibrationOptions;
 use crate::openworld::ScoreKind;
 use crate::take::Split;
 use crate::train::find_bags;

@@ -295,3 +295,9 @@ impl TrainConfig {
 fn positive(x: f64) -> bool {
     x > 0.0
 }
+
+impl crate::config::Loadable for TrainConfig {
+    fn check(&self) -> Result<()> {
+        self.validate()
+    }
+}

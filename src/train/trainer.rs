@@ -646,7 +646,7 @@ fn calibrate(
             fallback: cfg.calibration.score,
             ..Default::default()
         };
-        let cal = crate::novelty::calibrate_model_file(
+        let cal = crate::calibrate::calibrate_model_file(
             best_path,
             best_path,
             &data.train.bags,
