@@ -133,10 +133,7 @@ impl Runtime {
     /// The model as a [`WindowModel`] for the configured engine (weights shared, not copied).
     pub fn window_model(&self) -> Box<dyn WindowModel + Send> {
         match &self.fast {
-            Some(net) => Box::new(FastRunner {
-                net: net.clone(),
-                v: self.layout.num_nodes(),
-            }),
+            Some(net) => Box::new(FastRunner::new(net.clone())),
             None => Box::new(CandleRunner {
                 net: self.net.clone(),
                 device: self.device.clone(),
@@ -168,27 +165,23 @@ impl Runtime {
     }
 }
 
-/// [`FastEpgcn`] as a [`WindowModel`]; pipelines of one [`Runtime`] share its weights.
+/// [`FastEpgcn`] as a [`WindowModel`], on the window's own slice; pipelines of one
+/// [`Runtime`] share its weights.
 pub struct FastRunner {
     net: Arc<FastEpgcn>,
-    v: usize,
 }
 
 impl FastRunner {
-    /// Wraps a fast network for windows of `num_nodes` graph nodes.
-    pub fn new(net: Arc<FastEpgcn>, num_nodes: usize) -> Self {
-        FastRunner { net, v: num_nodes }
+    /// Wraps a fast network.
+    pub fn new(net: Arc<FastEpgcn>) -> Self {
+        FastRunner { net }
     }
 }
 
 impl WindowModel for FastRunner {
     fn infer(&mut self, coords: &[f32], t: usize) -> Result<WindowOutput> {
-        let x = batch_input(&[coords], t, self.v, &Device::Cpu)?;
-        let out = self.net.forward(&x)?;
-        Ok(WindowOutput {
-            logits: out.logits.squeeze(0)?.flatten_all()?.to_vec1::<f32>()?,
-            feat: out.feat.squeeze(0)?.flatten_all()?.to_vec1::<f32>()?,
-        })
+        let (logits, feat) = self.net.forward_window(coords, t)?;
+        Ok(WindowOutput { logits, feat })
     }
 
     fn num_classes(&self) -> usize {

@@ -54,9 +54,7 @@ fn write_skewed(path: &Path, take: &Take) {
             .enumerate()
             .map(|(i, m)| (ns(m.header.stamp) + 150 * MS, 1, i)),
     );
-    items.extend(
-        (0..take.labels.len()).map(|i| (ns(last) + 1_000 * MS + i as u64, 2, i)),
-    );
+    items.extend((0..take.labels.len()).map(|i| (ns(last) + 1_000 * MS + i as u64, 2, i)));
     items.sort_by_key(|&(t, k, i)| (t, k, i));
     // File order differs from log time inside each block of 9 records.
     for block in items.chunks_mut(9) {
@@ -131,7 +129,10 @@ fn log_time_other_than_the_stamps_changes_no_decision() {
     assert!(a.frames.iter().any(|f| f.truth >= 0), "no ground truth");
     let flagged = a.frames.iter().filter(|f| f.novel).count();
     assert!(flagged > 0 && flagged < a.frames.len(), "{flagged} flagged");
-    assert_eq!(b.out_of_order_messages, 0, "the reorder buffer restores log time");
+    assert_eq!(
+        b.out_of_order_messages, 0,
+        "the reorder buffer restores log time"
+    );
     assert_eq!(a.rejects, b.rejects);
     assert_eq!(a.frames, b.frames, "replay: same decisions and truth");
     assert_eq!(a.segments, b.segments);
@@ -162,9 +163,19 @@ fn log_time_other_than_the_stamps_changes_no_decision() {
             Decoded::Objects(o) => NodeInput::Objects(o, Instant::now()),
             _ => continue,
         };
-        node.extend(core.handle(input).actions.map(|a| a.frames).unwrap_or_default());
+        node.extend(
+            core.handle(input)
+                .actions
+                .map(|a| a.frames)
+                .unwrap_or_default(),
+        );
     }
-    node.extend(core.end_stream().actions.map(|a| a.frames).unwrap_or_default());
+    node.extend(
+        core.end_stream()
+            .actions
+            .map(|a| a.frames)
+            .unwrap_or_default(),
+    );
     assert_eq!(node, published, "node: same decisions as the replay");
 
     // A session fed the take itself.

@@ -269,7 +269,22 @@ impl FastEpgcn {
         Ok((out, prof))
     }
 
-    fn run(&self, x: &Tensor, mut prof: Option<&mut StageTimes>) -> crate::Result<FastOutput> {
+    /// Eval-mode forward on one window as the stream holds it, `coords [t, V, 3]` row-major,
+    /// with no tensor on the way: logits `[K, t]` and features `[Cd, t]`, row-major.
+    pub fn forward_window(&self, coords: &[f32], t: usize) -> crate::Result<(Vec<f32>, Vec<f32>)> {
+        let c = self.cfg.in_channels;
+        if t == 0 || coords.len() != t * self.v * c {
+            return Err(Error::Input(format!(
+                "window of {} values, expected {t}×{}×{c}",
+                coords.len(),
+                self.v
+            )));
+        }
+        let (logits, feat, _) = self.run_on(coords, InputOrder::Tvc, 1, t, None)?;
+        Ok((logits, feat))
+    }
+
+    fn run(&self, x: &Tensor, prof: Option<&mut StageTimes>) -> crate::Result<FastOutput> {
         let (n, c, t, v) = x.dims4()?;
         if v != self.v || c != self.cfg.in_channels {
             return Err(Error::Input(format!(
@@ -283,6 +298,28 @@ impl FastEpgcn {
             return Err(Error::Input("empty input (T = 0)".into()));
         }
         let input: Vec<f32> = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let (logits, feat, feat_head) = self.run_on(&input, InputOrder::Nctv, n, t, prof)?;
+        let dev = Device::Cpu;
+        let (kc, cd, ch) = (self.cfg.num_classes(), self.cfg.feat_dim(), self.tpp.c_out);
+        Ok(FastOutput {
+            logits: Tensor::from_vec(logits, (n, kc, t), &dev)?,
+            feat: Tensor::from_vec(feat, (n, cd, t), &dev)?,
+            feat_head: Tensor::from_vec(feat_head, (n, ch, t), &dev)?,
+        })
+    }
+
+    /// The forward pass on `n` inputs of `t` frames laid out as `order` says: logits
+    /// `[N, K, t]`, features `[N, Cd, t]` and head features `[N, C_h, t]`, row-major.
+    #[allow(clippy::type_complexity)]
+    fn run_on(
+        &self,
+        input: &[f32],
+        order: InputOrder,
+        n: usize,
+        t: usize,
+        mut prof: Option<&mut StageTimes>,
+    ) -> crate::Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        let (c, v) = (self.cfg.in_channels, self.v);
         let tp = t.div_ceil(4) * 4;
         let kc = self.cfg.num_classes();
         let cd = self.cfg.feat_dim();
@@ -321,7 +358,10 @@ impl FastEpgcn {
                     for nd in 0..v {
                         let j = nd * c + ci;
                         let raw = if tt < t {
-                            xs[(ci * t + tt) * v + nd]
+                            match order {
+                                InputOrder::Nctv => xs[(ci * t + tt) * v + nd],
+                                InputOrder::Tvc => xs[(tt * v + nd) * c + ci],
+                            }
                         } else {
                             0.0
                         };
@@ -373,13 +413,17 @@ impl FastEpgcn {
             lap("head", &mut t0);
         }
         drop(guard);
-        let dev = Device::Cpu;
-        Ok(FastOutput {
-            logits: Tensor::from_vec(logits, (n, kc, t), &dev)?,
-            feat: Tensor::from_vec(feat, (n, cd, t), &dev)?,
-            feat_head: Tensor::from_vec(feat_head, (n, ch, t), &dev)?,
-        })
+        Ok((logits, feat, feat_head))
     }
+}
+
+/// How the values of an input are laid out.
+#[derive(Clone, Copy)]
+enum InputOrder {
+    /// `[N, C, T, V]`, the network's tensor layout.
+    Nctv,
+    /// `[T, V, C]`, a window as the stream holds it.
+    Tvc,
 }
 
 #[cfg(test)]
