@@ -273,18 +273,8 @@ impl Block {
                 }
             }
             Res::Conv(r) => {
-                if s == 1 {
-                    mm(
-                        par,
-                        (cout, tov, cin),
-                        out,
-                        rm(0, tov),
-                        true,
-                        &r.w,
-                        rm(0, cin),
-                        x,
-                        rm(0, tv),
-                    );
+                let (src, ld) = if s == 1 {
+                    (x, tv)
                 } else {
                     // Frames 0, s, 2s, … of x.
                     let xr = take(&mut ws.xres, cin * tov);
@@ -295,18 +285,19 @@ impl Block {
                                 .copy_from_slice(&x[so..so + v]);
                         }
                     }
-                    mm(
-                        par,
-                        (cout, tov, cin),
-                        out,
-                        rm(0, tov),
-                        true,
-                        &r.w,
-                        rm(0, cin),
-                        xr,
-                        rm(0, tov),
-                    );
-                }
+                    (&*xr, tov)
+                };
+                mm(
+                    par,
+                    (cout, tov, cin),
+                    out,
+                    rm(0, tov),
+                    true,
+                    &r.w,
+                    rm(0, cin),
+                    src,
+                    rm(0, ld),
+                );
             }
         }
         relu(out);
