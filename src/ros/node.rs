@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::msg::{ActionSegment, ActionSegmentation, Objects, RosMessage, Skeleton};
-use crate::stream::{Pipeline, PipelineStats, RejectCounts};
+use crate::stream::{LogOrder, Pipeline, PipelineStats, RejectCounts};
 
 use super::core::{wall_time, NodeCore, NodeStats, Outputs};
 use super::queue::{Input, InputQueue, QueueStats};
@@ -247,32 +247,26 @@ pub fn run_node(
     Ok(report)
 }
 
-/// Takes everything both subscriptions hold and queues it in publication order: merged by
-/// the samples' source timestamps (the publishers' send times), each topic's own order kept,
-/// skeleton first on equal times. A bag played into the node is published in log-time order,
-/// so the node sees it in the order the replay feeds it however the samples were batched on
-/// the way; draining one topic wholly before the other would let a burst of skeletons run
-/// ahead of their objects. A sample without a source timestamp is placed by its header stamp.
+/// Takes everything both subscriptions hold and queues it in publication order: by the
+/// samples' source timestamps (the publishers' send times), skeleton first on equal times.
+/// A bag played into the node is published in log-time order, so the node sees it in the
+/// order the replay feeds it however the samples were batched on the way; draining one topic
+/// wholly before the other would let a burst of skeletons run ahead of their objects. A
+/// sample without a source timestamp is placed by its header stamp.
 fn take_round(skel: &Subscription<Skeleton>, objs: &Subscription<Objects>, queue: &InputQueue) {
     let now = Instant::now();
-    let s = drain(skel, queue, |m| m.header.stamp.to_nanos());
-    let o = drain(objs, queue, |m| m.header.stamp.to_nanos());
-    let (mut s, mut o) = (s.into_iter().peekable(), o.into_iter().peekable());
-    loop {
-        let skeleton_first = match (s.peek(), o.peek()) {
-            (Some(a), Some(b)) => a.1 <= b.1,
-            (Some(_), None) => true,
-            (None, Some(_)) => false,
-            (None, None) => break,
-        };
-        let input = if skeleton_first {
-            s.next().map(|(m, _)| Input::Skeleton(m, now))
-        } else {
-            o.next().map(|(m, _)| Input::Objects(m, now))
-        };
-        if let Some(i) = input {
-            queue.push(i);
-        }
+    // The replay's reorder buffer, unbounded over one round: released by send time, ties in
+    // push order (skeletons are pushed first).
+    let mut order = LogOrder::new(usize::MAX);
+    let send_ns = |t: i64| u64::try_from(t).unwrap_or(0);
+    for (m, t) in drain(skel, queue, |m| m.header.stamp.to_nanos()) {
+        order.push(send_ns(t), Input::Skeleton(m, now));
+    }
+    for (m, t) in drain(objs, queue, |m| m.header.stamp.to_nanos()) {
+        order.push(send_ns(t), Input::Objects(m, now));
+    }
+    for (_, input) in order.drain() {
+        queue.push(input);
     }
 }
 

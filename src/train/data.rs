@@ -1,7 +1,7 @@
 //! Training data: takes read from bags into the training and validation splits, the windows
 //! cut from them, and the batches an epoch trains on (augmentation, then Mixup).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
 use rand::seq::SliceRandom;
@@ -40,34 +40,6 @@ impl Sequence {
     pub fn is_empty(&self) -> bool {
         self.labels.is_empty()
     }
-}
-
-/// All `*.mcap` files under `paths` (files as given, folders recursively), sorted.
-pub fn find_bags(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    fn walk(p: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-        if p.is_dir() {
-            let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
-                .map_err(|e| Error::io(p, e))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .collect();
-            entries.sort();
-            for e in entries {
-                walk(&e, out)?;
-            }
-        } else if p.extension().is_some_and(|e| e == "mcap") {
-            out.push(p.to_path_buf());
-        } else if !p.exists() {
-            return Err(Error::Input(format!("{} does not exist", p.display())));
-        }
-        Ok(())
-    }
-    let mut out = Vec::new();
-    for p in paths {
-        walk(p, &mut out)?;
-    }
-    out.sort();
-    out.dedup();
-    Ok(out)
 }
 
 /// Reads bags into sequences, mapping layout class ids to model classes. Damaged bags are
@@ -213,7 +185,7 @@ pub fn augment(coords: &mut [f32], cfg: &AugmentConfig, rng: &mut impl Rng) {
 
 /// The bags under `paths`, which must hold at least one (`what` names them in the error).
 fn bags_of(paths: &[PathBuf], what: &str) -> Result<Vec<PathBuf>> {
-    let bags = find_bags(paths)?;
+    let bags = crate::bag::find_bags(paths)?;
     if bags.is_empty() {
         return Err(Error::Input(format!("no {what} bags under {paths:?}")));
     }

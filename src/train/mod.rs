@@ -26,11 +26,14 @@ pub use config::{
     TrainConfig,
 };
 pub use data::{
-    augment, cut_windows, find_bags, load_sequences, load_sequences_salvaged, Batch, Batcher,
-    DamagedBags, Mixup, Sequence, Split, TrainingData, WindowRef, NOVEL,
+    augment, cut_windows, load_sequences, load_sequences_salvaged, Batch, Batcher, DamagedBags,
+    Mixup, Sequence, Split, TrainingData, WindowRef, NOVEL,
 };
 pub use optim::{Sgd, SgdConfig};
 pub use trainer::{
     device_by_name, plot_curves, run, time_epoch, validate, EpochRecord, EpochTiming, RunOptions,
     StepResult, StepTimes, TrainSummary, Trainer, ValResult,
 };
+
+/// Bag discovery lives in [`crate::bag`]; re-exported for the commands that train.
+pub use crate::bag::find_bags;
