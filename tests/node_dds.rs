@@ -393,3 +393,83 @@ fn publish_bag_sends_the_outputs_of_a_bag() {
     assert_eq!(ids, vec![0, 1, 2, 3, 4]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn late_objects_over_dds_are_decided_as_the_node_core_decides_them() {
+    if !dds_allowed() {
+        return;
+    }
+    let layout = Layout::bimacs();
+    let mut cfg = node_config("owas_late", "/late");
+    // The whole burst may wait: this test is about order, not back-pressure.
+    cfg.backpressure.max_queued_frames = 200;
+    cfg.backpressure.max_queued_objects = 200;
+    // Objects whose centre moves, so that a wrong pairing shows in the decisions; each is
+    // published three frames after its skeleton (log time ≠ stamp), all in one burst, so that
+    // the node takes rounds holding both topics.
+    let moving = |i: i64| {
+        let mut o = objects(&layout, i);
+        o.objects[0].center.x = (i % 7) as f64 * 3.0;
+        o
+    };
+    let mut order: Vec<(Option<Skeleton>, Option<Objects>)> = Vec::new();
+    for i in 0..60 {
+        order.push((Some(skeleton(&layout, i)), None));
+        if i >= 3 {
+            order.push((None, Some(moving(i - 3))));
+        }
+    }
+    for i in 57..60 {
+        order.push((None, Some(moving(i))));
+    }
+
+    let node = NodeHandle::spawn(
+        cfg.clone(),
+        layout.clone(),
+        pipeline(&layout, 4, Duration::ZERO),
+    )
+    .unwrap();
+    let peer = Peer::new("/late", "late");
+    for (s, o) in order.iter().cloned() {
+        if let Some(s) = s {
+            peer.skel.publish(s).unwrap();
+        }
+        if let Some(o) = o {
+            peer.objs.publish(o).unwrap();
+        }
+    }
+    // The tail is decided when the stream gap ends the stream.
+    let got = peer.frames(60, Duration::from_secs(15));
+    let report = node.join().unwrap();
+    assert_eq!(report.queue.frames_skipped_backpressure, 0);
+
+    let mut core = owas::ros::NodeCore::new(&cfg, &layout, pipeline(&layout, 4, Duration::ZERO));
+    let mut want = Vec::new();
+    for (s, o) in order {
+        let now = Instant::now();
+        let input = match (s, o) {
+            (Some(s), _) => owas::ros::queue::Input::Skeleton(s, now),
+            (_, Some(o)) => owas::ros::queue::Input::Objects(o, now),
+            _ => continue,
+        };
+        want.extend(
+            core.handle(input)
+                .actions
+                .map(|a| a.frames)
+                .unwrap_or_default(),
+        );
+    }
+    want.extend(
+        core.end_stream()
+            .actions
+            .map(|a| a.frames)
+            .unwrap_or_default(),
+    );
+    assert_eq!(want.len(), 60);
+    assert!(
+        core.total_rejects().frames_without_objects < 5,
+        "{:?}",
+        core.total_rejects()
+    );
+    assert_eq!(got, want, "the node over DDS decides as its core does");
+}
