@@ -15,19 +15,14 @@ use owas::checkpoint;
 use owas::config::{Engine, RuntimeConfig};
 use owas::data::synth;
 use owas::layout::Layout;
-use owas::loss::TcConfig;
 use owas::model::input_norm::untrained_channels;
-use owas::model::DecoderKind;
 use owas::msg::Time;
 use owas::novelty::CalibrationOptions;
 use owas::openworld::ScoreKind;
 use owas::replay::{replay_bags, ReplayOptions};
 use owas::runtime::Runtime;
 use owas::stream::{DecidedFrame, Frame};
-use owas::train::{
-    self, find_bags, load_sequences, ArchConfig, AugmentConfig, CalibrationConfig, DataConfig,
-    LossConfig, OptimConfig, RunOptions, Sequence, TcOn, TrainConfig,
-};
+use owas::train::{self, find_bags, load_sequences, RunOptions, Sequence};
 
 /// The sponge: node 12 + 10 of the Bimacs layout, used only by the `wiping` task.
 const SPONGE: usize = 22;
@@ -46,51 +41,13 @@ fn trained() -> &'static Trained {
         let dir = tempdir("robust-data");
         let cfg = common::cooking_and_pouring(5);
         common::write_split_bags(&dir, synth::generate(&cfg).unwrap());
-        let tc = TrainConfig {
-            layout: "bimacs".into(),
-            seed: 2,
-            output: dir.join("run"),
-            data: DataConfig {
-                train: vec![dir.join("train")],
-                val: vec![dir.join("val")],
-                window: 32,
-                stride: 16,
-                novel_classes: None,
-                sync: Default::default(),
-            },
-            model: ArchConfig {
-                decoder: DecoderKind::Teu,
-                classifier: None,
-                encoder_widths: [8, 8, 16],
-                jpu_width: 8,
-                teu_width: 8,
-            },
-            loss: LossConfig {
-                mixup: true,
-                mixup_alpha: 0.2,
-                temporal_clustering: true,
-                tc_on: TcOn::Decoder,
-                tc: TcConfig {
-                    beta: 0.1,
-                    ..Default::default()
-                },
-            },
-            optim: OptimConfig {
-                lr: 0.05,
-                momentum: 0.9,
-                nesterov: true,
-                weight_decay: 1e-4,
-                lr_decay: 0.95,
-                batch_size: 8,
-                epochs: 2,
-            },
-            augment: AugmentConfig {
-                rotation_deg: 5.0,
-                scale: [0.95, 1.05],
-                shift: 10.0,
-            },
-            calibration: CalibrationConfig::default(),
-        };
+        let mut tc = common::tiny_train_config(
+            vec![dir.join("train")],
+            vec![dir.join("val")],
+            &dir.join("run"),
+        );
+        tc.seed = 2;
+        tc.data.stride = 16;
         let s = train::run(&tc, &Device::Cpu, &RunOptions::default()).unwrap();
         Trained { dir, model: s.best }
     })
@@ -340,16 +297,7 @@ fn calibrate_adds_the_statistics_to_a_file_without_them() {
     // Weights untouched; statistics as the training-time step measured them.
     for ((na, a), (nb, b)) in l.model.named_vars().iter().zip(c.model.named_vars().iter()) {
         assert_eq!(na, nb);
-        let d = (a.as_tensor() - b.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = common::max_abs_diff(a.as_tensor(), b.as_tensor());
         assert_eq!(d, 0.0, "{na} changed");
     }
     assert_eq!(c.stats, l.stats);

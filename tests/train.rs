@@ -9,12 +9,7 @@ use candle_core::Device;
 use common::tempdir;
 use owas::checkpoint;
 use owas::data::synth;
-use owas::loss::TcConfig;
-use owas::model::DecoderKind;
-use owas::train::{
-    self, ArchConfig, AugmentConfig, CalibrationConfig, DataConfig, LossConfig, OptimConfig,
-    RunOptions, TcOn, TrainConfig,
-};
+use owas::train::{self, RunOptions, TrainConfig};
 
 /// A few short synthetic Bimacs takes written as bags under `dir/<split>/`.
 fn make_data(dir: &Path) {
@@ -23,51 +18,13 @@ fn make_data(dir: &Path) {
 }
 
 fn config(data: &Path, out: &Path, epochs: usize) -> TrainConfig {
-    TrainConfig {
-        layout: "bimacs".into(),
-        seed: 11,
-        output: out.to_path_buf(),
-        data: DataConfig {
-            train: vec![data.join("train"), data.join("test")],
-            val: vec![data.join("val")],
-            window: 32,
-            stride: 32,
-            novel_classes: None,
-            sync: Default::default(),
-        },
-        model: ArchConfig {
-            decoder: DecoderKind::Teu,
-            classifier: None,
-            encoder_widths: [8, 8, 16],
-            jpu_width: 8,
-            teu_width: 8,
-        },
-        loss: LossConfig {
-            mixup: true,
-            mixup_alpha: 0.2,
-            temporal_clustering: true,
-            tc_on: TcOn::Decoder,
-            tc: TcConfig {
-                beta: 0.1,
-                ..Default::default()
-            },
-        },
-        optim: OptimConfig {
-            lr: 0.05,
-            momentum: 0.9,
-            nesterov: true,
-            weight_decay: 1e-4,
-            lr_decay: 0.95,
-            batch_size: 8,
-            epochs,
-        },
-        augment: AugmentConfig {
-            rotation_deg: 5.0,
-            scale: [0.95, 1.05],
-            shift: 10.0,
-        },
-        calibration: CalibrationConfig::default(),
-    }
+    let mut c = common::tiny_train_config(
+        vec![data.join("train"), data.join("test")],
+        vec![data.join("val")],
+        out,
+    );
+    c.optim.epochs = epochs;
+    c
 }
 
 #[test]
@@ -145,16 +102,7 @@ fn resumed_run_equals_uninterrupted_run() {
     assert_eq!(va.len(), vb.len());
     for ((na, ta), (nb, tb)) in va.iter().zip(&vb) {
         assert_eq!(na, nb);
-        let d = (ta.as_tensor() - tb.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = common::max_abs_diff(ta.as_tensor(), tb.as_tensor());
         assert_eq!(d, 0.0, "{na} differs after resume by {d}");
     }
 }

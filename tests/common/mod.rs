@@ -14,9 +14,15 @@ use owas::checkpoint::{self, ModelMeta};
 use owas::data::synth::SynthConfig;
 use owas::data::{Split, Take};
 use owas::layout::Layout;
+use owas::loss::TcConfig;
+use owas::model::DecoderKind;
 use owas::model::{Config, Model};
 use owas::openworld::{NoveltyDetector, ScoreKind};
 use owas::stream::{WindowModel, WindowOutput};
+use owas::train::{
+    ArchConfig, AugmentConfig, CalibrationConfig, DataConfig, LossConfig, OptimConfig, TcOn,
+    TrainConfig,
+};
 
 /// A fresh folder under the system's temporary folder, removed when dropped, except while a
 /// test panics: a failing test keeps its files for inspection (the path is printed).
@@ -212,4 +218,68 @@ pub fn cut(t: &mut Take, frames: usize) {
     t.objects
         .retain(|o| (lo..=hi).contains(&o.header.stamp.to_nanos()));
     t.labels.retain(|l| (lo..=hi).contains(&l.stamp.to_nanos()));
+}
+
+/// The largest |a − b| over two tensors of one shape.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// The training recipe at tiny widths (8/8/16) on the given bag folders: windows of 32 frames
+/// every 32, Mixup and the temporal clustering loss on, 2 epochs of batches of 8, seed 11.
+pub fn tiny_train_config(train: Vec<PathBuf>, val: Vec<PathBuf>, out: &Path) -> TrainConfig {
+    TrainConfig {
+        layout: "bimacs".into(),
+        seed: 11,
+        output: out.to_path_buf(),
+        data: DataConfig {
+            train,
+            val,
+            window: 32,
+            stride: 32,
+            novel_classes: None,
+            sync: Default::default(),
+        },
+        model: ArchConfig {
+            decoder: DecoderKind::Teu,
+            classifier: None,
+            encoder_widths: [8, 8, 16],
+            jpu_width: 8,
+            teu_width: 8,
+        },
+        loss: LossConfig {
+            mixup: true,
+            mixup_alpha: 0.2,
+            temporal_clustering: true,
+            tc_on: TcOn::Decoder,
+            tc: TcConfig {
+                beta: 0.1,
+                ..Default::default()
+            },
+        },
+        optim: OptimConfig {
+            lr: 0.05,
+            momentum: 0.9,
+            nesterov: true,
+            weight_decay: 1e-4,
+            lr_decay: 0.95,
+            batch_size: 8,
+            epochs: 2,
+        },
+        augment: AugmentConfig {
+            rotation_deg: 5.0,
+            scale: [0.95, 1.05],
+            shift: 10.0,
+        },
+        calibration: CalibrationConfig::default(),
+    }
 }
