@@ -22,7 +22,7 @@ pub fn labelled_frames(rt: &Runtime, bags: &[PathBuf]) -> Result<Frames> {
         out_dir: None,
         keep_features: true,
         keep_logits: true,
-        progress: false,
+        progress: None,
     };
     let k = rt.class_names.len();
     let dim = rt.meta.model.feat_dim();

@@ -21,6 +21,7 @@ pub mod msg;
 pub mod novelty;
 pub mod openworld;
 pub mod plot;
+pub mod progress;
 pub mod replay;
 pub mod report;
 pub mod ros;

@@ -29,6 +29,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +39,7 @@ use crate::bag::{
 };
 use crate::error::{Error, Result};
 use crate::metrics::{FrameRecord, SequenceRecords};
+use crate::progress::Progress;
 use crate::runtime::Runtime;
 use crate::stream::{
     DecidedFrame, Event, Input, MarkersConfig, RejectCounts, Session, SessionConfig,
@@ -72,8 +74,8 @@ pub struct ReplayOptions {
     pub keep_features: bool,
     /// Keep each labelled frame's logits (for calibration).
     pub keep_logits: bool,
-    /// Show a progress bar on stderr (hidden when stderr is not a terminal).
-    pub progress: bool,
+    /// Where to report the bags replayed; `None` reports nothing.
+    pub progress: Option<Arc<dyn Progress>>,
 }
 
 /// One decided frame of a replayed sequence, with its ground truth.
@@ -483,19 +485,12 @@ pub fn replay_bags(
     opts: &ReplayOptions,
 ) -> Result<Vec<SequenceResult>> {
     let mut session = replay_session(rt)?;
-    let bar = if opts.progress {
-        indicatif::ProgressBar::new(bags.len() as u64)
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} bags  {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = crate::progress::or_quiet(&opts.progress);
+    bar.start(bags.len() as u64, "bags", "replay");
     let mut out = Vec::with_capacity(bags.len());
     let mut frames = 0usize;
     for bag in bags {
-        bar.set_message(format!(
+        bar.message(&format!(
             "{frames} frames, {}",
             bag.file_name()
                 .map(|s| s.to_string_lossy())
@@ -507,7 +502,7 @@ pub fn replay_bags(
         out.push(r);
         bar.inc(1);
     }
-    bar.finish_and_clear();
+    bar.finish();
     Ok(out)
 }
 

@@ -86,7 +86,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out_dir: None,
         keep_features: true,
         keep_logits: false,
-        progress: true,
+        progress: super::progress::Bars::shared(),
     };
     let results = replay_bags(&rt, &bags, &opts)?;
     let points = if args.no_plots {

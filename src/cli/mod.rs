@@ -7,6 +7,7 @@ pub mod eval;
 pub mod import;
 pub mod info;
 pub mod node;
+pub mod progress;
 pub mod replay;
 pub mod synth;
 pub mod train;

@@ -72,7 +72,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out_dir: Some(args.out.clone()),
         keep_features: true,
         keep_logits: false,
-        progress: true,
+        progress: super::progress::Bars::shared(),
     };
     let results = replay_bags(&rt, &bags, &opts)?;
     if let Some(csv) = &args.export_frames {

@@ -55,7 +55,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let opts = RunOptions {
         resume: args.resume,
         stop_after: args.stop_after,
-        progress: !args.quiet,
+        progress: if args.quiet {
+            None
+        } else {
+            super::progress::Bars::shared()
+        },
     };
     let s = owas_train::run(&cfg, &device, &opts)
         .with_context(|| format!("training with {}", args.config.display()))?;

@@ -4,6 +4,7 @@
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
@@ -18,6 +19,7 @@ use crate::layout::Layout;
 use crate::loss::{self, TemporalClustering, IGNORE};
 use crate::model::{runner::batch_input, Mode, Model};
 use crate::openworld::{score_frame, NoveltyDetector, ScoreKind};
+use crate::progress::Progress;
 
 use super::config::{LossConfig, TcOn, TrainConfig};
 use super::data::{
@@ -336,8 +338,8 @@ pub struct RunOptions {
     pub resume: bool,
     /// Stop after this many epochs in total (for tests and interrupted runs).
     pub stop_after: Option<usize>,
-    /// Show a progress bar.
-    pub progress: bool,
+    /// Where to report each epoch's batches; `None` reports nothing.
+    pub progress: Option<Arc<dyn Progress>>,
 }
 
 fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
@@ -424,7 +426,7 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
             v,
             epoch,
             end_epoch,
-            opts.progress,
+            crate::progress::or_quiet(&opts.progress),
         )?;
         append_jsonl(&files.log, &rec)?;
         let improved = state.record(rec);
@@ -467,23 +469,23 @@ fn train_and_validate(
     v: usize,
     epoch: usize,
     end_epoch: usize,
-    progress: bool,
+    progress: &dyn Progress,
 ) -> Result<EpochRecord> {
     let t0 = Instant::now();
-    let bar = progress_bar(progress, plan.batches() as u64, epoch, end_epoch);
+    progress.start(
+        plan.batches() as u64,
+        "batches",
+        &format!("epoch {}/{end_epoch}", epoch + 1),
+    );
     let sums = trainer.train_epoch(plan, epoch, None, |st| {
-        if let Some(b) = &bar {
-            b.inc(1);
-            b.set_message(format!(
-                "loss {:.3} acc {:.1}%",
-                st.loss,
-                100.0 * st.right as f64 / st.counted.max(1) as f64
-            ));
-        }
+        progress.inc(1);
+        progress.message(&format!(
+            "loss {:.3} acc {:.1}%",
+            st.loss,
+            100.0 * st.right as f64 / st.counted.max(1) as f64
+        ));
     })?;
-    if let Some(b) = bar {
-        b.finish_and_clear();
-    }
+    progress.finish();
     let (val, _) = validate(trainer.model(), val, v)?;
     let n = sums.windows as f64;
     let rec = EpochRecord {
@@ -723,21 +725,6 @@ pub struct StepTimes {
     pub backward: f64,
     /// The optimiser update.
     pub optimiser: f64,
-}
-
-fn progress_bar(show: bool, n: u64, epoch: usize, epochs: usize) -> Option<indicatif::ProgressBar> {
-    if !show {
-        return None;
-    }
-    let b = indicatif::ProgressBar::new(n);
-    let style = indicatif::ProgressStyle::with_template(
-        "epoch {prefix} [{bar:30}] {pos}/{len} batches {elapsed_precise} eta {eta} {msg}",
-    )
-    .map(|s| s.progress_chars("=> "))
-    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
-    b.set_style(style);
-    b.set_prefix(format!("{}/{}", epoch + 1, epochs));
-    Some(b)
 }
 
 fn append_jsonl(path: &Path, rec: &EpochRecord) -> Result<()> {
