@@ -12,6 +12,7 @@ pub mod cli;
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod figure;
 pub mod fsutil;
 pub mod layout;
 pub mod loss;

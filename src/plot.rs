@@ -9,6 +9,8 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::{register_font, FontStyle, FontTransform, HSLColor};
 
 use crate::error::{Error, Result};
+use crate::figure::{Figure, Lane, Plot, ScatterGroup, Swatch};
+use crate::train::EpochRecord;
 
 static FONT: Once = Once::new();
 const DEJAVU: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
@@ -148,6 +150,82 @@ pub fn class_colour(i: usize) -> RGBColor {
     RGBColor(r, g, b)
 }
 
+/// The palette colour of a swatch.
+pub fn swatch(s: Swatch) -> RGBColor {
+    match s {
+        Swatch::Class(i) => class_colour(i),
+        Swatch::Grey(g) => RGBColor(g, g, g),
+    }
+}
+
+/// Draws `plot` as a PNG at `path`, creating its folder.
+pub fn draw(path: &Path, plot: &Plot) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    match plot {
+        Plot::Confusion {
+            title,
+            rows,
+            cols,
+            counts,
+        } => confusion_matrix(path, title, rows, cols, counts),
+        Plot::Histograms {
+            title,
+            x_label,
+            groups,
+            marker,
+            bins,
+        } => histograms(path, title, x_label, groups, marker.clone(), *bins),
+        Plot::Scatter { title, groups } => scatter(path, title, groups),
+        Plot::Timeline {
+            title,
+            lanes,
+            names,
+            colours,
+        } => timeline(path, title, lanes, names, colours),
+    }
+}
+
+/// Draws each figure at its path under `dir`.
+pub fn draw_all(dir: &Path, figures: &[Figure]) -> Result<()> {
+    figures
+        .iter()
+        .try_for_each(|f| draw(&dir.join(&f.path), &f.plot))
+}
+
+/// Loss and accuracy curves of a training run as a PNG.
+pub fn training_curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
+    let s = |name: &str, f: &dyn Fn(&EpochRecord) -> f64| Series {
+        name: name.into(),
+        points: history.iter().map(|r| (r.epoch as f64, f(r))).collect(),
+    };
+    line_panels(
+        path,
+        &[
+            Panel {
+                title: "loss".into(),
+                x_label: "epoch".into(),
+                y_label: "loss".into(),
+                series: vec![
+                    s("train (total)", &|r| r.train_loss),
+                    s("train CE", &|r| r.train_ce),
+                    s("val CE", &|r| r.val_loss),
+                ],
+            },
+            Panel {
+                title: "frame accuracy".into(),
+                x_label: "epoch".into(),
+                y_label: "%".into(),
+                series: vec![
+                    s("train", &|r| 100.0 * r.train_acc),
+                    s("val", &|r| 100.0 * r.val_acc),
+                ],
+            },
+        ],
+    )
+}
+
 /// Colour of a count share `v` in 0..=1 (white to dark blue).
 fn heat(v: f64) -> RGBColor {
     let v = v.clamp(0.0, 1.0);
@@ -243,19 +321,6 @@ pub fn confusion_matrix(
     Ok(())
 }
 
-/// One group of a scatter plot.
-#[derive(Debug, Clone)]
-pub struct ScatterGroup {
-    /// Legend entry.
-    pub name: String,
-    /// Fill colour.
-    pub colour: RGBColor,
-    /// Drawn as a larger triangle (e.g. novel classes) instead of a dot.
-    pub highlight: bool,
-    /// Point coordinates.
-    pub points: Vec<(f64, f64)>,
-}
-
 /// A 2-D scatter plot of labelled groups (used for the t-SNE of the features).
 pub fn scatter(path: &Path, title: &str, groups: &[ScatterGroup]) -> Result<()> {
     ensure_font();
@@ -280,7 +345,7 @@ pub fn scatter(path: &Path, title: &str, groups: &[ScatterGroup]) -> Result<()> 
     let mut order: Vec<&ScatterGroup> = groups.iter().filter(|g| !g.highlight).collect();
     order.extend(groups.iter().filter(|g| g.highlight));
     for g in order {
-        let c = g.colour;
+        let c = swatch(g.colour);
         if g.highlight {
             chart
                 .draw_series(
@@ -382,15 +447,6 @@ pub fn histograms(
     line_panels(path, &[panel])
 }
 
-/// One lane of a timeline: a label per frame (`None` = unlabelled, drawn blank).
-#[derive(Debug, Clone)]
-pub struct Lane {
-    /// Lane title (left of the lane).
-    pub name: String,
-    /// One label per frame.
-    pub labels: Vec<Option<usize>>,
-}
-
 /// Label timelines (e.g. truth above prediction) as coloured runs, with a legend of the
 /// labels that occur; `names[i]` and `colours[i]` describe label `i`.
 pub fn timeline(
@@ -398,7 +454,7 @@ pub fn timeline(
     title: &str,
     lanes: &[Lane],
     names: &[String],
-    colours: &[RGBColor],
+    colours: &[Swatch],
 ) -> Result<()> {
     ensure_font();
     let len = lanes
@@ -443,7 +499,7 @@ pub fn timeline(
                 j += 1;
             }
             if let Some(l) = lane.labels[i] {
-                let c = colours.get(l).copied().unwrap_or(BLACK);
+                let c = colours.get(l).copied().map_or(BLACK, swatch);
                 root.draw(&Rectangle::new(
                     [(x_of(i), y), (x_of(j + 1), y + lane_h)],
                     c.filled(),
@@ -468,7 +524,7 @@ pub fn timeline(
     for (n, &l) in used.iter().enumerate() {
         let x = left + (n % legend_cols) as i32 * (plot_w / legend_cols as i32);
         let y = ly + 20 + (n / legend_cols) as i32 * 20;
-        let c = colours.get(l).copied().unwrap_or(BLACK);
+        let c = colours.get(l).copied().map_or(BLACK, swatch);
         root.draw(&Rectangle::new([(x, y), (x + 14, y + 14)], c.filled()))
             .map_err(|e| err(path, e))?;
         let name = names.get(l).cloned().unwrap_or_else(|| l.to_string());

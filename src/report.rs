@@ -1,11 +1,11 @@
-//! Evaluation reports of a replay (or `owas eval`): `report.json`, `report.md`, PNG plots and
-//! the per-frame export `frames.csv`.
+//! Evaluation reports of a replay (or `owas eval`): `report.json`, `report.md`, the figures
+//! (as data, for the caller to draw) and the per-frame export `frames.csv`.
 //!
 //! Every number in the report comes from [`crate::metrics::evaluate`] over the replayed
 //! frames, with ACC_OOD's K-means using M = the number of novel classes the model was trained
 //! without (the paper's protocol). `report.json` holds only deterministic values (no times, no
-//! output paths), so two runs over the same input give the same bytes; the plots are drawn
-//! only when ground truth is present.
+//! output paths), so two runs over the same input give the same bytes; there are figures only
+//! when ground truth is present.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -16,9 +16,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::bag::{BagHealth, BagStatus};
 use crate::error::{Error, Result};
+use crate::figure::{Figure, Lane, Plot, ScatterGroup, Swatch};
 use crate::metrics::{self, EvalConfig, Report, SequenceRecords, TABLE_HEADER, UNKNOWN};
 use crate::openworld::{ClusterConfig, NoveltyDetector};
-use crate::plot::{self, Lane, ScatterGroup};
 use crate::replay::SequenceResult;
 use crate::runtime::Runtime;
 use crate::stream::{PipelineConfig, RejectCounts};
@@ -754,30 +754,37 @@ fn tsne(points: &[&[f32]]) -> Option<Vec<(f64, f64)>> {
     }
 }
 
-/// Draws the plots of a report with ground truth into `dir`: `confusion.png`, `tsne.png`,
-/// `novelty.png` and `timeline/<sequence>.png`. Returns the paths relative to `dir`.
-pub fn write_plots(
-    dir: &Path,
+/// The figures of a report with ground truth: `plots/confusion.png`, `plots/novelty.png`,
+/// `plots/tsne.png` (when there are enough frames with features) and
+/// `plots/timeline/<sequence>.png`, paths relative to the report's folder. None without
+/// ground truth.
+pub fn figures(
     rt: &Runtime,
     results: &[SequenceResult],
     report: &EvalReport,
     max_tsne_points: usize,
-) -> Result<Vec<String>> {
+) -> Vec<Figure> {
     let Some(conf) = &report.confusion else {
-        return Ok(Vec::new());
+        return Vec::new();
     };
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let layout = &rt.layout;
     let mut out = Vec::new();
+    let mut figure = |path: String, plot: Plot| {
+        out.push(Figure {
+            path: Path::new("plots").join(path),
+            plot,
+        })
+    };
 
-    plot::confusion_matrix(
-        &dir.join("confusion.png"),
-        "Confusion (frames)",
-        &conf.rows,
-        &conf.cols,
-        &conf.counts,
-    )?;
-    out.push("confusion.png".to_string());
+    figure(
+        "confusion.png".into(),
+        Plot::Confusion {
+            title: "Confusion (frames)".into(),
+            rows: conf.rows.clone(),
+            cols: conf.cols.clone(),
+            counts: conf.counts.clone(),
+        },
+    );
 
     // Novelty score distributions: ID frames against each novel class.
     let with_truth: Vec<&SequenceResult> = results.iter().filter(|r| r.has_truth()).collect();
@@ -803,15 +810,16 @@ pub fn write_plots(
             groups.push((format!("novel: {}", layout.class_names[c]), v));
         }
     }
-    plot::histograms(
-        &dir.join("novelty.png"),
-        &format!("Novelty score ({:?})", rt.detector.kind),
-        "novelty score",
-        &groups,
-        Some(("threshold".to_string(), rt.detector.threshold as f64)),
-        40,
-    )?;
-    out.push("novelty.png".to_string());
+    figure(
+        "novelty.png".into(),
+        Plot::Histograms {
+            title: format!("Novelty score ({:?})", rt.detector.kind),
+            x_label: "novelty score".into(),
+            groups,
+            marker: Some(("threshold".to_string(), rt.detector.threshold as f64)),
+            bins: 40,
+        },
+    );
 
     // t-SNE of the decoder features, coloured by truth class.
     let feat_dim = rt.meta.model.feat_dim();
@@ -831,7 +839,7 @@ pub fn write_plots(
                     } else {
                         layout.class_names[c].clone()
                     },
-                    colour: plot::class_colour(c),
+                    colour: Swatch::Class(c),
                     highlight: novel,
                     points: Vec::new(),
                 });
@@ -840,25 +848,23 @@ pub fn write_plots(
                 g.points.push(p);
             }
         }
-        plot::scatter(
-            &dir.join("tsne.png"),
-            &format!("t-SNE of frame features ({} frames)", pts.len()),
-            &groups,
-        )?;
-        out.push("tsne.png".to_string());
+        figure(
+            "tsne.png".into(),
+            Plot::Scatter {
+                title: format!("t-SNE of frame features ({} frames)", pts.len()),
+                groups,
+            },
+        );
     }
 
     // Timelines: truth above prediction; predictions in the truth's colours (novel frames by
     // pseudo-class in shades of grey).
-    let tdir = dir.join("timeline");
-    std::fs::create_dir_all(&tdir).map_err(|e| Error::io(&tdir, e))?;
     let nc = layout.num_classes();
     let mut names = layout.class_names.clone();
-    let mut colours: Vec<_> = (0..nc).map(plot::class_colour).collect();
+    let mut colours: Vec<Swatch> = (0..nc).map(Swatch::Class).collect();
     for j in 0..rt.cluster.m {
         names.push(format!("novel-{j}"));
-        let g = (40 + (j * 160) / rt.cluster.m.max(1)) as u8;
-        colours.push(plotters::style::RGBColor(g, g, g));
+        colours.push(Swatch::Grey((40 + (j * 160) / rt.cluster.m.max(1)) as u8));
     }
     let mut used_stems = std::collections::BTreeSet::new();
     for r in &with_truth {
@@ -891,33 +897,41 @@ pub fn write_plots(
         while !used_stems.insert(stem.clone()) {
             stem.push('_');
         }
-        let rel = format!("timeline/{stem}.png");
-        plot::timeline(&dir.join(&rel), &r.name, &[truth, pred], &names, &colours)?;
-        out.push(rel);
+        figure(
+            format!("timeline/{stem}.png"),
+            Plot::Timeline {
+                title: r.name.clone(),
+                lanes: vec![truth, pred],
+                names: names.clone(),
+                colours: colours.clone(),
+            },
+        );
     }
-    Ok(out)
+    out
 }
 
-/// Writes `report.json`, `report.md` and (with ground truth) the plots under `plots/` into
-/// `dir`; returns the report.
+/// Writes `report.json` and `report.md` into `dir`; returns the report and, with ground
+/// truth, its [`figures`], which `report.md` lists: the caller draws them at their paths under
+/// `dir` (the `owas` binary does).
 pub fn write_all(
     dir: &Path,
     rt: &Runtime,
     results: &[SequenceResult],
     max_tsne_points: usize,
-) -> Result<EvalReport> {
+) -> Result<(EvalReport, Vec<Figure>)> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let report = build(rt, results)?;
     write_json(&dir.join("report.json"), &report)?;
-    let plots: Vec<String> = if report.metrics.is_some() {
-        write_plots(&dir.join("plots"), rt, results, &report, max_tsne_points)?
-            .into_iter()
-            .map(|p| format!("plots/{p}"))
-            .collect()
+    let figures = if report.metrics.is_some() {
+        figures(rt, results, &report, max_tsne_points)
     } else {
         Vec::new()
     };
+    let plots: Vec<String> = figures
+        .iter()
+        .map(|f| f.path.display().to_string())
+        .collect();
     let md: PathBuf = dir.join("report.md");
     crate::fsutil::write_atomic(&md, markdown(&report, &plots))?;
-    Ok(report)
+    Ok((report, figures))
 }

@@ -4,6 +4,7 @@
 mod common;
 
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use candle_core::Device;
 use common::tempdir;
@@ -12,8 +13,8 @@ use owas::data::synth;
 use owas::loss::TcConfig;
 use owas::model::DecoderKind;
 use owas::train::{
-    self, ArchConfig, AugmentConfig, CalibrationConfig, DataConfig, LossConfig, OptimConfig,
-    RunOptions, TcOn, TrainConfig,
+    self, ArchConfig, AugmentConfig, CalibrationConfig, DataConfig, EpochRecord, LossConfig,
+    OptimConfig, RunOptions, TcOn, TrainConfig,
 };
 
 /// A few short synthetic Bimacs takes written as bags under `dir/<split>/`.
@@ -75,7 +76,20 @@ fn tiny_run_learns_drops_novel_windows_and_calibrates() {
     let dir = tempdir("train-learn");
     make_data(&dir.join("data"));
     let cfg = config(&dir.join("data"), &dir.join("run"), 5);
-    let s = train::run(&cfg, &Device::Cpu, &RunOptions::default()).unwrap();
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let hook = {
+        let seen = seen.clone();
+        let log = dir.join("run/metrics.jsonl");
+        move |h: &[EpochRecord]| {
+            let logged = std::fs::read_to_string(&log).unwrap().lines().count();
+            seen.lock().unwrap().push((h.len(), logged));
+        }
+    };
+    let opts = RunOptions {
+        epoch_done: Some(Arc::new(hook)),
+        ..Default::default()
+    };
+    let s = train::run(&cfg, &Device::Cpu, &opts).unwrap();
     let h = &s.history;
     assert_eq!(h.len(), 5);
     eprintln!("{:#?}", h);
@@ -107,7 +121,9 @@ fn tiny_run_learns_drops_novel_windows_and_calibrates() {
     assert!(softmax.threshold > 0.0 && softmax.threshold < 1.0);
     assert!(det.threshold.is_finite());
     assert_eq!(Some(det.kind), meta.score_selection.map(|s| s.chosen));
-    assert!(dir.join("run/curves.png").exists() && dir.join("run/metrics.jsonl").exists());
+    // The hook saw every epoch, each after its line was logged.
+    let seen = seen.lock().unwrap().clone();
+    assert_eq!(seen, (1..=5).map(|n| (n, n)).collect::<Vec<_>>());
     let lines = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 5);
 }

@@ -100,7 +100,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
         r
     } else {
-        report::write_all(&args.out, &rt, &results, points)?
+        let (r, figures) = report::write_all(&args.out, &rt, &results, points)?;
+        crate::plot::draw_all(&args.out, &figures)?;
+        r
     };
     let verdict = report::damage_verdict(&rep, args.allow_damaged);
     let Some(m) = &rep.metrics else {

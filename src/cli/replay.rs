@@ -86,7 +86,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
         r
     } else {
-        report::write_all(&args.out, &rt, &results, points)?
+        let (r, figures) = report::write_all(&args.out, &rt, &results, points)?;
+        crate::plot::draw_all(&args.out, &figures)?;
+        r
     };
     print!("{}", report::summary(&rep));
     println!("outputs in {}", args.out.display());

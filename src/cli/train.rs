@@ -1,6 +1,7 @@
 //! `owas train`.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::Context;
 
@@ -52,6 +53,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .flag("seed", args.seed)?;
     let cfg: TrainConfig = args.sets.load(Some(&args.config), flags)?;
     let device = device_by_name(&args.device)?;
+    let curves = cfg.output.join("curves.png");
     let opts = RunOptions {
         resume: args.resume,
         stop_after: args.stop_after,
@@ -60,6 +62,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         } else {
             super::progress::Bars::shared()
         },
+        // Redrawn after every epoch, so an interrupted run still has its curves.
+        epoch_done: Some(Arc::new(move |history| {
+            if let Err(e) = crate::plot::training_curves(&curves, history) {
+                tracing::warn!("could not draw the training curves: {e}");
+            }
+        })),
     };
     let s = owas_train::run(&cfg, &device, &opts)
         .with_context(|| format!("training with {}", args.config.display()))?;

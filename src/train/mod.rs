@@ -31,6 +31,6 @@ pub use data::{
 };
 pub use optim::{Sgd, SgdConfig};
 pub use trainer::{
-    device_by_name, plot_curves, run, time_epoch, validate, EpochRecord, EpochTiming, RunOptions,
+    device_by_name, run, time_epoch, validate, EpochDone, EpochRecord, EpochTiming, RunOptions,
     StepResult, StepTimes, TrainSummary, Trainer, ValResult,
 };

@@ -331,8 +331,12 @@ pub struct TrainSummary {
     pub damaged_bags: DamagedBags,
 }
 
+/// Called after each epoch of a run, once its line is logged and its checkpoints are saved,
+/// with every epoch so far (the CLI draws the training curves).
+pub type EpochDone = Arc<dyn Fn(&[EpochRecord]) + Send + Sync>;
+
 /// How a run is driven from the CLI.
-#[derive(Debug, Clone, Default)]
+#[derive(Clone, Default)]
 pub struct RunOptions {
     /// Continue from `output/last.safetensors`.
     pub resume: bool,
@@ -340,6 +344,19 @@ pub struct RunOptions {
     pub stop_after: Option<usize>,
     /// Where to report each epoch's batches; `None` reports nothing.
     pub progress: Option<Arc<dyn Progress>>,
+    /// Told about every finished epoch.
+    pub epoch_done: Option<EpochDone>,
+}
+
+impl std::fmt::Debug for RunOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunOptions")
+            .field("resume", &self.resume)
+            .field("stop_after", &self.stop_after)
+            .field("progress", &self.progress)
+            .field("epoch_done", &self.epoch_done.as_ref().map(|_| "Fn"))
+            .finish()
+    }
 }
 
 fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
@@ -431,8 +448,8 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         append_jsonl(&files.log, &rec)?;
         let improved = state.record(rec);
         save_epoch(cfg, &files, &trainer, &state, improved)?;
-        if let Err(e) = plot_curves(&cfg.output.join("curves.png"), &state.history) {
-            tracing::warn!("could not draw the training curves: {e}");
+        if let Some(f) = &opts.epoch_done {
+            f(&state.history);
         }
     }
     let best = state
@@ -735,39 +752,6 @@ fn append_jsonl(path: &Path, rec: &EpochRecord) -> Result<()> {
         .map_err(|e| Error::io(path, e))?;
     let line = serde_json::to_string(rec).map_err(|e| Error::Other(e.to_string()))?;
     writeln!(f, "{line}").map_err(|e| Error::io(path, e))
-}
-
-/// Loss and accuracy curves of a run as a PNG.
-pub fn plot_curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
-    use crate::plot::{line_panels, Panel, Series};
-    let s = |name: &str, f: &dyn Fn(&EpochRecord) -> f64| Series {
-        name: name.into(),
-        points: history.iter().map(|r| (r.epoch as f64, f(r))).collect(),
-    };
-    line_panels(
-        path,
-        &[
-            Panel {
-                title: "loss".into(),
-                x_label: "epoch".into(),
-                y_label: "loss".into(),
-                series: vec![
-                    s("train (total)", &|r| r.train_loss),
-                    s("train CE", &|r| r.train_ce),
-                    s("val CE", &|r| r.val_loss),
-                ],
-            },
-            Panel {
-                title: "frame accuracy".into(),
-                x_label: "epoch".into(),
-                y_label: "%".into(),
-                series: vec![
-                    s("train", &|r| 100.0 * r.train_acc),
-                    s("val", &|r| 100.0 * r.val_acc),
-                ],
-            },
-        ],
-    )
 }
 
 /// Selects the compute device by name (`cpu`, `cuda`, `cuda:N`).

@@ -1,0 +1,92 @@
+//! Figures as data: what a plot shows, not how it is drawn. The library decides the content
+//! of its figures (the evaluation report's confusion matrix, score histograms, t-SNE and
+//! timelines); the `owas` binary renders them as PNGs.
+
+use std::path::PathBuf;
+
+/// A colour by role, so that the renderer owns the palette.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Swatch {
+    /// The colour of layout class `i`.
+    Class(usize),
+    /// A grey of this level (0 black, 255 white).
+    Grey(u8),
+}
+
+/// One group of a scatter plot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScatterGroup {
+    /// Legend entry.
+    pub name: String,
+    /// Fill colour.
+    pub colour: Swatch,
+    /// Drawn as a larger marker on top (e.g. novel classes) instead of a dot.
+    pub highlight: bool,
+    /// Point coordinates.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// One lane of a timeline: a label per frame (`None` = unlabelled, drawn blank).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Lane {
+    /// Lane title (left of the lane).
+    pub name: String,
+    /// One label per frame.
+    pub labels: Vec<Option<usize>>,
+}
+
+/// What one figure shows.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Plot {
+    /// Frame counts, one row per truth class and one column per prediction.
+    Confusion {
+        /// Title.
+        title: String,
+        /// Row names.
+        rows: Vec<String>,
+        /// Column names.
+        cols: Vec<String>,
+        /// `counts[row][col]`.
+        counts: Vec<Vec<u64>>,
+    },
+    /// Overlaid normalised histograms of groups of values on shared bins.
+    Histograms {
+        /// Title.
+        title: String,
+        /// Axis label of the values.
+        x_label: String,
+        /// Named groups of values.
+        groups: Vec<(String, Vec<f32>)>,
+        /// A named vertical marker (e.g. the novelty threshold).
+        marker: Option<(String, f64)>,
+        /// Number of bins.
+        bins: usize,
+    },
+    /// A 2-D scatter of labelled groups.
+    Scatter {
+        /// Title.
+        title: String,
+        /// The groups, drawn in order (highlighted ones last).
+        groups: Vec<ScatterGroup>,
+    },
+    /// Label timelines (e.g. truth above prediction) as coloured runs.
+    Timeline {
+        /// Title.
+        title: String,
+        /// The lanes, top to bottom.
+        lanes: Vec<Lane>,
+        /// `names[i]` is label `i`'s legend entry.
+        names: Vec<String>,
+        /// `colours[i]` is label `i`'s colour.
+        colours: Vec<Swatch>,
+    },
+}
+
+/// A figure and the file it belongs in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Figure {
+    /// The PNG's path, relative to the folder of the report that lists it.
+    pub path: PathBuf,
+    /// Its content.
+    pub plot: Plot,
+}
