@@ -13,7 +13,7 @@ pub struct Args {
     /// Source format: `gcn-hau` (GCN-HAU processed Bimacs), `kit` (KIT Bimacs derived data +
     /// ground truth), `h2o` (H2O cam4).
     #[arg(value_enum)]
-    pub format: Format,
+    pub format: FormatArg,
     /// Source folder as unpacked (for gcn-hau also a single .json or .npz file).
     pub src: PathBuf,
     /// Output folder; bags go to OUT/<split>/<take>.mcap (OUT/<take>.mcap without a split).
@@ -37,8 +37,30 @@ pub struct Args {
     pub flat: bool,
 }
 
+/// [`Format`] on the command line, with the same names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FormatArg {
+    /// GCN-HAU processed Bimacs (`generated_data/`: test json, train/val npz).
+    GcnHau,
+    /// KIT Bimanual Actions derived data + ground truth (+ RGB-D depth for the body).
+    Kit,
+    /// H2O (two hands and objects), egocentric cam4.
+    H2o,
+}
+
+impl From<FormatArg> for Format {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::GcnHau => Format::GcnHau,
+            FormatArg::Kit => Format::Kit,
+            FormatArg::H2o => Format::H2o,
+        }
+    }
+}
+
 /// Runs `owas import`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let format = Format::from(args.format);
     let opts = ImportOptions {
         rgbd: args.rgbd.clone(),
         test_subject: args.test_subject,
@@ -48,7 +70,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mut per_split: BTreeMap<String, (usize, usize)> = BTreeMap::new();
-    let n = for_each_take(args.format, &args.src, &opts, &mut |take| {
+    let n = for_each_take(format, &args.src, &opts, &mut |take| {
         let split = take.split.map(|s| s.as_str()).unwrap_or("none");
         let dir = match (args.flat, take.split) {
             (false, Some(s)) => args.out.join(s.as_str()),
@@ -63,20 +85,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         e.1 += take.skeletons.len();
         Ok(())
     })
-    .with_context(|| {
-        format!(
-            "importing {} from {}",
-            args.format.as_str(),
-            args.src.display()
-        )
-    })?;
+    .with_context(|| format!("importing {} from {}", format.as_str(), args.src.display()))?;
     println!(
         "imported {n} takes ({}) into {}",
-        args.format.as_str(),
+        format.as_str(),
         args.out.display()
     );
     for (split, (takes, frames)) in per_split {
         println!("  {split}: {takes} takes, {frames} frames");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::ValueEnum;
+
+    use super::*;
+
+    #[test]
+    fn format_names_on_the_command_line_are_the_library_names() {
+        for f in FormatArg::value_variants() {
+            let name = f.to_possible_value().expect("a visible value");
+            assert_eq!(name.get_name(), Format::from(*f).as_str());
+        }
+    }
 }

@@ -24,7 +24,7 @@ use crate::error::{Error, Result};
 use crate::msg::{Header, Time};
 
 /// The supported source formats.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     /// GCN-HAU processed Bimacs (`generated_data/`: test json, train/val npz).
     GcnHau,
