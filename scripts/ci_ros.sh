@@ -16,8 +16,7 @@ export OWAS_ROS_VENV="${OWAS_ROS_VENV:-/work/venvs/ros}"
 cargo build --release
 # Build the DDS tests outside the namespace (cargo may need the network for nothing, but
 # compiling inside would hold the namespace for minutes).
-cargo test --release --test node_rclpy --test node_dds --no-run
-cargo build --release --example node_bench
+cargo test --release --workspace --test node_rclpy --test node_dds --no-run
 
 UNSHARE=(unshare -n)
 [[ "$(id -u)" == 0 ]] || UNSHARE=(unshare -r -n)
@@ -30,8 +29,8 @@ run_in_netns() {
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-73}"
 export OWAS_REQUIRE_DDS=1
 export ROS_DISTRO=jazzy
-run_in_netns cargo test --release --test node_dds --test node_rclpy -- --test-threads=1
+run_in_netns cargo test --release --workspace --test node_dds --test node_rclpy -- --test-threads=1
 
 if [[ "${1:-}" == "--bench" ]]; then
-  run_in_netns ./target/release/examples/node_bench
+  run_in_netns "${CARGO_TARGET_DIR:-$ROOT/target}/release/owas" bench node
 fi

@@ -5,10 +5,8 @@
 //! the trainer all drive the same [`stream`] and [`model`] code.
 
 pub mod bag;
-pub mod bench;
 pub mod calibrate;
 pub mod checkpoint;
-pub mod cli;
 pub mod config;
 pub mod data;
 pub mod error;
@@ -21,7 +19,6 @@ pub mod model;
 pub mod msg;
 pub mod novelty;
 pub mod openworld;
-pub mod plot;
 pub mod progress;
 pub mod replay;
 pub mod report;

@@ -6,7 +6,8 @@
 //! with no im2col copy. The kernels are the `gemm` crate's (the ones candle's own CPU matmul
 //! uses).
 
-use gemm::Parallelism;
+/// How [`mm`] spreads over threads (the `gemm` crate's setting).
+pub use gemm::Parallelism;
 
 /// Where a matrix sits in a slice: element `(i, j)` is at `off + i·rs + j·cs`.
 #[derive(Debug, Clone, Copy)]

@@ -8,7 +8,7 @@
 pub mod decoder;
 pub mod encoder;
 pub mod fast;
-pub(crate) mod gemm;
+pub mod gemm;
 pub mod input_norm;
 pub mod names;
 pub mod nn;

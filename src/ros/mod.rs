@@ -9,13 +9,11 @@
 //!   with the configurable overload policy.
 //! - [`node`]: the ros2-client node (participant, topics, threads, signals).
 //! - [`publish`]: publishing a bag's inputs and owas's outputs (for `owas replay --publish`).
-//! - [`bench`]: the node's end-to-end latency benchmark.
 //! - [`std_msgs`]: `visualization_msgs/MarkerArray` and `diagnostic_msgs/DiagnosticArray`.
 //!
 //! Every DDS participant is built for an explicit domain ([`domain_id`]): ros2-client's
 //! `Context::new` would ignore `ROS_DOMAIN_ID`.
 
-pub mod bench;
 pub mod core;
 pub mod node;
 pub mod publish;

@@ -1,11 +1,11 @@
-//! Helpers shared by the integration tests (`mod common;` in each test file).
+//! Helpers shared by the integration tests (`mod common;` in each test file; the command-line
+//! tests under `cli/tests` include this file from their own `common`).
 
 // Each test binary uses only some of these.
 #![allow(dead_code)]
 
 use std::ops::Deref;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::Duration;
 
 use candle_core::{Device, Tensor};
@@ -59,11 +59,6 @@ impl Drop for TestDir {
             }
         }
     }
-}
-
-/// The `owas` binary of this build.
-pub fn owas() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_owas"))
 }
 
 /// Relative error: max |a − b| / max |b|.

@@ -1,7 +1,7 @@
 //! `owas eval`: the paper's protocol in one command.
 //!
 //! The test takes (split `test` in the bags' metadata; every bag when none states a split) are
-//! run through the replay's code, i.e. the same online [`crate::stream::Pipeline`] the node
+//! run through the replay's code, i.e. the same online [`owas::stream::Pipeline`] the node
 //! runs, take after take, without writing output bags. One implementation serves the replay,
 //! the node and the evaluation, so the numbers are the ones a robot gets with the same config.
 //! The metrics then cover the closed-set test (arg-max over the known classes on known-class
@@ -13,13 +13,13 @@
 use std::path::PathBuf;
 
 use super::{SetArgs, Shorthands};
-use crate::config::RuntimeConfig;
-use crate::fsutil::write_atomic;
-use crate::metrics::TABLE_HEADER;
-use crate::replay::{replay_bags, test_bags, ReplayOptions};
-use crate::report;
-use crate::runtime::Runtime;
-use crate::train::find_bags;
+use owas::config::RuntimeConfig;
+use owas::fsutil::write_atomic;
+use owas::metrics::TABLE_HEADER;
+use owas::replay::{replay_bags, test_bags, ReplayOptions};
+use owas::report;
+use owas::runtime::Runtime;
+use owas::train::find_bags;
 
 /// Arguments of `owas eval`.
 #[derive(Debug, clap::Args)]
@@ -86,7 +86,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out_dir: None,
         keep_features: true,
         keep_logits: false,
-        progress: super::progress::Bars::shared(),
+        progress: crate::progress::Bars::shared(),
     };
     let results = replay_bags(&rt, &bags, &opts)?;
     let points = if args.no_plots {

@@ -8,7 +8,7 @@ use anyhow::Context;
 use owas_train::{device_by_name, RunOptions, TrainConfig};
 
 use super::{SetArgs, Shorthands};
-use crate::train as owas_train;
+use owas::train as owas_train;
 
 /// Arguments of `owas train`.
 #[derive(Debug, clap::Args)]
@@ -60,7 +60,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         progress: if args.quiet {
             None
         } else {
-            super::progress::Bars::shared()
+            crate::progress::Bars::shared()
         },
         // Redrawn after every epoch, so an interrupted run still has its curves.
         epoch_done: Some(Arc::new(move |history| {
@@ -101,7 +101,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let unreadable = s
             .damaged_bags
             .iter()
-            .filter(|(_, h)| h.status == crate::bag::BagStatus::Unreadable)
+            .filter(|(_, h)| h.status == owas::bag::BagStatus::Unreadable)
             .count();
         for (p, h) in &s.damaged_bags {
             println!("damaged bag {}: {}", p.display(), h.describe());

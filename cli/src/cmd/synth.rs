@@ -9,10 +9,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use super::{SetArgs, Shorthands};
-use crate::data::baseline::{self, BaselineReport};
-use crate::data::synth::{self, SynthConfig};
-use crate::fsutil::write_atomic;
-use crate::layout::Layout;
+use owas::data::baseline::{self, BaselineReport};
+use owas::data::synth::{self, SynthConfig};
+use owas::fsutil::write_atomic;
+use owas::layout::Layout;
 
 /// Arguments of `owas synth`.
 #[derive(Debug, clap::Args)]
@@ -123,7 +123,7 @@ pub fn generate_to(cfg: &SynthConfig, out: &Path, force: bool) -> anyhow::Result
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let rel = format!("{split}/{}.mcap", take.name);
         bar.set_message(take.name.clone());
-        crate::bag::write_take(&out.join(&rel), &take)?;
+        owas::bag::write_take(&out.join(&rel), &take)?;
         let n = take.skeletons.len() as u64;
         *frames_by_split.entry(split).or_default() += n;
         let counts = class_frames

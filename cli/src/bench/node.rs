@@ -20,17 +20,17 @@ use std::time::{Duration, Instant};
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::ModelMeta;
-use crate::config::{Engine, NoveltyConfig, RuntimeConfig};
-use crate::error::{Error, Result};
-use crate::layout::Layout;
-use crate::model::{Config, Model};
-use crate::msg::{ActionSegmentation, Header, Object, Objects, Point, Skeleton, Time};
-use crate::openworld::{ClusterConfig, ScoreKind};
-use crate::runtime::Runtime;
-use crate::stream::PipelineConfig;
+use owas::checkpoint::ModelMeta;
+use owas::config::{Engine, NoveltyConfig, RuntimeConfig};
+use owas::error::{Error, Result};
+use owas::layout::Layout;
+use owas::model::{Config, Model};
+use owas::msg::{ActionSegmentation, Header, Object, Objects, Point, Skeleton, Time};
+use owas::openworld::{ClusterConfig, ScoreKind};
+use owas::runtime::Runtime;
+use owas::stream::PipelineConfig;
 
-use super::{NodeConfig, NodeHandle, QosConfig, Reliability};
+use owas::ros::{NodeConfig, NodeHandle, QosConfig, Reliability};
 
 /// Benchmark settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -210,16 +210,16 @@ struct Peer {
 }
 
 fn peer(domain: u16, ns: &str) -> Result<Peer> {
-    let ctx = super::context(domain)?;
-    let mut node = super::new_node(&ctx, "/", "owas_bench_peer")?;
-    let spinner = super::spawn_spinner(&mut node)?;
+    let ctx = owas::ros::context(domain)?;
+    let mut node = owas::ros::new_node(&ctx, "/", "owas_bench_peer")?;
+    let spinner = owas::ros::spawn_spinner(&mut node)?;
     let q = QosConfig {
         reliability: Reliability::Reliable,
         depth: 100,
     };
-    let skel = super::publisher(&mut node, &format!("{ns}/owas/skeleton"), &q)?;
-    let objs = super::publisher(&mut node, &format!("{ns}/owas/objects"), &q)?;
-    let actions = super::subscription(&mut node, &format!("{ns}/owas/actions"), &q)?;
+    let skel = owas::ros::publisher(&mut node, &format!("{ns}/owas/skeleton"), &q)?;
+    let objs = owas::ros::publisher(&mut node, &format!("{ns}/owas/objects"), &q)?;
+    let actions = owas::ros::subscription(&mut node, &format!("{ns}/owas/actions"), &q)?;
     let p = Peer {
         node,
         skel,
@@ -228,7 +228,7 @@ fn peer(domain: u16, ns: &str) -> Result<Peer> {
         _spinner: spinner,
         _ctx: ctx,
     };
-    let ok = super::wait_until(Duration::from_secs(20), || {
+    let ok = owas::ros::wait_until(Duration::from_secs(20), || {
         p.skel.get_subscription_count(&p.node) > 0
             && p.objs.get_subscription_count(&p.node) > 0
             && p.actions.get_publisher_count(&p.node) > 0
@@ -259,7 +259,7 @@ fn one_run(
         name: "owas_bench".into(),
         namespace: ns.clone(),
         domain_id: Some(opts.domain_id),
-        topics: super::TopicsConfig {
+        topics: owas::ros::TopicsConfig {
             skeleton: "owas/skeleton".into(),
             objects: "owas/objects".into(),
             actions: "owas/actions".into(),
@@ -354,7 +354,7 @@ fn one_run(
 
 /// Runs the benchmark (see the module docs); logs each result as it comes.
 pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
-    super::require_loopback_namespace()?;
+    owas::ros::require_loopback_namespace()?;
     let layout = Layout::by_name(&opts.layout)?;
     let (rt, params) = full_runtime(&layout, opts.engine)?;
     let mut rep = BenchReport {

@@ -114,7 +114,7 @@ impl Drop for Kill {
 fn echo(venv: &Path, dir: &Path, topic: &str, ty: &str, extra: &[&str], domain: u16) -> Kill {
     let tag = topic.trim_start_matches('/').replace('/', "_");
     let child = Command::new(venv.join("bin/python"))
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros/echo.py"))
+        .arg(common::root().join("tests/ros/echo.py"))
         .arg(topic)
         .args(["--type", ty, "--timeout", "90", "--jsonl"])
         .arg(dir.join(format!("{tag}.jsonl")))
@@ -232,10 +232,7 @@ fn rclpy_publisher_to_node_matches_replay() {
             .unwrap(),
     );
     let st = Command::new(venv.join("bin/python"))
-        .arg(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/ros/publish_bag.py"
-        ))
+        .arg(common::root().join("tests/ros/publish_bag.py"))
         .arg(&bag_path)
         .args(["--fps", "60", "--wait", "30"])
         .args([

@@ -6,13 +6,13 @@ use std::path::PathBuf;
 use anyhow::Context;
 
 use super::{SetArgs, Shorthands};
-use crate::bag::BagReader;
-use crate::calibrate::calibrate_model_file;
-use crate::config::RuntimeConfig;
-use crate::novelty::CalibrationOptions;
-use crate::openworld::ScoreKind;
-use crate::take::Split;
-use crate::train::find_bags;
+use owas::bag::BagReader;
+use owas::calibrate::calibrate_model_file;
+use owas::config::RuntimeConfig;
+use owas::novelty::CalibrationOptions;
+use owas::openworld::ScoreKind;
+use owas::take::Split;
+use owas::train::find_bags;
 
 /// Arguments of `owas calibrate`.
 #[derive(Debug, clap::Args)]
@@ -37,7 +37,7 @@ pub struct Args {
     #[arg(long, short)]
     pub out: Option<PathBuf>,
     /// Share of validation ID frames every threshold keeps known.
-    #[arg(long, default_value_t = crate::openworld::DEFAULT_TARGET_ID_RECALL)]
+    #[arg(long, default_value_t = owas::openworld::DEFAULT_TARGET_ID_RECALL)]
     pub target_id_recall: f64,
     /// Default score unless another separates held-out classes clearly better.
     #[arg(long, default_value = "max_softmax", value_parser = parse_score)]

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::bag::{self, BagInfo, BagStatus};
+use owas::bag::{self, BagInfo, BagStatus};
 
 /// Arguments of `owas bag`.
 #[derive(Debug, clap::Args)]

@@ -489,7 +489,7 @@ fn fuzz_found_inputs_are_reported_not_fatal() {
     // an absurd length (mcap's ChunkReader tried to allocate it) and a chunk nested in a chunk
     // (mcap's flattening reader overflowed); and a short attachment record (mcap's parser
     // sliced out of bounds; the reader now skips attachments). All must come back as damage.
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags");
+    let dir = common::root().join("tests/fixtures/bags");
     let mut n = 0;
     for entry in std::fs::read_dir(&dir).expect("fixture dir") {
         let p = entry.expect("entry").path();

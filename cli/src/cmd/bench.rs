@@ -12,10 +12,10 @@ use serde_json::{json, Value};
 use crate::bench::{
     self as owas_bench, sgemm_gflops, ForwardCase, ForwardRound, Stats, TrainCase, TRAIN_N,
 };
-use crate::model::DecoderKind;
+use owas::model::DecoderKind;
 
 /// The PyTorch side, embedded so that the binary needs only the reference sources and a venv.
-const TORCH_SCRIPT: &str = include_str!("../../scripts/torch_bench.py");
+const TORCH_SCRIPT: &str = include_str!("../../../scripts/torch_bench.py");
 
 /// Arguments of `owas bench`.
 #[derive(Debug, clap::Args)]
@@ -60,6 +60,9 @@ pub enum What {
     Train(TrainArgs),
     /// A 2048³ SGEMM through the same GEMM kernels.
     Sgemm,
+    /// The node's end-to-end latency over DDS (full-size EPGCN): only inside a loopback-only
+    /// network namespace (e.g. `scripts/ci_ros.sh --bench`), so not part of --all.
+    Node(NodeArgs),
 }
 
 /// Arguments of `owas bench forward`.
@@ -98,6 +101,38 @@ pub struct TrainArgs {
     /// Run at most this many batches of that epoch and extrapolate to the whole epoch.
     #[arg(long)]
     pub epoch_batches: Option<usize>,
+}
+
+/// Arguments of `owas bench node`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct NodeArgs {
+    /// Seconds per latency run.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// DDS domain [default: $ROS_DOMAIN_ID, else 74].
+    #[arg(long)]
+    pub domain_id: Option<u16>,
+}
+
+/// Runs `owas bench node`: prints the Markdown table, and the figures as JSON with `--json`.
+fn node_bench(na: &NodeArgs, args: &Args) -> anyhow::Result<()> {
+    let mut opts = crate::bench::node::BenchOptions::default();
+    if let Some(s) = na.seconds {
+        opts.seconds = s;
+    }
+    let env_domain = std::env::var("ROS_DOMAIN_ID")
+        .ok()
+        .and_then(|d| d.parse().ok());
+    if let Some(d) = na.domain_id.or(env_domain) {
+        opts.domain_id = d;
+    }
+    let r = crate::bench::node::run(&opts)?;
+    println!("{}", crate::bench::node::markdown(&r));
+    if let Some(p) = &args.json {
+        owas::fsutil::write_atomic(p, serde_json::to_string_pretty(&r)?)?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
 }
 
 /// The reference model in a Python process, answering one JSON request per line.
@@ -220,7 +255,7 @@ fn find_reference(args: &Args) -> anyhow::Result<PathBuf> {
         cands.push(d);
     } else {
         cands.push(PathBuf::from("../shared/reference"));
-        cands.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/reference"));
+        cands.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference"));
     }
     cands
         .into_iter()
@@ -502,10 +537,10 @@ fn train_bench(
     }
     report.push(row);
     if let Some(path) = &ta.epoch_config {
-        let cfg: crate::train::TrainConfig =
+        let cfg: owas::train::TrainConfig =
             ta.sets.load(Some(path), super::Shorthands::default())?;
         eprintln!("training epoch of {}", path.display());
-        let e = crate::train::time_epoch(&cfg, &candle_core::Device::Cpu, ta.epoch_batches)?;
+        let e = owas::train::time_epoch(&cfg, &candle_core::Device::Cpu, ta.epoch_batches)?;
         println!(
             "training epoch {} (widths {:?}, batch {}): {} windows, {} batches; {:.0} s for {} batches, {:.1} min per epoch",
             path.display(),
@@ -534,6 +569,9 @@ fn train_bench(
 
 /// Runs `owas bench`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let (false, Some(What::Node(na))) = (args.all, &args.what) {
+        return node_bench(na, &args);
+    }
     // Both candle and the fast path size their GEMM parallelism from this.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
@@ -629,6 +667,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         Some(What::Train(ta)) => train_bench(ta, &mut torch, &mut report)?,
         Some(What::Sgemm) => {}
+        Some(What::Node(_)) => unreachable!("run before the machine benchmarks"),
     }
     let (gb2, _) = sgemm_gflops(2048, args.threads, 3);
     println!();
@@ -640,7 +679,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     head["loadavg_end"] = json!(loadavg());
     if let Some(p) = &args.json {
         head["rows"] = json!(report);
-        crate::fsutil::write_atomic(p, serde_json::to_string_pretty(&head)?)?;
+        owas::fsutil::write_atomic(p, serde_json::to_string_pretty(&head)?)?;
         println!("wrote {}", p.display());
     }
     Ok(())

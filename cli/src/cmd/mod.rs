@@ -1,4 +1,4 @@
-//! The `owas` command line. One file per subcommand; each has `Args` and `run`.
+//! The subcommands. One file per subcommand; each has `Args` and `run`.
 
 pub mod bag;
 pub mod bench;
@@ -7,7 +7,6 @@ pub mod eval;
 pub mod import;
 pub mod info;
 pub mod node;
-pub mod progress;
 pub mod replay;
 pub mod synth;
 pub mod train;
@@ -16,7 +15,7 @@ use std::path::Path;
 
 use clap::{Parser, Subcommand};
 
-use crate::config::{Loadable, Override};
+use owas::config::{Loadable, Override};
 
 /// Open-world action segmentation for robots (EPGCN).
 #[derive(Debug, Parser)]
@@ -45,7 +44,7 @@ pub enum Command {
     Eval(eval::Args),
     /// Run the ROS 2 node.
     Node(node::Args),
-    /// Benchmarks (forward, training step, side by side with PyTorch).
+    /// Benchmarks (forward, training step, side by side with PyTorch; the node over DDS).
     Bench(bench::Args),
     /// Inspect a bag, or repair a damaged one.
     Bag(bag::Args),
@@ -79,7 +78,7 @@ pub struct SetArgs {
 
 fn parse_override(s: &str) -> Result<Override, String> {
     s.parse().map_err(|e| match e {
-        crate::Error::Config(m) => m,
+        owas::Error::Config(m) => m,
         other => other.to_string(),
     })
 }
@@ -94,7 +93,7 @@ impl SetArgs {
     ) -> anyhow::Result<T> {
         let mut sets = shorthands.0;
         sets.extend(self.set.iter().cloned());
-        Ok(crate::config::load(path, &sets)?)
+        Ok(owas::config::load(path, &sets)?)
     }
 }
 

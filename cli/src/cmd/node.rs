@@ -7,8 +7,8 @@ use std::sync::Arc;
 use anyhow::Context;
 
 use super::{SetArgs, Shorthands};
-use crate::config::RuntimeConfig;
-use crate::runtime::Runtime;
+use owas::config::RuntimeConfig;
+use owas::runtime::Runtime;
 
 /// Arguments of `owas node`.
 #[derive(Debug, clap::Args)]
@@ -69,7 +69,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         signal_hook::flag::register(sig, stop.clone())
             .with_context(|| format!("installing the handler for signal {sig}"))?;
     }
-    let report = crate::ros::run_node(&cfg.node, &rt.layout, pipeline, stop, None)?;
+    let report = owas::ros::run_node(&cfg.node, &rt.layout, pipeline, stop, None)?;
     eprintln!("{}", serde_json::to_string(&report)?);
     Ok(())
 }

@@ -535,7 +535,7 @@ fn yaml_config_overlays_layout_defaults_and_rejects_unknown_keys() {
     assert!(yaml("tasks: [juggling]\n").is_err());
     // The shipped config files parse and equal the documented defaults.
     for layout in ["bimacs", "h2o"] {
-        let path = format!("{}/config/synth_{layout}.yaml", env!("CARGO_MANIFEST_DIR"));
+        let path = format!("{}/config/synth_{layout}.yaml", common::root().display());
         assert_eq!(
             load::<SynthConfig>(Some(Path::new(&path)), &[]).unwrap(),
             SynthConfig::for_layout(layout).unwrap(),
@@ -547,7 +547,7 @@ fn yaml_config_overlays_layout_defaults_and_rejects_unknown_keys() {
 #[test]
 fn cli_set_overrides_the_config_and_names_unknown_keys() {
     let owas = |args: &[&str]| common::owas().arg("synth").args(args).output().unwrap();
-    let config = format!("{}/config/synth_h2o.yaml", env!("CARGO_MANIFEST_DIR"));
+    let config = format!("{}/config/synth_h2o.yaml", common::root().display());
     let o = owas(&[
         "--config",
         &config,
@@ -591,9 +591,20 @@ fn written_data_set_reads_back_and_gives_the_same_baseline() {
     c.subjects = 2;
     c.tasks = vec!["hammering".into()];
     let dir = tempfile::tempdir().unwrap();
-    owas::cli::synth::generate_to(&c, dir.path(), false).unwrap();
+    let synth_into = |dir: &Path| {
+        common::owas()
+            .args(["synth", "--layout", "bimacs", "--subjects", "2"])
+            .args(["--takes-per-task", "1", "--tasks", "hammering", "--out"])
+            .arg(dir)
+            .output()
+            .unwrap()
+    };
+    let o = synth_into(dir.path());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // A second run into the same folder must not silently overwrite it.
-    assert!(owas::cli::synth::generate_to(&c, dir.path(), false).is_err());
+    let again = synth_into(dir.path());
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
     let takes = synth::generate(&c).unwrap();
     for t in &takes {
         let split = t.split.unwrap().as_str();

@@ -1,3 +1,11 @@
+//! `owas`: the command line of the owas library (replay, train, eval, the ROS 2 node,
+//! benchmarks), with its terminal progress bars and PNG plots.
+
+mod bench;
+mod cmd;
+mod plot;
+mod progress;
+
 use clap::Parser;
 
 /// Keeps freed tensor buffers in the heap for reuse, for the commands that train. A training
@@ -6,11 +14,8 @@ use clap::Parser;
 /// are faulted in again at every step (measured: about a fifth of a step). Long-running
 /// commands (the node) keep the defaults, so their memory can shrink, and so does any process
 /// whose environment already tunes malloc.
-fn tune_allocator(cmd: &owas::cli::Command) {
-    let trains = matches!(
-        cmd,
-        owas::cli::Command::Train(_) | owas::cli::Command::Bench(_)
-    );
+fn tune_allocator(cmd: &cmd::Command) {
+    let trains = matches!(cmd, cmd::Command::Train(_) | cmd::Command::Bench(_));
     let user_tuned = std::env::vars_os().any(|(k, _)| {
         let k = k.to_string_lossy();
         k.starts_with("MALLOC_") || k == "GLIBC_TUNABLES"
@@ -36,9 +41,9 @@ fn main() -> std::process::ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = owas::cli::Cli::parse();
+    let cli = cmd::Cli::parse();
     tune_allocator(&cli.command);
-    match owas::cli::run(cli) {
+    match cmd::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");

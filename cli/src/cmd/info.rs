@@ -4,9 +4,9 @@ use std::path::PathBuf;
 
 use candle_core::Device;
 
-use crate::checkpoint;
-use crate::model::{Config, Model};
-use crate::train::TrainConfig;
+use owas::checkpoint;
+use owas::model::{Config, Model};
+use owas::train::TrainConfig;
 
 /// Arguments of `owas info`.
 #[derive(Debug, clap::Args)]

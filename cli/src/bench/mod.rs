@@ -1,10 +1,14 @@
 //! Benchmarks: forward latency of the candle model and of the fast eval path
-//! ([`crate::model::fast`]), the training step, a reference SGEMM, and analytic FLOP counts.
+//! ([`owas::model::fast`]), the training step, a reference SGEMM, and analytic FLOP counts.
 //!
 //! FLOPs are counted as the PyTorch reference's counter does: convolutions and matmuls only,
 //! one multiply-add = 2 FLOP, every conv at the full size of its (concatenated, broadcast)
 //! input. The fast path skips some of that work (it never materialises broadcast maps), so its
 //! GFLOP/s figure is the model's nominal work over its wall time.
+//!
+//! [`node`] times the ROS 2 node end to end over DDS.
+
+pub mod node;
 
 use std::time::Instant;
 
@@ -13,13 +17,13 @@ use rand::{Rng, SeedableRng};
 
 use rand_distr::Distribution;
 
-use crate::layout::Layout;
-use crate::loss::TcConfig;
-use crate::model::encoder::block_spec;
-use crate::model::fast::FastEpgcn;
-use crate::model::gemm::{mm, rm as gemm_rm};
-use crate::model::{ClassifierKind, Config, DecoderKind, Mode, Model};
-use crate::train::{Batch, LossConfig, Mixup, SgdConfig, StepResult, TcOn, Trainer};
+use owas::layout::Layout;
+use owas::loss::TcConfig;
+use owas::model::encoder::block_spec;
+use owas::model::fast::FastEpgcn;
+use owas::model::gemm::{mm, rm as gemm_rm, Parallelism};
+use owas::model::{ClassifierKind, Config, DecoderKind, Mode, Model};
+use owas::train::{Batch, LossConfig, Mixup, SgdConfig, StepResult, TcOn, Trainer};
 
 /// Frames per window in every benchmark.
 pub const T: usize = 120;
@@ -36,7 +40,7 @@ pub struct StageFlops {
 }
 
 /// Analytic FLOPs of one eval forward of `cfg` on `[n, C, t, V]`, by stage.
-pub fn forward_flops(cfg: &Config, n: usize, t: usize) -> crate::Result<Vec<StageFlops>> {
+pub fn forward_flops(cfg: &Config, n: usize, t: usize) -> owas::Result<Vec<StageFlops>> {
     let v = Layout::by_name(&cfg.layout)?.num_nodes();
     let tp = t.div_ceil(4) * 4;
     let k_sub = 3.0;
@@ -171,9 +175,9 @@ pub fn sgemm_gflops(n: usize, threads: usize, runs: usize) -> (f64, f64) {
     let b: Vec<f32> = (0..n * n).map(|_| rng.random::<f32>() - 0.5).collect();
     let mut c = vec![0f32; n * n];
     let par = if threads > 1 {
-        gemm::Parallelism::Rayon(threads)
+        Parallelism::Rayon(threads)
     } else {
-        gemm::Parallelism::None
+        Parallelism::None
     };
     let ts = time_ms::<()>(1, runs.max(1), || {
         let (ra, rb) = (gemm_rm(0, n), gemm_rm(0, n));
@@ -188,12 +192,12 @@ pub fn sgemm_gflops(n: usize, threads: usize, runs: usize) -> (f64, f64) {
 
 /// A full-size model (random weights, BN statistics perturbed so that nothing folds to a
 /// no-op) for `decoder` on the layout with `nodes` nodes.
-pub fn bench_model(decoder: DecoderKind, nodes: usize) -> crate::Result<Model> {
+pub fn bench_model(decoder: DecoderKind, nodes: usize) -> owas::Result<Model> {
     let layout = match nodes {
         26 => Layout::bimacs(),
         50 => Layout::h2o(),
         _ => {
-            return Err(crate::Error::Config(format!(
+            return Err(owas::Error::Config(format!(
                 "no layout with {nodes} nodes (26: bimacs, 50: h2o)"
             )))
         }
@@ -216,7 +220,7 @@ pub fn bench_model(decoder: DecoderKind, nodes: usize) -> crate::Result<Model> {
 }
 
 /// A random input `[n, 3, t, v]`.
-pub fn bench_input(n: usize, t: usize, v: usize) -> crate::Result<Tensor> {
+pub fn bench_input(n: usize, t: usize, v: usize) -> owas::Result<Tensor> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
     let x: Vec<f32> = (0..n * 3 * t * v)
         .map(|_| rand_distr::StandardNormal.sample(&mut rng))
@@ -251,7 +255,7 @@ pub struct ForwardCase {
 
 impl ForwardCase {
     /// Full-size model on `nodes` nodes, N = 1, T = 120.
-    pub fn new(decoder: DecoderKind, nodes: usize, threads: usize) -> crate::Result<Self> {
+    pub fn new(decoder: DecoderKind, nodes: usize, threads: usize) -> owas::Result<Self> {
         let model = bench_model(decoder, nodes)?;
         let fast = FastEpgcn::from_model(&model)?.with_threads(threads);
         let x = bench_input(1, T, nodes)?;
@@ -278,7 +282,7 @@ impl ForwardCase {
         warmup: usize,
         runs: usize,
         with_candle: bool,
-    ) -> crate::Result<ForwardRound> {
+    ) -> owas::Result<ForwardRound> {
         let net = &self.model.net;
         let out = net.forward_t(&self.x, Mode::Eval)?;
         let (candle, candle_stages) = if with_candle {
@@ -345,7 +349,7 @@ impl ForwardCase {
 }
 
 /// max |a − b| / max |b|.
-pub fn rel_diff(a: &Tensor, b: &Tensor) -> crate::Result<f64> {
+pub fn rel_diff(a: &Tensor, b: &Tensor) -> owas::Result<f64> {
     let a: Vec<f32> = a.flatten_all()?.to_vec1()?;
     let b: Vec<f32> = b.flatten_all()?.to_vec1()?;
     let d = a
@@ -378,12 +382,12 @@ pub struct TrainCase {
 
 impl TrainCase {
     /// EPGCN on Bimacs at the given widths (full size: [`bench_model`]), batch `n`, T = 120.
-    pub fn new(n: usize) -> crate::Result<Self> {
+    pub fn new(n: usize) -> owas::Result<Self> {
         Self::with_model(bench_model(DecoderKind::Teu, 26)?, n)
     }
 
     /// The step on `model`, batch `n`, T = 120.
-    pub fn with_model(model: Model, n: usize) -> crate::Result<Self> {
+    pub fn with_model(model: Model, n: usize) -> owas::Result<Self> {
         let cfg = model.net.config().clone();
         let v = model.net.num_nodes();
         let x = bench_input(n, T, v)?;
@@ -421,7 +425,7 @@ impl TrainCase {
     }
 
     /// Nominal FLOPs of one step: forward + backward ≈ 3 × the forward's conv/matmul work.
-    pub fn flops(&self) -> crate::Result<f64> {
+    pub fn flops(&self) -> owas::Result<f64> {
         Ok(3.0
             * forward_flops(self.model().net.config(), self.n, T)?
                 .iter()
@@ -431,7 +435,7 @@ impl TrainCase {
 
     /// Mixup of the batch and one training step (lr 0.1); returns the trainer's figures,
     /// phase timings included.
-    pub fn step(&mut self) -> crate::Result<StepResult> {
+    pub fn step(&mut self) -> owas::Result<StepResult> {
         let batch = Batch::new(self.x.clone(), self.y.clone())?;
         let batch = self.mixup.apply(batch, &mut self.rng)?;
         self.trainer.step(&batch)

@@ -4,7 +4,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::progress::Progress;
+use owas::progress::Progress;
 
 /// Draws each task as a bar on stderr; indicatif draws nothing when stderr is not a terminal,
 /// so logs and pipes stay clean.

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::data::import::{for_each_take, Format, ImportOptions};
+use owas::data::import::{for_each_take, Format, ImportOptions};
 
 /// Arguments of `owas import`.
 #[derive(Debug, clap::Args)]
@@ -76,9 +76,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (false, Some(s)) => args.out.join(s.as_str()),
             _ => args.out.clone(),
         };
-        std::fs::create_dir_all(&dir).map_err(|e| crate::Error::io(&dir, e))?;
+        std::fs::create_dir_all(&dir).map_err(|e| owas::Error::io(&dir, e))?;
         let path = dir.join(format!("{}.mcap", take.name));
-        crate::bag::write_take(&path, &take)?;
+        owas::bag::write_take(&path, &take)?;
         tracing::info!(bag = %path.display(), frames = take.skeletons.len(), "wrote");
         let e = per_split.entry(split.to_string()).or_default();
         e.0 += 1;

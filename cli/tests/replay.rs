@@ -573,7 +573,7 @@ fn replay_speed_full_size() {
     });
     let model = dir.join("full.safetensors");
     checkpoint::save(&model, &m, &meta, &[]).unwrap();
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/bimacs.yaml");
+    let shipped = common::root().join("config/bimacs.yaml");
     let t0 = std::time::Instant::now();
     let o = owas()
         .arg("replay")

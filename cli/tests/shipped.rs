@@ -1,13 +1,12 @@
 //! The shipped model and sample bags: README's first command must work as written.
 
-use std::path::Path;
-use std::process::Command;
+mod common;
 
 const MODEL: &str = "models/epgcn_bimacs_small.safetensors";
 
 #[test]
 fn shipped_model_describes_itself_and_is_calibrated() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let root = common::root();
     let meta = owas::checkpoint::read_meta(&root.join(MODEL)).unwrap();
     assert_eq!(meta.model.layout, "bimacs");
     assert_eq!(meta.model.classes.len(), 11);
@@ -21,14 +20,14 @@ fn shipped_model_describes_itself_and_is_calibrated() {
 
 #[test]
 fn readme_replay_command_runs_on_the_sample_bags() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let root = common::root();
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
     assert!(
         readme.contains(&format!("replay bags/bimacs/test --model {MODEL}")),
         "README's first command changed"
     );
     let out = std::env::temp_dir().join(format!("owas-shipped-{}", std::process::id()));
-    let o = Command::new(env!("CARGO_BIN_EXE_owas"))
+    let o = common::owas()
         .current_dir(root)
         .args([
             "replay",

@@ -6,12 +6,12 @@ use std::path::PathBuf;
 use anyhow::Context;
 
 use super::{SetArgs, Shorthands};
-use crate::config::RuntimeConfig;
-use crate::fsutil::write_atomic;
-use crate::replay::{replay_bags, ReplayOptions};
-use crate::report;
-use crate::runtime::Runtime;
-use crate::train::find_bags;
+use owas::config::RuntimeConfig;
+use owas::fsutil::write_atomic;
+use owas::replay::{replay_bags, ReplayOptions};
+use owas::report;
+use owas::runtime::Runtime;
+use owas::train::find_bags;
 
 /// Arguments of `owas replay`.
 #[derive(Debug, clap::Args)]
@@ -72,7 +72,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out_dir: Some(args.out.clone()),
         keep_features: true,
         keep_logits: false,
-        progress: super::progress::Bars::shared(),
+        progress: crate::progress::Bars::shared(),
     };
     let results = replay_bags(&rt, &bags, &opts)?;
     if let Some(csv) = &args.export_frames {
@@ -93,12 +93,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     print!("{}", report::summary(&rep));
     println!("outputs in {}", args.out.display());
     if args.publish {
-        let opts = crate::ros::publish::PublishOptions {
+        let opts = owas::ros::publish::PublishOptions {
             speed: args.speed,
             ..Default::default()
         };
         for bag in results.iter().filter_map(|r| r.output_bag.as_ref()) {
-            let st = crate::ros::publish::publish_bag(bag, &cfg.node, &opts)
+            let st = owas::ros::publish::publish_bag(bag, &cfg.node, &opts)
                 .with_context(|| format!("publishing {}", bag.display()))?;
             println!(
                 "published {}: {} skeleton, {} objects, {} actions, {} segments messages",

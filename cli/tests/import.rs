@@ -1,5 +1,7 @@
 //! Dataset importers on fixtures laid out as the real downloads unpack.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
@@ -8,7 +10,7 @@ use owas::data::{Split, Take};
 use owas::msg::Point;
 
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/datasets")
+    common::root().join("tests/fixtures/datasets")
 }
 
 fn copy_dir(src: &Path, dst: &Path) {
@@ -772,7 +774,7 @@ fn h2o_bad_files_are_named() {
 fn cli_writes_one_bag_per_take() {
     let out = tempfile::tempdir().unwrap();
     let src = fixtures().join("gcn_hau/generated_data");
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
+    let status = common::owas()
         .args(["import", "gcn-hau"])
         .arg(&src)
         .arg("--out")
@@ -799,7 +801,7 @@ fn cli_writes_one_bag_per_take() {
         assert_eq!(back.labels, t.labels);
     }
     // A bad source fails with the file named.
-    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
+    let bad = common::owas()
         .args(["import", "h2o", "/nonexistent/h2o", "--out"])
         .arg(out.path())
         .output()
@@ -877,7 +879,7 @@ fn cli_imports_kit_and_h2o_into_split_folders() {
     ];
     for (format, src, bags) in cases {
         let out = tempfile::tempdir().unwrap();
-        let run = std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
+        let run = common::owas()
             .args(["import", format])
             .arg(&src)
             .arg("--out")
@@ -901,7 +903,7 @@ fn cli_imports_kit_and_h2o_into_split_folders() {
     }
     // --flat puts everything in OUT itself.
     let out = tempfile::tempdir().unwrap();
-    let run = std::process::Command::new(env!("CARGO_BIN_EXE_owas"))
+    let run = common::owas()
         .args(["import", "h2o", "--flat"])
         .arg(h2o_root())
         .arg("--out")

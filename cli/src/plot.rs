@@ -4,13 +4,12 @@
 use std::path::Path;
 use std::sync::Once;
 
+use anyhow::{Context, Result};
+use owas::figure::{Figure, Lane, Plot, ScatterGroup, Swatch};
+use owas::train::EpochRecord;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::{register_font, FontStyle, FontTransform, HSLColor};
-
-use crate::error::{Error, Result};
-use crate::figure::{Figure, Lane, Plot, ScatterGroup, Swatch};
-use crate::train::EpochRecord;
 
 static FONT: Once = Once::new();
 const DEJAVU: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
@@ -24,9 +23,9 @@ pub fn ensure_font() {
     });
 }
 
-/// Turns a plotting error into a library error naming the file.
-pub fn err(path: &Path, e: impl std::fmt::Display) -> Error {
-    Error::Other(format!("plotting {}: {e}", path.display()))
+/// A plotting error, naming the file.
+pub fn err(path: &Path, e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("plotting {}: {e}", path.display())
 }
 
 /// One named line.
@@ -161,7 +160,7 @@ pub fn swatch(s: Swatch) -> RGBColor {
 /// Draws `plot` as a PNG at `path`, creating its folder.
 pub fn draw(path: &Path, plot: &Plot) -> Result<()> {
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     match plot {
         Plot::Confusion {
