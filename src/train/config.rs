@@ -174,7 +174,7 @@ impl Default for CalibrationConfig {
 pub struct TrainConfig {
     pub layout: String,
     pub seed: u64,
-    /// Output folder: checkpoints, metrics log, curves.
+    /// Output folder: checkpoints and the metrics log (and `owas train` draws curves.png there).
     pub output: PathBuf,
     pub data: DataConfig,
     pub model: ArchConfig,
