@@ -5,13 +5,12 @@
 //! the trainer all drive the same [`stream`] and [`model`] code.
 
 pub mod bag;
-pub mod bench;
 pub mod calibrate;
 pub mod checkpoint;
-pub mod cli;
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod figure;
 pub mod fsutil;
 pub mod layout;
 pub mod loss;
@@ -20,7 +19,7 @@ pub mod model;
 pub mod msg;
 pub mod novelty;
 pub mod openworld;
-pub mod plot;
+pub mod progress;
 pub mod replay;
 pub mod report;
 pub mod ros;

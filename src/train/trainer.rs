@@ -4,6 +4,7 @@
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
@@ -18,6 +19,7 @@ use crate::layout::Layout;
 use crate::loss::{self, TemporalClustering, IGNORE};
 use crate::model::{runner::batch_input, Mode, Model};
 use crate::openworld::{score_frame, NoveltyDetector, ScoreKind};
+use crate::progress::Progress;
 
 use super::config::{LossConfig, TcOn, TrainConfig};
 use super::data::{
@@ -329,15 +331,32 @@ pub struct TrainSummary {
     pub damaged_bags: DamagedBags,
 }
 
+/// Called after each epoch of a run, once its line is logged and its checkpoints are saved,
+/// with every epoch so far (the CLI draws the training curves).
+pub type EpochDone = Arc<dyn Fn(&[EpochRecord]) + Send + Sync>;
+
 /// How a run is driven from the CLI.
-#[derive(Debug, Clone, Default)]
+#[derive(Clone, Default)]
 pub struct RunOptions {
     /// Continue from `output/last.safetensors`.
     pub resume: bool,
     /// Stop after this many epochs in total (for tests and interrupted runs).
     pub stop_after: Option<usize>,
-    /// Show a progress bar.
-    pub progress: bool,
+    /// Where to report each epoch's batches; `None` reports nothing.
+    pub progress: Option<Arc<dyn Progress>>,
+    /// Told about every finished epoch.
+    pub epoch_done: Option<EpochDone>,
+}
+
+impl std::fmt::Debug for RunOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunOptions")
+            .field("resume", &self.resume)
+            .field("stop_after", &self.stop_after)
+            .field("progress", &self.progress)
+            .field("epoch_done", &self.epoch_done.as_ref().map(|_| "Fn"))
+            .finish()
+    }
 }
 
 fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
@@ -424,13 +443,13 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
             v,
             epoch,
             end_epoch,
-            opts.progress,
+            crate::progress::or_quiet(&opts.progress),
         )?;
         append_jsonl(&files.log, &rec)?;
         let improved = state.record(rec);
         save_epoch(cfg, &files, &trainer, &state, improved)?;
-        if let Err(e) = plot_curves(&cfg.output.join("curves.png"), &state.history) {
-            tracing::warn!("could not draw the training curves: {e}");
+        if let Some(f) = &opts.epoch_done {
+            f(&state.history);
         }
     }
     let best = state
@@ -467,23 +486,23 @@ fn train_and_validate(
     v: usize,
     epoch: usize,
     end_epoch: usize,
-    progress: bool,
+    progress: &dyn Progress,
 ) -> Result<EpochRecord> {
     let t0 = Instant::now();
-    let bar = progress_bar(progress, plan.batches() as u64, epoch, end_epoch);
+    progress.start(
+        plan.batches() as u64,
+        "batches",
+        &format!("epoch {}/{end_epoch}", epoch + 1),
+    );
     let sums = trainer.train_epoch(plan, epoch, None, |st| {
-        if let Some(b) = &bar {
-            b.inc(1);
-            b.set_message(format!(
-                "loss {:.3} acc {:.1}%",
-                st.loss,
-                100.0 * st.right as f64 / st.counted.max(1) as f64
-            ));
-        }
+        progress.inc(1);
+        progress.message(&format!(
+            "loss {:.3} acc {:.1}%",
+            st.loss,
+            100.0 * st.right as f64 / st.counted.max(1) as f64
+        ));
     })?;
-    if let Some(b) = bar {
-        b.finish_and_clear();
-    }
+    progress.finish();
     let (val, _) = validate(trainer.model(), val, v)?;
     let n = sums.windows as f64;
     let rec = EpochRecord {
@@ -725,21 +744,6 @@ pub struct StepTimes {
     pub optimiser: f64,
 }
 
-fn progress_bar(show: bool, n: u64, epoch: usize, epochs: usize) -> Option<indicatif::ProgressBar> {
-    if !show {
-        return None;
-    }
-    let b = indicatif::ProgressBar::new(n);
-    let style = indicatif::ProgressStyle::with_template(
-        "epoch {prefix} [{bar:30}] {pos}/{len} batches {elapsed_precise} eta {eta} {msg}",
-    )
-    .map(|s| s.progress_chars("=> "))
-    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
-    b.set_style(style);
-    b.set_prefix(format!("{}/{}", epoch + 1, epochs));
-    Some(b)
-}
-
 fn append_jsonl(path: &Path, rec: &EpochRecord) -> Result<()> {
     let mut f = std::fs::OpenOptions::new()
         .create(true)
@@ -748,39 +752,6 @@ fn append_jsonl(path: &Path, rec: &EpochRecord) -> Result<()> {
         .map_err(|e| Error::io(path, e))?;
     let line = serde_json::to_string(rec).map_err(|e| Error::Other(e.to_string()))?;
     writeln!(f, "{line}").map_err(|e| Error::io(path, e))
-}
-
-/// Loss and accuracy curves of a run as a PNG.
-pub fn plot_curves(path: &Path, history: &[EpochRecord]) -> Result<()> {
-    use crate::plot::{line_panels, Panel, Series};
-    let s = |name: &str, f: &dyn Fn(&EpochRecord) -> f64| Series {
-        name: name.into(),
-        points: history.iter().map(|r| (r.epoch as f64, f(r))).collect(),
-    };
-    line_panels(
-        path,
-        &[
-            Panel {
-                title: "loss".into(),
-                x_label: "epoch".into(),
-                y_label: "loss".into(),
-                series: vec![
-                    s("train (total)", &|r| r.train_loss),
-                    s("train CE", &|r| r.train_ce),
-                    s("val CE", &|r| r.val_loss),
-                ],
-            },
-            Panel {
-                title: "frame accuracy".into(),
-                x_label: "epoch".into(),
-                y_label: "%".into(),
-                series: vec![
-                    s("train", &|r| 100.0 * r.train_acc),
-                    s("val", &|r| 100.0 * r.val_acc),
-                ],
-            },
-        ],
-    )
 }
 
 /// Selects the compute device by name (`cpu`, `cuda`, `cuda:N`).

@@ -1,13 +1,14 @@
 //! `owas train`.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::Context;
 
 use owas_train::{device_by_name, RunOptions, TrainConfig};
 
 use super::{SetArgs, Shorthands};
-use crate::train as owas_train;
+use owas::train as owas_train;
 
 /// Arguments of `owas train`.
 #[derive(Debug, clap::Args)]
@@ -52,10 +53,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .flag("seed", args.seed)?;
     let cfg: TrainConfig = args.sets.load(Some(&args.config), flags)?;
     let device = device_by_name(&args.device)?;
+    let curves = cfg.output.join("curves.png");
     let opts = RunOptions {
         resume: args.resume,
         stop_after: args.stop_after,
-        progress: !args.quiet,
+        progress: if args.quiet {
+            None
+        } else {
+            crate::progress::Bars::shared()
+        },
+        // Redrawn after every epoch, so an interrupted run still has its curves.
+        epoch_done: Some(Arc::new(move |history| {
+            if let Err(e) = crate::plot::training_curves(&curves, history) {
+                tracing::warn!("could not draw the training curves: {e}");
+            }
+        })),
     };
     let s = owas_train::run(&cfg, &device, &opts)
         .with_context(|| format!("training with {}", args.config.display()))?;
@@ -89,7 +101,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let unreadable = s
             .damaged_bags
             .iter()
-            .filter(|(_, h)| h.status == crate::bag::BagStatus::Unreadable)
+            .filter(|(_, h)| h.status == owas::bag::BagStatus::Unreadable)
             .count();
         for (p, h) in &s.damaged_bags {
             println!("damaged bag {}: {}", p.display(), h.describe());
