@@ -10,68 +10,14 @@ mod common;
 use std::path::Path;
 use std::time::Instant;
 
-use owas::bag::{self, BagReader, BagWriter, Decoded, OWAS_METADATA};
-use owas::bag::{LABELS_TOPIC, OBJECTS_TOPIC, SKELETON_TOPIC};
+use owas::bag::{self, BagReader, Decoded};
 use owas::config::RuntimeConfig;
-use owas::data::synth;
-use owas::data::Take;
 use owas::msg::FrameAction;
 use owas::replay::{replay_bags, ReplayOptions};
 use owas::ros::queue::Input as NodeInput;
 use owas::ros::{NodeConfig, NodeCore};
 use owas::runtime::Runtime;
 use owas::stream::{decided_frames, run_stream, take_session_inputs, SessionConfig};
-
-const MS: u64 = 1_000_000;
-
-/// The test subject's pouring take (it holds the novel `drink`), cut to 240 frames.
-fn take() -> Take {
-    let cfg = common::pouring(1);
-    let plan = synth::plan(&cfg).unwrap();
-    let s = plan
-        .iter()
-        .find(|s| s.split == owas::data::Split::Test)
-        .expect("a test take");
-    let mut t = synth::generate_take(&cfg, s).unwrap();
-    common::cut(&mut t, 240);
-    t
-}
-
-/// Writes `take` as a robot records it (see the module docs).
-fn write_skewed(path: &Path, take: &Take) {
-    let ns = |t: owas::msg::Time| t.to_nanos() as u64;
-    let last = take.skeletons.last().unwrap().header.stamp;
-    let mut items: Vec<(u64, u8, usize)> = Vec::new();
-    items.extend(
-        take.skeletons
-            .iter()
-            .enumerate()
-            .map(|(i, m)| (ns(m.header.stamp) + 3 * MS, 0, i)),
-    );
-    items.extend(
-        take.objects
-            .iter()
-            .enumerate()
-            .map(|(i, m)| (ns(m.header.stamp) + 150 * MS, 1, i)),
-    );
-    items.extend((0..take.labels.len()).map(|i| (ns(last) + 1_000 * MS + i as u64, 2, i)));
-    items.sort_by_key(|&(t, k, i)| (t, k, i));
-    // File order differs from log time inside each block of 9 records.
-    for block in items.chunks_mut(9) {
-        block.reverse();
-    }
-    let mut w = BagWriter::create(path).unwrap();
-    w.write_metadata(OWAS_METADATA, &bag::take_metadata(take))
-        .unwrap();
-    for (t, kind, i) in items {
-        match kind {
-            0 => w.write(SKELETON_TOPIC, t, &take.skeletons[i]).unwrap(),
-            1 => w.write(OBJECTS_TOPIC, t, &take.objects[i]).unwrap(),
-            _ => w.write(LABELS_TOPIC, t, &take.labels[i]).unwrap(),
-        }
-    }
-    w.finish().unwrap();
-}
 
 fn runtime(model: &Path) -> Runtime {
     let mut cfg = RuntimeConfig::default();
@@ -98,13 +44,13 @@ fn actions_in(bag: &Path) -> Vec<FrameAction> {
 fn log_time_other_than_the_stamps_changes_no_decision() {
     let dir = common::tempdir("session-parity");
     let model = common::tiny_model(&dir.join("m.safetensors"), "bimacs", Some(0.5));
-    let take = take();
+    let take = common::pouring_test_take(240);
     let plain = dir.join("plain/take.mcap");
     let skewed = dir.join("skewed/take.mcap");
     std::fs::create_dir_all(plain.parent().unwrap()).unwrap();
     std::fs::create_dir_all(skewed.parent().unwrap()).unwrap();
     bag::write_take(&plain, &take).unwrap();
-    write_skewed(&skewed, &take);
+    common::write_skewed(&skewed, &take);
 
     // The skewed bag really is out of log-time order in the file.
     let logs: Vec<u64> = BagReader::open(&skewed)

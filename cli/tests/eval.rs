@@ -226,3 +226,56 @@ fn eval_goes_on_past_a_damaged_test_bag() {
     let o = owas(&a.iter().map(|s| s.as_os_str()).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// The take of `tests/session_parity.rs`, logged plainly and as a robot records it (log times
+/// other than the stamps, file order shuffled): `owas eval` gives the same report.
+#[test]
+fn a_bag_logged_out_of_stamp_order_evaluates_as_the_plain_one() {
+    let dir = tempdir("eval-skewed");
+    let model = common::tiny_model(&dir.join("m.safetensors"), "bimacs", Some(1e-4));
+    let cfg = config(&dir);
+    let take = common::pouring_test_take(240);
+    let report_of = |name: &str, skewed: bool| {
+        let bag = dir.join(name).join("test/take.mcap");
+        std::fs::create_dir_all(bag.parent().unwrap()).unwrap();
+        if skewed {
+            common::write_skewed(&bag, &take);
+        } else {
+            bag::write_take(&bag, &take).unwrap();
+        }
+        let out = dir.join(format!("eval-{name}"));
+        let o = owas(&[
+            "eval".as_ref(),
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--data".as_ref(),
+            dir.join(name).as_os_str(),
+            "--config".as_ref(),
+            cfg.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+            "--no-plots".as_ref(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let text = std::fs::read_to_string(out.join("report.json")).unwrap();
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()
+    };
+    let plain = report_of("plain", false);
+    let skewed = report_of("skewed", true);
+    assert_eq!(plain["metrics"], skewed["metrics"]);
+    assert_eq!(plain["confusion"], skewed["confusion"]);
+    let (a, b) = (&plain["sequences"][0], &skewed["sequences"][0]);
+    for key in [
+        "frames",
+        "labelled_frames",
+        "flagged_frames",
+        "segments",
+        "action_messages",
+        "acc_open",
+        "rejects",
+        "out_of_order_messages",
+    ] {
+        assert_eq!(a[key], b[key], "{key}");
+    }
+    assert!(a["frames"].as_u64().unwrap() > 200, "{a}");
+}

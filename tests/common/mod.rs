@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use candle_core::{Device, Tensor};
-use owas::bag;
+use owas::bag::{self, BagWriter, LABELS_TOPIC, OBJECTS_TOPIC, OWAS_METADATA, SKELETON_TOPIC};
 use owas::checkpoint::{self, ModelMeta};
 use owas::data::synth::SynthConfig;
 use owas::data::{Split, Take};
@@ -277,4 +277,55 @@ pub fn tiny_train_config(train: Vec<PathBuf>, val: Vec<PathBuf>, out: &Path) -> 
         },
         calibration: CalibrationConfig::default(),
     }
+}
+
+/// The test subject's pouring take (it holds the novel `drink`), cut to `frames` frames.
+pub fn pouring_test_take(frames: usize) -> Take {
+    let cfg = pouring(1);
+    let plan = owas::data::synth::plan(&cfg).unwrap();
+    let s = plan
+        .iter()
+        .find(|s| s.split == Split::Test)
+        .expect("a test take");
+    let mut t = owas::data::synth::generate_take(&cfg, s).unwrap();
+    cut(&mut t, frames);
+    t
+}
+
+/// Writes `take` as a robot records it: skeletons logged 3 ms after their stamp, objects
+/// 150 ms late, the ground truth all at the end, and the file order reversed within blocks of
+/// 9 records (as chunks that overlap in time leave it).
+pub fn write_skewed(path: &Path, take: &Take) {
+    let ns = |t: owas::msg::Time| t.to_nanos() as u64;
+    let last = take.skeletons.last().unwrap().header.stamp;
+    let mut items: Vec<(u64, u8, usize)> = Vec::new();
+    items.extend(
+        take.skeletons
+            .iter()
+            .enumerate()
+            .map(|(i, m)| (ns(m.header.stamp) + 3 * 1_000_000, 0, i)),
+    );
+    items.extend(
+        take.objects
+            .iter()
+            .enumerate()
+            .map(|(i, m)| (ns(m.header.stamp) + 150 * 1_000_000, 1, i)),
+    );
+    items.extend((0..take.labels.len()).map(|i| (ns(last) + 1_000 * 1_000_000 + i as u64, 2, i)));
+    items.sort_by_key(|&(t, k, i)| (t, k, i));
+    // File order differs from log time inside each block of 9 records.
+    for block in items.chunks_mut(9) {
+        block.reverse();
+    }
+    let mut w = BagWriter::create(path).unwrap();
+    w.write_metadata(OWAS_METADATA, &bag::take_metadata(take))
+        .unwrap();
+    for (t, kind, i) in items {
+        match kind {
+            0 => w.write(SKELETON_TOPIC, t, &take.skeletons[i]).unwrap(),
+            1 => w.write(OBJECTS_TOPIC, t, &take.objects[i]).unwrap(),
+            _ => w.write(LABELS_TOPIC, t, &take.labels[i]).unwrap(),
+        }
+    }
+    w.finish().unwrap();
 }
