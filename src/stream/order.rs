@@ -5,11 +5,13 @@
 //! publishes in log-time order). So every driver feeds [`super::Session`] in log-time order:
 //! - the replay passes each bag message's log time; a bag's file order may differ from it
 //!   (chunks may overlap in time), which [`LogOrder`] restores within a bounded window;
-//! - the node passes the sample's source timestamp (the publisher's send time), so a bag
-//!   played into the node arrives in the bag's log-time order however the samples are
+//! - the node orders each round of samples it takes off DDS by their source timestamps (the
+//!   publishers' send times) through a [`LogOrder`], and feeds them in that order, so a bag
+//!   played into the node arrives in the bag's log-time order however the samples were
 //!   batched on the way;
-//! - a [`Take`] has no log times: [`take_arrivals`] gives it the ones `bag::write_take`
-//!   writes, so training, evaluation of a take and the replay of its bag see one order.
+//! - a [`crate::take::Take`] has no log times: [`take_arrivals`] gives it the ones
+//!   `bag::write_take` writes, so training, evaluation of a take and the replay of its bag
+//!   see one order.
 //!
 //! Header stamps are not an order: a late objects message has an early stamp. The frame
 //! assembler pairs by stamp whatever the arrival order within its wait bound.
