@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use owas::checkpoint::ModelMeta;
 use owas::config::{Engine, NoveltyConfig, RuntimeConfig};
 use owas::error::{Error, Result};
-use owas::layout::Layout;
+use owas::layout::{Layout, ObjectNodes};
 use owas::model::{Config, Model};
 use owas::msg::{ActionSegmentation, Header, Object, Objects, Point, Skeleton, Time};
 use owas::openworld::{ClusterConfig, ScoreKind};
@@ -184,15 +184,28 @@ fn frame_msgs(layout: &Layout, i: u64, fps: f64) -> (Skeleton, Objects) {
             .collect(),
         confidence: vec![],
     };
+    let center = Point {
+        x: 10.0 * phase.cos(),
+        y: 0.0,
+        z: -900.0,
+    };
+    // A box-corner layout (H2O) takes an object only with its 8 corners.
+    let corners = match &layout.objects {
+        ObjectNodes::BoxCorners { .. } => (0..8)
+            .map(|k| Point {
+                x: center.x + if k & 4 != 0 { 40.0 } else { -40.0 },
+                y: center.y + if k & 2 != 0 { 40.0 } else { -40.0 },
+                z: center.z + if k & 1 != 0 { 40.0 } else { -40.0 },
+            })
+            .collect(),
+        ObjectNodes::Centres { .. } => Vec::new(),
+    };
     let o = Objects {
         header,
         objects: vec![Object {
             label: layout.objects.classes()[0].clone(),
-            center: Point {
-                x: 10.0 * phase.cos(),
-                y: 0.0,
-                z: -900.0,
-            },
+            center,
+            corners,
             confidence: 0.9,
             ..Default::default()
         }],

@@ -112,6 +112,15 @@ pub struct NodeArgs {
     /// DDS domain [default: $ROS_DOMAIN_ID, else 74].
     #[arg(long)]
     pub domain_id: Option<u16>,
+    /// Layout of the model and the messages (`bimacs`, `h2o`) [default: bimacs].
+    #[arg(long)]
+    pub layout: Option<String>,
+    /// Offered frame rates of the latency runs, comma-separated [default: 15,30].
+    #[arg(long, value_delimiter = ',')]
+    pub fps: Option<Vec<f64>>,
+    /// Hops of the latency runs and the sustained-rate search, comma-separated [default: 1,4].
+    #[arg(long, value_delimiter = ',')]
+    pub hops: Option<Vec<usize>>,
 }
 
 /// Runs `owas bench node`: prints the Markdown table, and the figures as JSON with `--json`.
@@ -119,6 +128,15 @@ fn node_bench(na: &NodeArgs, args: &Args) -> anyhow::Result<()> {
     let mut opts = crate::bench::node::BenchOptions::default();
     if let Some(s) = na.seconds {
         opts.seconds = s;
+    }
+    if let Some(l) = &na.layout {
+        opts.layout = l.clone();
+    }
+    if let Some(f) = &na.fps {
+        opts.fps = f.clone();
+    }
+    if let Some(h) = &na.hops {
+        opts.hops = h.clone();
     }
     let env_domain = std::env::var("ROS_DOMAIN_ID")
         .ok()
