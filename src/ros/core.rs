@@ -31,26 +31,6 @@ pub struct Outputs {
     pub newest_input: Option<Instant>,
 }
 
-impl Outputs {
-    fn merge(&mut self, o: Outputs) {
-        match (&mut self.actions, o.actions) {
-            (Some(a), Some(b)) => {
-                a.header = b.header;
-                a.frames.extend(b.frames);
-            }
-            (a @ None, b) => *a = b,
-            _ => {}
-        }
-        self.segments.extend(o.segments);
-        if o.markers.is_some() {
-            self.markers = o.markers;
-        }
-        if o.newest_input.is_some() {
-            self.newest_input = o.newest_input;
-        }
-    }
-}
-
 /// Counters of the node beyond the pipeline's own: its session's.
 pub type NodeStats = SessionStats;
 
@@ -178,22 +158,23 @@ impl NodeCore {
     /// What the session's events publish, with the inference and latency figures.
     fn outputs(&mut self, events: &mut Vec<Event>, t0: Instant, received: Instant) -> Outputs {
         let mut out = Outputs::default();
-        let mut decided = false;
         for ev in events.drain(..) {
             match ev {
                 Event::Input { .. } => {}
-                Event::Actions { message, .. } => {
-                    decided = true;
-                    out.merge(Outputs {
-                        actions: Some(message),
-                        ..Outputs::default()
-                    });
-                }
+                // One input may decide frames twice (the end of a stream a stamp reset
+                // closes, then the new one): one message carries them all.
+                Event::Actions { message, .. } => match &mut out.actions {
+                    Some(a) => {
+                        a.header = message.header;
+                        a.frames.extend(message.frames);
+                    }
+                    None => out.actions = Some(message),
+                },
                 Event::Segment { segment, .. } => out.segments.push(segment),
                 Event::Markers { markers, .. } => out.markers = Some(markers),
             }
         }
-        if decided {
+        if out.actions.is_some() {
             let done = Instant::now();
             self.infer_ms.push((done - t0).as_secs_f64() * 1e3);
             self.latency_ms.push((done - received).as_secs_f64() * 1e3);

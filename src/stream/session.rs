@@ -537,17 +537,6 @@ pub fn decided_frames(events: &[Event]) -> impl Iterator<Item = &DecidedFrame> {
     })
 }
 
-impl Input {
-    /// The message's stamp.
-    pub fn stamp(&self) -> Time {
-        match self {
-            Input::Skeleton(s) => s.header.stamp,
-            Input::Objects(o) => o.header.stamp,
-            Input::Label(l) => l.stamp,
-        }
-    }
-}
-
 impl From<crate::take::TakeMessage<'_>> for Input {
     fn from(m: crate::stream::order::TakeMessage<'_>) -> Self {
         use crate::take::TakeMessage;
