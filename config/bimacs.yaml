@@ -33,6 +33,21 @@ pipeline:
   # Frames a decision waits for, to see some future context (adds lookahead / fps seconds
   # of latency). hop + lookahead must not exceed window.
   lookahead: 0
+  # While a stream is younger than one window: pad (fill the window in front with copies
+  # of the first frame, as training pads windows reaching before a take's start), wait (no
+  # inference until the window is full; the first full window decides the frames before
+  # it, up to one window of latency once per stream) or short (the model sees only the
+  # frames there are: a regime it was never trained on).
+  start: pad
+  # A frame is covered by every inference until it is decided (lookahead / hop + 1 of
+  # them): mean (average their logits and features) or last (the deciding one only).
+  fusion: mean
+  # Causal smoothing of the decisions, in frames; 1 = off. Frames keep the current state
+  # until a change has lasted, so smoothing adds no latency, only later switches.
+  smoothing:
+    novel_enter: 1    # frames in a row scored novel before the novelty flag turns on
+    novel_exit: 1     # frames in a row scored known before it turns off
+    min_frames: 1     # frames in a row of a new known class before the label changes
   # Pairing of skeleton and objects messages into graph frames.
   sync:
     # Largest |skeleton stamp - objects stamp| that still pairs (also used to match ground

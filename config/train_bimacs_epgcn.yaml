@@ -21,6 +21,10 @@ data:
   # Windows of `window` frames cut every `stride` frames.
   window: 120
   stride: 10
+  # Extra windows per take that reach before its first frame (with window/6, window/2 and
+  # 5·window/6 real frames for 3), front-padded with copies of the first frame exactly as
+  # the pipeline pads a young stream (pipeline.start: pad); 0 = none.
+  start_windows: 3
   # Novel classes held out of training; omitted = the layout's default set.
   # novel_classes: []
   # Frame assembly from the skeleton and objects topics (the node's settings).

@@ -21,6 +21,10 @@ data:
   # Training windows: `window` frames cut every `stride` frames (the paper: 120 / 10).
   window: 120
   stride: 40
+  # Extra windows per take that reach before its first frame (with window/6, window/2 and
+  # 5·window/6 real frames for 3), front-padded with copies of the first frame exactly as
+  # the pipeline pads a young stream (pipeline.start: pad); 0 = none.
+  start_windows: 3
   # Novel classes held out of training; omitted = the layout's (screw, drink, wipe).
   # novel_classes: [screw, drink, wipe]
   # Frame assembly from the skeleton and objects topics (the node's settings).

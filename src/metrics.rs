@@ -349,6 +349,10 @@ pub struct FrameRecord {
     pub truth: i64,
     /// Closed-set prediction: the model's class index (0..C_known − 1, see [`ClassSets::known`]).
     pub pred: usize,
+    /// The known class the frame was published with, when it differs from the arg-max
+    /// (decision smoothing); the open-set metrics score this one. `None` = `pred`.
+    #[serde(default)]
+    pub label: Option<usize>,
     /// Novelty score, higher = more novel.
     pub novelty: f32,
     /// Whether the detector flagged the frame novel.
@@ -524,7 +528,8 @@ fn gather_features<'a>(
 ///
 /// * ACC_close over labelled frames of known classes (`known[pred] == truth`);
 /// * ACC_open, F1@k and edit on open-set labels: truth = the layout id, or [`UNKNOWN`] for novel
-///   classes; prediction = `known[pred]`, or [`UNKNOWN`] when flagged novel;
+///   classes; prediction = `known[label]` (the published class, `pred` by default), or
+///   [`UNKNOWN`] when flagged novel;
 /// * AUROC: novel-class frames positive, novelty score, over known and novel frames;
 /// * ACC_OOD (oracle): K-means with `m` clusters on the features of the novel-class frames,
 ///   Hungarian accuracy against their classes;
@@ -562,7 +567,11 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
             } else {
                 f.truth
             });
-            p.push(if f.novel { UNKNOWN } else { known_of(f.pred)? });
+            p.push(if f.novel {
+                UNKNOWN
+            } else {
+                known_of(f.label.unwrap_or(f.pred))?
+            });
         }
         open_truth.push(t);
         open_pred.push(p);

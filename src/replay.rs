@@ -184,6 +184,8 @@ impl SequenceResult {
                 FrameRecord {
                     truth: f.truth,
                     pred: f.closed_set,
+                    label: (!f.novel && f.label_id >= 0 && f.label_id as usize != f.closed_set)
+                        .then_some(f.label_id as usize),
                     novelty: f.score,
                     novel: f.novel,
                     feat,

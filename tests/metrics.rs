@@ -191,6 +191,7 @@ fn rec(
     FrameRecord {
         truth,
         pred,
+        label: None,
         novelty,
         novel,
         feat,

@@ -408,8 +408,8 @@ fn sync_config_is_validated_and_defaults_from_yaml_like_json() {
 use owas::msg::FrameAction;
 use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
 use owas::stream::{
-    segments_of, take_inputs, DecidedFrame, Pipeline, PipelineConfig, SegmentBuilder, StreamInput,
-    WindowModel, WindowOutput,
+    segments_of, take_inputs, DecidedFrame, Frame, Fusion, Pipeline, PipelineConfig,
+    SegmentBuilder, SmoothingConfig, StartPolicy, StreamInput, WindowModel, WindowOutput,
 };
 use std::sync::{Arc, Mutex};
 
@@ -478,18 +478,24 @@ fn cluster() -> ClusterConfig {
 }
 
 fn pipeline(window: usize, hop: usize, lookahead: usize) -> (Pipeline, Calls) {
+    pipeline_with(PipelineConfig {
+        window,
+        hop,
+        lookahead,
+        // The short-window start, so the tests below see every inference's true length.
+        start: StartPolicy::Short,
+        sync: cfg(),
+        ..PipelineConfig::default()
+    })
+}
+
+fn pipeline_with(cfg: PipelineConfig) -> (Pipeline, Calls) {
     let l = Layout::bimacs();
     let calls: Calls = Arc::default();
     let model = Fake {
         v: 26,
         calls: calls.clone(),
         bad_output: false,
-    };
-    let cfg = PipelineConfig {
-        window,
-        hop,
-        lookahead,
-        sync: cfg(),
     };
     let p = Pipeline::new(&l, Box::new(model), names(), detector(), &cluster(), &cfg).unwrap();
     (p, calls)
@@ -545,6 +551,185 @@ fn each_frame_is_decided_once_by_the_first_inference_after_it() {
     assert_eq!(calls[2].1[0], 1.0);
     let s = p.stats();
     assert_eq!((s.frames_in, s.frames_decided, s.inferences), (10, 10, 4));
+}
+
+/// A frame whose node 0 has x = `x` and node 1 has x = its index (so copies are visible).
+fn frame_x(i: usize, x: f32) -> Frame {
+    let mut nodes = vec![[0.5f32, 0.5, 0.5]; 26];
+    nodes[0][0] = x;
+    nodes[1][0] = i as f32;
+    Frame {
+        stamp: t(66 * i as i64),
+        nodes,
+    }
+}
+
+/// Pushes assembled frames (no assembler delay), then flushes.
+fn decide_frames(p: &mut Pipeline, xs: &[f32]) -> (Vec<DecidedFrame>, Vec<usize>) {
+    let mut out = Vec::new();
+    let mut entered_before = Vec::new();
+    for (i, &x) in xs.iter().enumerate() {
+        let d = p.push_frame(frame_x(i, x)).unwrap();
+        entered_before.extend(std::iter::repeat_n(i + 1, d.len()));
+        out.extend(d);
+    }
+    let tail = p.flush().unwrap();
+    entered_before.extend(std::iter::repeat_n(xs.len(), tail.len()));
+    out.extend(tail);
+    (out, entered_before)
+}
+
+#[test]
+fn a_young_stream_is_padded_in_front_with_its_first_frame() {
+    let (mut p, calls) = pipeline_with(PipelineConfig {
+        window: 8,
+        hop: 3,
+        sync: cfg(),
+        ..PipelineConfig::default()
+    });
+    assert_eq!(p.config().start, StartPolicy::Pad, "the default start");
+    let xs: Vec<f32> = (0..10).map(|i| (i % 3) as f32).collect();
+    let (out, _) = decide_frames(&mut p, &xs);
+    assert_eq!(out.len(), 10);
+    for d in &out {
+        assert_eq!(d.feat[0], xs[d.index as usize], "column of frame {}", d.index);
+    }
+    let calls = calls.lock().unwrap();
+    // Every inference sees the whole window.
+    assert!(calls.iter().all(|c| c.0 == 8));
+    // The first (3 real frames): 5 copies of frame 0, then frames 0, 1, 2.
+    let row = |c: &[f32], r: usize| c[r * 26 * 3..(r + 1) * 26 * 3].to_vec();
+    let c0 = &calls[0].1;
+    for r in 0..6 {
+        assert_eq!(row(c0, r), row(c0, 5), "padding row {r}");
+    }
+    assert_eq!(c0[6 * 26 * 3 + 3], 1.0, "row 6 is frame 1");
+    assert_eq!(c0[7 * 26 * 3 + 3], 2.0, "row 7 is frame 2");
+}
+
+#[test]
+fn a_waiting_start_decides_the_first_window_from_the_first_full_one() {
+    let (mut p, calls) = pipeline_with(PipelineConfig {
+        window: 8,
+        hop: 3,
+        start: StartPolicy::Wait,
+        sync: cfg(),
+        ..PipelineConfig::default()
+    });
+    let xs: Vec<f32> = (0..14).map(|i| (i % 3) as f32).collect();
+    let (out, entered) = decide_frames(&mut p, &xs);
+    assert_eq!(
+        out.iter().map(|d| d.index).collect::<Vec<_>>(),
+        (0..14).collect::<Vec<u64>>()
+    );
+    // No inference before the window is full (8 frames): that one decides frames 0..8; then
+    // one every hop, after frames 11 and 14.
+    assert_eq!(
+        entered,
+        vec![8, 8, 8, 8, 8, 8, 8, 8, 11, 11, 11, 14, 14, 14]
+    );
+    let calls = calls.lock().unwrap();
+    assert!(calls.iter().all(|c| c.0 == 8));
+    assert_eq!(calls.len(), 3);
+    for d in &out {
+        assert_eq!(d.feat[0], xs[d.index as usize]);
+    }
+}
+
+#[test]
+fn fusion_averages_every_window_that_covered_a_frame_before_its_decision() {
+    let (window, hop, lookahead) = (8usize, 2usize, 4usize);
+    let xs: Vec<f32> = (0..21).map(|i| (i % 3) as f32).collect();
+    for fusion in [Fusion::Mean, Fusion::Last] {
+        let (mut p, _) = pipeline_with(PipelineConfig {
+            window,
+            hop,
+            lookahead,
+            start: StartPolicy::Pad,
+            fusion,
+            sync: cfg(),
+            ..PipelineConfig::default()
+        });
+        let (out, _) = decide_frames(&mut p, &xs);
+        assert_eq!(out.len(), xs.len());
+        // Inference c runs when frames_in = hop·(c + 1) (and once more at the flush): it covers
+        // frames with index in [n − window, n) and decides those < n − lookahead.
+        let n_of = |c: usize| (hop * (c + 1)).min(xs.len());
+        let calls = xs.len() / hop + 1;
+        for d in &out {
+            let i = d.index as usize;
+            let deciding = (0..calls)
+                .find(|&c| n_of(c) >= i + 1 + lookahead || c == calls - 1)
+                .unwrap();
+            let covering: Vec<usize> = (0..=deciding)
+                .filter(|&c| n_of(c) > i && n_of(c) <= i + window)
+                .collect();
+            let want = match fusion {
+                Fusion::Mean => {
+                    covering.iter().sum::<usize>() as f32 / covering.len() as f32
+                }
+                Fusion::Last => deciding as f32,
+            };
+            assert!(
+                (d.feat[1] - want).abs() < 1e-5,
+                "{fusion:?}: frame {i} got call {} want {want} (covering {covering:?})",
+                d.feat[1]
+            );
+            assert_eq!(d.feat[0], xs[i], "fused column of frame {i}");
+        }
+    }
+}
+
+#[test]
+fn smoothing_holds_off_short_novel_bursts_and_label_flickers() {
+    // Class 0 with a one-frame flicker to class 1, then a one-frame novel blip (x = 7), then
+    // a run of novel frames, then class 2.
+    let xs = [
+        0., 0., 0., 1., 0., 0., 7., 0., 0., 7., 7., 7., 7., 2., 2., 2., 2., 2.,
+    ];
+    let smooth = |smoothing: SmoothingConfig| {
+        let (mut p, _) = pipeline_with(PipelineConfig {
+            window: 8,
+            hop: 1,
+            smoothing,
+            sync: cfg(),
+            ..PipelineConfig::default()
+        });
+        let (out, _) = decide_frames(&mut p, &xs);
+        out.iter()
+            .map(|d| {
+                if d.action.novel {
+                    -1
+                } else {
+                    d.action.label_id
+                }
+            })
+            .collect::<Vec<i32>>()
+    };
+    let raw = smooth(SmoothingConfig::default());
+    assert_eq!(
+        raw,
+        vec![0, 0, 0, 1, 0, 0, -1, 0, 0, -1, -1, -1, -1, 2, 2, 2, 2, 2]
+    );
+    let s = smooth(SmoothingConfig {
+        novel_enter: 2,
+        novel_exit: 2,
+        min_frames: 3,
+    });
+    assert_eq!(
+        s,
+        // The flicker and the blip are gone; the novel run starts one frame late and ends
+        // one frame late; class 2 replaces class 0 after three frames.
+        vec![0, 0, 0, 0, 0, 0, 0, 0, 0, 0, -1, -1, -1, -1, 0, 2, 2, 2]
+    );
+    let bad = PipelineConfig {
+        smoothing: SmoothingConfig {
+            min_frames: 0,
+            ..SmoothingConfig::default()
+        },
+        ..PipelineConfig::default()
+    };
+    assert!(bad.validate().is_err());
 }
 
 #[test]
@@ -710,6 +895,7 @@ fn bad_configuration_and_bad_model_output_are_errors() {
         hop: 3,
         lookahead: 2,
         sync: cfg(),
+        ..PipelineConfig::default()
     };
     assert!(Pipeline::new(&l, mk(false), names(), detector(), &cluster(), &over).is_err());
     let ok = PipelineConfig {
@@ -717,6 +903,7 @@ fn bad_configuration_and_bad_model_output_are_errors() {
         hop: 2,
         lookahead: 0,
         sync: cfg(),
+        ..PipelineConfig::default()
     };
     let two_names = vec!["a".to_string(), "b".to_string()];
     assert!(Pipeline::new(&l, mk(false), two_names, detector(), &cluster(), &ok).is_err());

@@ -197,13 +197,18 @@ fn replay_end_to_end() {
         let pseudo: i64 = rec[col("pseudo_class")].parse().unwrap();
         let prediction: i64 = rec[col("prediction")].parse().unwrap();
         let closed: usize = rec[col("closed_set")].parse().unwrap();
-        // The published label id is the closed-set class for known frames, C_known + pseudo
-        // for novel ones.
+        // The published label id is a known class for known frames (the closed-set class
+        // unless smoothing held an earlier one), C_known + pseudo for novel ones.
         let k = layout.known_classes().len() as i64;
-        assert_eq!(prediction, if novel { k + pseudo } else { closed as i64 });
+        if novel {
+            assert_eq!(prediction, k + pseudo);
+        } else {
+            assert!((0..k).contains(&prediction), "label id {prediction}");
+        }
         seqs.last_mut().unwrap().frames.push(FrameRecord {
             truth: rec[col("truth")].parse().unwrap(),
             pred: closed,
+            label: (!novel).then_some(prediction as usize),
             novelty: rec[col("score")].parse().unwrap(),
             novel,
             feat: Vec::new(),

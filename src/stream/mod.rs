@@ -25,8 +25,8 @@ pub use session::{
 };
 
 pub use pipeline::{
-    actions_message, DecidedFrame, Pipeline, PipelineConfig, PipelineStats, WindowModel,
-    WindowOutput,
+    actions_message, pad_front, DecidedFrame, Fusion, Pipeline, PipelineConfig, PipelineStats,
+    SmoothingConfig, StartPolicy, WindowModel, WindowOutput,
 };
 pub use segments::{segments_of, SegmentBuilder};
 pub use sync::{

@@ -59,6 +59,36 @@ pub trait WindowModel {
     fn feat_dim(&self) -> usize;
 }
 
+/// What the model sees while a stream is younger than one window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum StartPolicy {
+    /// The window is filled up in front with copies of the stream's first frame, so every
+    /// inference sees `window` frames, the start as a person standing still before it. The
+    /// trainer cuts windows reaching before a take's start the same way
+    /// ([`pad_front`]), so this is a regime the model was trained for.
+    #[default]
+    Pad,
+    /// No inference until the window is full; the first full window decides every frame up to
+    /// its newest minus the lookahead (training windows start at a take's first frame, so
+    /// this is trained for too, at up to one window of latency once per stream).
+    Wait,
+    /// The model sees only the frames there are (a window shorter than any trained one).
+    Short,
+}
+
+/// How a frame's outputs from the inferences that cover it are combined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Fusion {
+    /// Mean logits and features over every inference that covered the frame before its
+    /// decision (there are about lookahead / hop + 1 of them).
+    #[default]
+    Mean,
+    /// Only the deciding inference's column.
+    Last,
+}
+
 /// Window and hop of the online pipeline, plus the sync knobs of its assembler.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -69,6 +99,12 @@ pub struct PipelineConfig {
     pub hop: usize,
     /// Later frames a frame waits for before it is decided (latency traded for context).
     pub lookahead: usize,
+    /// The start of a stream.
+    pub start: StartPolicy,
+    /// Combination of the windows that cover a frame.
+    pub fusion: Fusion,
+    /// Hysteresis of the novelty flag and minimum duration of a known label.
+    pub smoothing: SmoothingConfig,
     /// Frame assembly.
     pub sync: SyncConfig,
 }
@@ -79,8 +115,110 @@ impl Default for PipelineConfig {
             window: 120,
             hop: 10,
             lookahead: 0,
+            start: StartPolicy::default(),
+            fusion: Fusion::default(),
+            smoothing: SmoothingConfig::default(),
             sync: SyncConfig::default(),
         }
+    }
+}
+
+/// Causal smoothing of the per-frame decisions, in frames (1 everywhere = off). A pending
+/// change does not hold a frame back: frames keep the current state until the change has
+/// persisted, so smoothing adds no latency, only later switches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SmoothingConfig {
+    /// The novelty flag turns on after this many consecutive frames scored novel ...
+    pub novel_enter: usize,
+    /// ... and off after this many consecutive frames scored known.
+    pub novel_exit: usize,
+    /// A known label changes after this many consecutive frames of the new class.
+    pub min_frames: usize,
+}
+
+impl Default for SmoothingConfig {
+    fn default() -> Self {
+        SmoothingConfig {
+            novel_enter: 1,
+            novel_exit: 1,
+            min_frames: 1,
+        }
+    }
+}
+
+impl SmoothingConfig {
+    fn validate(&self) -> Result<()> {
+        if self.novel_enter == 0 || self.novel_exit == 0 || self.min_frames == 0 {
+            return Err(Error::Config(
+                "pipeline.smoothing counts must be >= 1 (1 = no smoothing)".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// State of [`SmoothingConfig`] over one stream.
+#[derive(Debug, Clone, Default)]
+struct Smoother {
+    /// Current (novel, class); `None` before a stream's first frame.
+    state: Option<(bool, usize)>,
+    /// Consecutive frames whose raw flag differs from the current one.
+    flag_run: usize,
+    /// Candidate class and its run of consecutive frames.
+    class_run: (usize, usize),
+}
+
+impl Smoother {
+    /// The smoothed (novel, class) of a frame whose raw decision is (`novel`, `class`).
+    fn step(&mut self, cfg: &SmoothingConfig, novel: bool, class: usize) -> (bool, usize) {
+        let Some((cur_novel, cur_class)) = self.state else {
+            self.state = Some((novel, class));
+            self.class_run = (class, 1);
+            return (novel, class);
+        };
+        let flag = if novel == cur_novel {
+            self.flag_run = 0;
+            cur_novel
+        } else {
+            self.flag_run += 1;
+            let need = if novel { cfg.novel_enter } else { cfg.novel_exit };
+            if self.flag_run >= need {
+                self.flag_run = 0;
+                novel
+            } else {
+                cur_novel
+            }
+        };
+        if self.class_run.0 == class {
+            self.class_run.1 += 1;
+        } else {
+            self.class_run = (class, 1);
+        }
+        let class = if class == cur_class || self.class_run.1 >= cfg.min_frames {
+            class
+        } else {
+            cur_class
+        };
+        self.state = Some((flag, class));
+        (flag, class)
+    }
+}
+
+/// Fills `coords` (`[window, v, 3]` row-major, the last `have` frames real) in front with
+/// copies of the first real frame. The pipeline's [`StartPolicy::Pad`] and the trainer's
+/// windows before a take's start both go through here.
+pub fn pad_front(coords: &mut [f32], v: usize, have: usize) {
+    let stride = v * 3;
+    let window = coords.len() / stride;
+    if have == 0 || have >= window {
+        return;
+    }
+    let pad = window - have;
+    let (front, real) = coords.split_at_mut(pad * stride);
+    let first = &real[..stride];
+    for row in front.chunks_exact_mut(stride) {
+        row.copy_from_slice(first);
     }
 }
 
@@ -96,6 +234,7 @@ impl PipelineConfig {
                 self.hop, self.lookahead, self.window
             )));
         }
+        self.smoothing.validate()?;
         self.sync.validate()
     }
 }
@@ -136,6 +275,9 @@ pub struct Pipeline {
     clusterer: StreamingClusterer,
     num_nodes: usize,
     window: VecDeque<Frame>,
+    /// Fused outputs of the undecided frames, oldest (= `next_decide`) first.
+    pending: VecDeque<Fused>,
+    smoother: Smoother,
     /// Index of the next frame to decide; all earlier frames are decided.
     next_decide: u64,
     since_inference: usize,
@@ -195,6 +337,8 @@ impl Pipeline {
             clusterer: StreamingClusterer::new(cluster, model.feat_dim()),
             num_nodes: layout.num_nodes(),
             window: VecDeque::with_capacity(cfg.window),
+            pending: VecDeque::with_capacity(cfg.window),
+            smoother: Smoother::default(),
             cfg: cfg.clone(),
             model,
             class_names,
@@ -298,6 +442,8 @@ impl Pipeline {
         let old = std::mem::replace(&mut self.assembler, fresh);
         self.past_rejects.add(old.rejects());
         self.window.clear();
+        self.pending.clear();
+        self.smoother = Smoother::default();
         self.since_inference = 0;
         Ok(out)
     }
@@ -329,6 +475,7 @@ impl Pipeline {
             if evicted >= self.next_decide {
                 // Only after a failed inference: the frame can no longer be decided.
                 self.next_decide = evicted + 1;
+                self.pending.pop_front();
                 self.stats.frames_dropped_undecided += 1;
                 tracing::warn!(
                     frame = evicted,
@@ -339,7 +486,9 @@ impl Pipeline {
         self.window.push_back(frame);
         self.stats.frames_in += 1;
         self.since_inference += 1;
-        if self.since_inference >= self.cfg.hop {
+        let waiting =
+            self.cfg.start == StartPolicy::Wait && self.window.len() < self.cfg.window;
+        if self.since_inference >= self.cfg.hop && !waiting {
             let until = self
                 .stats
                 .frames_in
@@ -349,40 +498,72 @@ impl Pipeline {
         Ok(())
     }
 
-    /// Runs the model on the window and decides frames `next_decide..until`.
+    /// Runs the model on the window, adds its columns to every undecided frame's fused
+    /// output, and decides frames `next_decide..until`.
     fn infer_and_decide(&mut self, until: u64, out: &mut Vec<DecidedFrame>) -> Result<()> {
         self.since_inference = 0;
         let t = self.window.len();
         if t == 0 {
             return Ok(());
         }
-        let t_pad = t.div_ceil(4) * 4;
         let v = self.num_nodes;
-        let mut coords = Vec::with_capacity(t_pad * v * 3);
-        for f in &self.window {
-            coords.extend(f.nodes.iter().flatten());
+        let stride = v * 3;
+        // Columns of the model input before the window's first real frame.
+        let (lead, t_in) = match self.cfg.start {
+            StartPolicy::Pad if t < self.cfg.window => {
+                let t_in = self.cfg.window.div_ceil(4) * 4;
+                (self.cfg.window - t, t_in)
+            }
+            _ => (0, t.div_ceil(4) * 4),
+        };
+        let mut coords = vec![0f32; t_in * stride];
+        for (i, f) in self.window.iter().enumerate() {
+            let row = &mut coords[(lead + i) * stride..(lead + i + 1) * stride];
+            for (dst, src) in row.chunks_exact_mut(3).zip(&f.nodes) {
+                dst.copy_from_slice(src);
+            }
         }
-        coords.resize(t_pad * v * 3, 0.0);
-        let y = self.model.infer(&coords, t_pad)?;
+        pad_front(&mut coords[..(lead + t) * stride], v, t);
+        let y = self.model.infer(&coords, t_in)?;
         self.stats.inferences += 1;
         let k = self.model.num_classes();
         let cd = self.model.feat_dim();
-        if y.logits.len() != k * t_pad || y.feat.len() != cd * t_pad {
+        if y.logits.len() != k * t_in || y.feat.len() != cd * t_in {
             return Err(Error::Other(format!(
-                "model returned {} logits and {} features for t = {t_pad}; expected {k}×{t_pad} and {cd}×{t_pad}",
+                "model returned {} logits and {} features for t = {t_in}; expected {k}×{t_in} and {cd}×{t_in}",
                 y.logits.len(),
                 y.feat.len()
             )));
         }
         let first = self.stats.frames_in - t as u64;
+        // Every undecided frame in the window gets this inference's column.
         let start = self.next_decide.max(first);
-        for idx in start..until.max(start) {
-            let col = (idx - first) as usize;
-            let logits: Vec<f32> = (0..k).map(|c| y.logits[c * t_pad + col]).collect();
-            let feat: Vec<f32> = (0..cd).map(|c| y.feat[c * t_pad + col]).collect();
-            let stamp = self.window[col].stamp;
+        for idx in start..self.stats.frames_in {
+            let col = lead + (idx - first) as usize;
+            let slot = (idx - self.next_decide) as usize;
+            if slot == self.pending.len() {
+                self.pending.push_back(Fused::new(k, cd));
+            }
+            let fused = &mut self.pending[slot];
+            if self.cfg.fusion == Fusion::Last {
+                fused.clear();
+            }
+            fused.add(&y, t_in, col);
+        }
+        let until = until.min(self.stats.frames_in);
+        while self.next_decide < until {
+            let idx = self.next_decide;
+            let Some(fused) = self.pending.pop_front() else {
+                break;
+            };
+            self.next_decide += 1;
+            let (logits, feat) = fused.mean();
+            let stamp = self.window[(idx - first) as usize].stamp;
             let s = self.novelty.score(&logits, &feat);
-            let action = if self.novelty.is_novel(&s) {
+            let (novel, class) =
+                self.smoother
+                    .step(&self.cfg.smoothing, self.novelty.is_novel(&s), s.class);
+            let action = if novel {
                 let j = self.clusterer.assign(&feat);
                 FrameAction {
                     stamp,
@@ -396,8 +577,8 @@ impl Pipeline {
             } else {
                 FrameAction {
                     stamp,
-                    label_id: s.class as i32,
-                    label_name: self.class_names.get(s.class).cloned().unwrap_or_default(),
+                    label_id: class as i32,
+                    label_name: self.class_names.get(class).cloned().unwrap_or_default(),
                     novel: false,
                     novelty_score: s.novelty,
                     known_confidence: s.known_confidence,
@@ -412,8 +593,52 @@ impl Pipeline {
             });
             self.stats.frames_decided += 1;
         }
-        self.next_decide = self.next_decide.max(until);
         Ok(())
+    }
+}
+
+/// Sums of one frame's outputs over the inferences that covered it.
+#[derive(Debug, Clone)]
+struct Fused {
+    logits: Vec<f32>,
+    feat: Vec<f32>,
+    count: u32,
+}
+
+impl Fused {
+    fn new(k: usize, cd: usize) -> Self {
+        Fused {
+            logits: vec![0.0; k],
+            feat: vec![0.0; cd],
+            count: 0,
+        }
+    }
+
+    fn clear(&mut self) {
+        self.logits.fill(0.0);
+        self.feat.fill(0.0);
+        self.count = 0;
+    }
+
+    /// Adds column `col` of an output of `t` columns.
+    fn add(&mut self, y: &WindowOutput, t: usize, col: usize) {
+        for (c, l) in self.logits.iter_mut().enumerate() {
+            *l += y.logits[c * t + col];
+        }
+        for (c, f) in self.feat.iter_mut().enumerate() {
+            *f += y.feat[c * t + col];
+        }
+        self.count += 1;
+    }
+
+    /// The mean (a single inference's column exactly as it came).
+    fn mean(mut self) -> (Vec<f32>, Vec<f32>) {
+        if self.count > 1 {
+            let inv = 1.0 / self.count as f32;
+            self.logits.iter_mut().for_each(|x| *x *= inv);
+            self.feat.iter_mut().for_each(|x| *x *= inv);
+        }
+        (self.logits, self.feat)
     }
 }
 

@@ -25,6 +25,10 @@ pub struct DataConfig {
     /// Frames between window starts.
     #[serde(default = "d_stride")]
     pub stride: usize,
+    /// Windows per take reaching before its first frame, front-padded as the pipeline pads
+    /// the start of a stream (`pipeline.start: pad`), so that regime is trained for.
+    #[serde(default = "d_start_windows")]
+    pub start_windows: usize,
     /// Novel classes (names) held out of training; default: the layout's.
     #[serde(default)]
     pub novel_classes: Option<Vec<String>>,
@@ -37,6 +41,9 @@ fn d_window() -> usize {
 }
 fn d_stride() -> usize {
     10
+}
+fn d_start_windows() -> usize {
+    3
 }
 
 /// The architecture to train (the classes come from the layout's known classes).

@@ -118,18 +118,30 @@ pub fn load_sequences_salvaged(
     Ok((out, damaged))
 }
 
-/// A training window: `(sequence, start)`; frames past the end are zero-padded, unlabelled.
+/// A training window: `(sequence, start)`, preceded by `lead` frames of front padding (a
+/// window reaching before the take's first frame); frames past the end are zero-padded,
+/// unlabelled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct WindowRef {
     /// Index of the take in its split.
     pub seq: usize,
-    /// First frame.
+    /// First real frame.
     pub start: usize,
+    /// Padding frames before `start` (copies of it, unlabelled).
+    pub lead: usize,
 }
 
-/// Cuts windows of `window` frames every `stride` frames. Windows with a novel-class frame are
-/// dropped (returned count); a take shorter than a window yields one padded window.
-pub fn cut_windows(seqs: &[Sequence], window: usize, stride: usize) -> (Vec<WindowRef>, usize) {
+/// Cuts windows of `window` frames every `stride` frames, plus `start_windows` per take that
+/// reach before its first frame (with (2j + 1)·window / (2·start_windows) real frames, j =
+/// 0, 1, …), padded as the pipeline pads a young stream ([`crate::stream::pad_front`]).
+/// Windows with a novel-class frame are dropped (returned count); a take shorter than a
+/// window yields one padded window.
+pub fn cut_windows(
+    seqs: &[Sequence],
+    window: usize,
+    stride: usize,
+    start_windows: usize,
+) -> (Vec<WindowRef>, usize) {
     let mut out = Vec::new();
     let mut dropped = 0;
     for (si, s) in seqs.iter().enumerate() {
@@ -138,30 +150,55 @@ pub fn cut_windows(seqs: &[Sequence], window: usize, stride: usize) -> (Vec<Wind
             continue;
         }
         let last = t.saturating_sub(window);
-        let mut starts: Vec<usize> = (0..=last).step_by(stride).collect();
-        if last > 0 && starts.last() != Some(&last) {
+        let mut refs: Vec<WindowRef> = (0..=last)
+            .step_by(stride)
+            .map(|start| WindowRef {
+                seq: si,
+                start,
+                lead: 0,
+            })
+            .collect();
+        if last > 0 && refs.last().map(|r| r.start) != Some(last) {
             // Keep the tail of the take too.
-            starts.push(last);
+            refs.push(WindowRef {
+                seq: si,
+                start: last,
+                lead: 0,
+            });
         }
-        for start in starts {
-            let end = (start + window).min(t);
-            if s.labels[start..end].contains(&NOVEL) {
+        for j in 0..start_windows {
+            let have = ((2 * j + 1) * window / (2 * start_windows)).clamp(1, window);
+            if have < window {
+                refs.push(WindowRef {
+                    seq: si,
+                    start: 0,
+                    lead: window - have,
+                });
+            }
+        }
+        for r in refs {
+            let end = (r.start + window - r.lead).min(t);
+            if s.labels[r.start..end].contains(&NOVEL) {
                 dropped += 1;
             } else {
-                out.push(WindowRef { seq: si, start });
+                out.push(r);
             }
         }
     }
     (out, dropped)
 }
 
-/// Copies a window's coordinates and labels (zero-padded to `window`).
-fn window_data(s: &Sequence, start: usize, window: usize, v: usize) -> (Vec<f32>, Vec<i64>) {
-    let end = (start + window).min(s.len());
+/// Copies a window's coordinates and labels (front-padded by `wr.lead` copies of its first
+/// frame, zero-padded at the end to `window`).
+fn window_data(s: &Sequence, wr: &WindowRef, window: usize, v: usize) -> (Vec<f32>, Vec<i64>) {
+    let (start, lead) = (wr.start, wr.lead.min(window));
+    let end = (start + window - lead).min(s.len());
+    let n = end - start;
     let mut coords = vec![0f32; window * v * 3];
-    coords[..(end - start) * v * 3].copy_from_slice(&s.coords[start * v * 3..end * v * 3]);
+    coords[lead * v * 3..(lead + n) * v * 3].copy_from_slice(&s.coords[start * v * 3..end * v * 3]);
+    crate::stream::pad_front(&mut coords[..(lead + n) * v * 3], v, n);
     let mut labels = vec![IGNORE; window];
-    labels[..end - start].copy_from_slice(&s.labels[start..end]);
+    labels[lead..lead + n].copy_from_slice(&s.labels[start..end]);
     (coords, labels)
 }
 
@@ -252,7 +289,12 @@ impl TrainingData {
                 }
             }
         }
-        let (windows, dropped_novel) = cut_windows(&train.seqs, cfg.data.window, cfg.data.stride);
+        let (windows, dropped_novel) = cut_windows(
+            &train.seqs,
+            cfg.data.window,
+            cfg.data.stride,
+            cfg.data.start_windows,
+        );
         if windows.is_empty() {
             return Err(Error::Input(
                 "no training window without novel-class frames".into(),
@@ -439,7 +481,7 @@ impl<'a> Batcher<'a> {
                 .get(wr.seq)
                 .filter(|s| wr.start < s.len())
                 .ok_or_else(|| Error::Other(format!("{wr:?} lies outside the training takes")))?;
-            let (mut c, l) = window_data(s, wr.start, w, v);
+            let (mut c, l) = window_data(s, wr, w, v);
             augment(&mut c, &self.augment, rng);
             coords.push(c);
             labels.extend(l);

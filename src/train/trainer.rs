@@ -396,7 +396,12 @@ pub fn time_epoch(
     cfg.validate()?;
     // The trainer's own loader, damaged bags salvaged as in training.
     let train = Split::training(cfg)?;
-    let (windows, _) = cut_windows(&train.seqs, cfg.data.window, cfg.data.stride);
+    let (windows, _) = cut_windows(
+        &train.seqs,
+        cfg.data.window,
+        cfg.data.stride,
+        cfg.data.start_windows,
+    );
     let mut trainer = Trainer::fresh(cfg, device)?;
     let plan = Epochs {
         batcher: Batcher::new(cfg, &train.seqs, device)?,

@@ -241,6 +241,7 @@ pub fn tiny_train_config(train: Vec<PathBuf>, val: Vec<PathBuf>, out: &Path) -> 
             val,
             window: 32,
             stride: 32,
+            start_windows: 3,
             novel_classes: None,
             sync: Default::default(),
         },
