@@ -8,9 +8,9 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 
 use crate::checkpoint;
-use crate::config::RuntimeConfig;
+use crate::config::{Protocol, RuntimeConfig};
 use crate::error::Result;
-use crate::novelty::{calibrate, Calibration, CalibrationOptions, Frames};
+use crate::novelty::{calibrate, thresholds_on, Calibration, CalibrationOptions, Frames};
 use crate::openworld::ScoreKind;
 use crate::replay::{replay_bags, ReplayOptions};
 use crate::runtime::Runtime;
@@ -71,6 +71,16 @@ pub fn calibrate_model_file(
     cal.info.window = cfg.pipeline.window;
     cal.info.hop = cfg.pipeline.hop;
     cal.info.lookahead = cfg.pipeline.lookahead;
+    // The offline protocol's scores have their own distribution (every frame sees its whole
+    // sequence), so its thresholds are measured on the same validation bags decided offline.
+    let mut off_cfg = cfg.clone();
+    off_cfg.protocol = Protocol::Offline;
+    off_cfg.novelty.threshold = Some(1.0);
+    let off_rt = Runtime::load(&off_cfg, Some(model))?;
+    let off_val = labelled_frames(&off_rt, val)?;
+    let mut offline = thresholds_on(&cal.stats, &off_val, k, opts.target_id_recall)?;
+    // The default score's threshold first.
+    offline.sort_by_key(|d| d.kind != cal.default.kind);
     let loaded = checkpoint::load(model, &Device::Cpu)?;
     let mut meta = loaded.meta;
     meta.feature_stats = Some(cal.info.clone());
@@ -78,6 +88,7 @@ pub fn calibrate_model_file(
     meta.score_selection = Some(cal.selection.clone());
     meta.novelty = Some(cal.default.clone());
     meta.calibration_recall = Some(opts.target_id_recall);
+    meta.offline_thresholds = offline;
     let extra: Vec<(String, Tensor)> = loaded.extra.into_iter().collect();
     checkpoint::save_with_stats(out, &loaded.model, &meta, Some(&cal.stats), &extra)?;
     Ok(cal)

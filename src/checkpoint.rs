@@ -52,6 +52,11 @@ pub struct ModelMeta {
     /// Target ID recall the threshold was calibrated for.
     #[serde(default)]
     pub calibration_recall: Option<f64>,
+    /// The thresholds of the offline protocol (whole sequences at once, see
+    /// [`crate::config::Protocol`]), measured on the same validation bags at the same target
+    /// recall with the same feature statistics; the first is the default score's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub offline_thresholds: Vec<NoveltyDetector>,
     /// Free-form provenance: training config, epoch, validation metrics, seed.
     #[serde(default)]
     pub training: Option<serde_json::Value>,
@@ -68,6 +73,7 @@ impl ModelMeta {
             feature_stats: None,
             score_selection: None,
             calibration_recall: None,
+            offline_thresholds: Vec::new(),
             training: None,
         }
     }
@@ -84,6 +90,22 @@ impl ModelMeta {
             .chain(&self.thresholds)
             .find(|d| d.kind == kind)
             .cloned()
+    }
+
+    /// The calibrated threshold of `kind` under `protocol` (see [`ModelMeta::detector_for`]).
+    pub fn detector_under(
+        &self,
+        kind: ScoreKind,
+        protocol: crate::config::Protocol,
+    ) -> Option<NoveltyDetector> {
+        match protocol {
+            crate::config::Protocol::Online => self.detector_for(kind),
+            crate::config::Protocol::Offline => self
+                .offline_thresholds
+                .iter()
+                .find(|d| d.kind == kind)
+                .cloned(),
+        }
     }
 }
 

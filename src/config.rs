@@ -257,6 +257,8 @@ pub struct RuntimeConfig {
     pub frame_id: String,
     /// Forward-pass implementation.
     pub engine: Engine,
+    /// Online (the node's pipeline) or offline (whole sequences at once; replay and eval).
+    pub protocol: Protocol,
     /// Window, hop, lookahead and frame assembly.
     pub pipeline: PipelineConfig,
     /// Novelty score and threshold.
@@ -276,6 +278,7 @@ impl Default for RuntimeConfig {
             model: None,
             frame_id: "camera".to_string(),
             engine: Engine::default(),
+            protocol: Protocol::default(),
             pipeline: PipelineConfig::default(),
             novelty: NoveltyConfig::default(),
             cluster: ClusterConfig {
@@ -320,6 +323,23 @@ impl RuntimeConfig {
     /// The novelty detector for `meta`: the configured threshold, else the model's calibrated
     /// one. A model without calibration and no configured threshold is an error that says so.
     pub fn detector(&self, meta: &ModelMeta, model_path: &Path) -> Result<NoveltyDetector> {
+        if self.protocol == Protocol::Offline && self.novelty.threshold.is_none() {
+            let kind = self
+                .novelty
+                .score
+                .or(meta.novelty.as_ref().map(|d| d.kind))
+                .unwrap_or_default();
+            return meta
+                .detector_under(kind, Protocol::Offline)
+                .ok_or_else(|| {
+                    Error::Config(format!(
+                        "{} has no offline-protocol threshold for {} (calibrate it again with \
+                         `owas calibrate`, or set novelty.threshold)",
+                        model_path.display(),
+                        kind.name()
+                    ))
+                });
+        }
         match (self.novelty.threshold, &meta.novelty) {
             (Some(threshold), cal) => {
                 let kind = self
@@ -362,6 +382,29 @@ impl RuntimeConfig {
             c.m = classes.novel.len().max(1);
         }
         c
+    }
+}
+
+/// How frames are decided: the node's way, or the paper's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Protocol {
+    /// The online pipeline as configured (window, hop, lookahead, start, fusion,
+    /// smoothing): frame by frame, as the node decides.
+    #[default]
+    Online,
+    /// Each sequence through the model at once, every frame decided from that one output
+    /// (the paper's protocol; see [`PipelineConfig::offline`]). Replay and eval only.
+    Offline,
+}
+
+impl Protocol {
+    /// `online` / `offline`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Protocol::Online => "online",
+            Protocol::Offline => "offline",
+        }
     }
 }
 

@@ -538,25 +538,7 @@ pub fn calibrate(
     let stats = FeatureStats::assemble(dim, means, whiten, bank.clone(), opts.knn_k);
 
     // Thresholds on every validation ID frame, full statistics.
-    let mut thresholds = Vec::new();
-    for kind in ScoreKind::ALL {
-        let scores: Vec<f32> = (0..val.len())
-            .map(|i| {
-                score_with(
-                    kind,
-                    &val.logits[i * k..(i + 1) * k],
-                    &val.feats[i * dim..(i + 1) * dim],
-                    Some(&stats),
-                )
-                .novelty
-            })
-            .collect();
-        thresholds.push(NoveltyDetector::calibrate(
-            kind,
-            &scores,
-            opts.target_id_recall,
-        )?);
-    }
+    let thresholds = thresholds_on(&stats, val, k, opts.target_id_recall)?;
 
     let selection = select(&moments, &present, val, &bank, &bank_labels, dim, k, opts)?;
     let default = thresholds
@@ -581,6 +563,35 @@ pub fn calibrate(
         selection,
         default,
     })
+}
+
+/// A threshold for every score that keeps `recall` of the ID frames `val` known, under
+/// `stats` (the offline protocol's thresholds come from here too, on its own frames).
+pub fn thresholds_on(
+    stats: &FeatureStats,
+    val: &Frames,
+    k: usize,
+    recall: f64,
+) -> Result<Vec<NoveltyDetector>> {
+    let dim = stats.dim();
+    val.check(dim, k, "validation frames")?;
+    ScoreKind::ALL
+        .into_iter()
+        .map(|kind| {
+            let scores: Vec<f32> = (0..val.len())
+                .map(|i| {
+                    score_with(
+                        kind,
+                        &val.logits[i * k..(i + 1) * k],
+                        &val.feats[i * dim..(i + 1) * dim],
+                        Some(stats),
+                    )
+                    .novelty
+                })
+                .collect();
+            NoveltyDetector::calibrate(kind, &scores, recall)
+        })
+        .collect()
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -104,6 +104,9 @@ impl Runtime {
         };
         let mut config = config.clone();
         config.model = Some(origin.clone());
+        if config.protocol == crate::config::Protocol::Offline {
+            config.pipeline = config.pipeline.offline();
+        }
         tracing::info!(
             model = %origin.display(),
             layout = %layout.name,

@@ -26,7 +26,7 @@ pub use session::{
 
 pub use pipeline::{
     actions_message, pad_front, DecidedFrame, Fusion, Pipeline, PipelineConfig, PipelineStats,
-    SmoothingConfig, StartPolicy, WindowModel, WindowOutput,
+    SmoothingConfig, StartPolicy, WindowModel, WindowOutput, OFFLINE_WINDOW,
 };
 pub use segments::{segments_of, SegmentBuilder};
 pub use sync::{

@@ -222,7 +222,25 @@ pub fn pad_front(coords: &mut [f32], v: usize, have: usize) {
     }
 }
 
+/// Window of the offline protocol: a sequence up to this long goes through the model at once
+/// (73 min at 15 fps, 36 min at 30 fps); a longer one in pieces of this length.
+pub const OFFLINE_WINDOW: usize = 1 << 16;
+
 impl PipelineConfig {
+    /// The offline protocol's pipeline: one window of [`OFFLINE_WINDOW`] frames and a hop as
+    /// long, so a sequence is decided at its end from one inference over all of it (a short
+    /// start: the whole sequence is real). Sync and smoothing stay as configured.
+    pub fn offline(&self) -> PipelineConfig {
+        PipelineConfig {
+            window: OFFLINE_WINDOW,
+            hop: OFFLINE_WINDOW,
+            lookahead: 0,
+            start: StartPolicy::Short,
+            fusion: Fusion::Last,
+            ..self.clone()
+        }
+    }
+
     /// Checks that the knobs are consistent.
     pub fn validate(&self) -> Result<()> {
         if self.window == 0 || self.hop == 0 {
@@ -336,8 +354,9 @@ impl Pipeline {
             assembler: FrameAssembler::new(layout, &cfg.sync)?,
             clusterer: StreamingClusterer::new(cluster, model.feat_dim()),
             num_nodes: layout.num_nodes(),
-            window: VecDeque::with_capacity(cfg.window),
-            pending: VecDeque::with_capacity(cfg.window),
+            // Grown on demand beyond that: the offline window is far longer than most streams.
+            window: VecDeque::with_capacity(cfg.window.min(1024)),
+            pending: VecDeque::with_capacity(cfg.window.min(1024)),
             smoother: Smoother::default(),
             cfg: cfg.clone(),
             model,

@@ -62,6 +62,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         print!("{}", serde_norway::to_string(&cfg.node)?);
         return Ok(());
     }
+    if cfg.protocol != owas::config::Protocol::Online {
+        anyhow::bail!(
+            "protocol: {} decides whole sequences at once (replay and eval only); the node runs \
+             the online protocol",
+            cfg.protocol.name()
+        );
+    }
     let rt = Runtime::load(&cfg, None)?;
     let pipeline = rt.pipeline()?;
     let stop = Arc::new(AtomicBool::new(false));
