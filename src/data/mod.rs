@@ -5,6 +5,7 @@
 //! through `stream`, so there is exactly one path from messages to model input.
 
 pub mod baseline;
+pub mod separation;
 pub mod import;
 pub mod synth;
 

@@ -1,5 +1,5 @@
 //! `owas synth`: write the synthetic open-world benchmark as MCAP bags, and run the
-//! nearest-centroid baseline on it.
+//! nearest-centroid baseline and the novel-class separation check on it.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -10,6 +10,7 @@ use serde_json::json;
 
 use super::{SetArgs, Shorthands};
 use owas::data::baseline::{self, BaselineReport};
+use owas::data::separation::{self, SeparationReport};
 use owas::data::synth::{self, SynthConfig};
 use owas::fsutil::write_atomic;
 use owas::layout::Layout;
@@ -45,8 +46,8 @@ pub struct Args {
     /// Replace an existing output folder's contents.
     #[arg(long)]
     pub force: bool,
-    /// Run the nearest-centroid baseline on a data set folder (default: the `--out` folder
-    /// after generating it) and write `baseline.json` there.
+    /// Run the nearest-centroid baseline and the novel-class separation check on a data set
+    /// folder (default: the `--out` folder after generating it) and write `baseline.json` there.
     #[arg(long, num_args = 0..=1, value_name = "DIR")]
     pub baseline: Option<Option<PathBuf>>,
     /// Print the effective config as YAML and exit.
@@ -193,7 +194,12 @@ fn run_baseline(dir: &Path, layout_arg: &str) -> anyhow::Result<()> {
         .unwrap_or_else(|| layout_arg.to_string());
     let layout = Layout::by_name(&layout_name)?;
     let report: BaselineReport = baseline::evaluate_dir(&layout, dir)?;
-    let text = serde_json::to_string_pretty(&report)? + "\n";
+    let sep: SeparationReport = separation::evaluate_dir(&layout, dir)?;
+    let mut doc = serde_json::to_value(&report)?;
+    if let Some(m) = doc.as_object_mut() {
+        m.insert("separation".into(), serde_json::to_value(&sep)?);
+    }
+    let text = serde_json::to_string_pretty(&doc)? + "\n";
     write_atomic(&dir.join("baseline.json"), &text)?;
     let pct = |c: &baseline::Count| {
         if c.total == 0 {
@@ -212,5 +218,26 @@ fn run_baseline(dir: &Path, layout_arg: &str) -> anyhow::Result<()> {
         pct(&report.train.id),
         pct(&report.val.id),
     );
+    println!(
+        "novel-class separation ({}; per-window motion statistics, nearest-centroid, balanced, leave-one-recording-out):",
+        layout.name
+    );
+    for n in &sep.novel {
+        println!(
+            "  {:<18} nearest known {:<20} pairwise {:5.1} % (novel {:5.1} %, known {:5.1} %; {} vs {} windows); hardest {} {:.1} %",
+            n.novel,
+            n.nearest_known,
+            100.0 * n.pairwise_accuracy,
+            100.0 * n.novel_recall,
+            100.0 * n.known_recall,
+            n.novel_windows,
+            n.known_windows,
+            n.hardest_known,
+            100.0 * n.hardest_accuracy,
+        );
+    }
+    for n in &sep.too_few_recordings {
+        println!("  {n:<18} in fewer than two recordings: not scored");
+    }
     Ok(())
 }
