@@ -54,9 +54,10 @@ flicker_burst: 4.0
 # Label boundaries move by up to this many frames (real annotations are not crisp).
 label_jitter: 2
 
-# Similar classes share parameter ranges: 0 = disjoint (cut strokes short, fast and
-# vertical; saw strokes long, slow and along depth; stir wide circles; screw small ones),
-# 1 = both draw from the union of the two ranges, and stroke directions mix halfway.
+# Similar known classes share parameter ranges: 0 = disjoint (cut strokes short, fast and
+# vertical; saw strokes long, slow and along depth; stir wide circles), 1 = both draw from
+# the union of the two ranges, and stroke directions mix halfway. Novel classes (screw,
+# drink, wipe) always keep their own ranges.
 overlap: 0.5
 
 # Range of the idle gaps between primitives, seconds (takes start and end with

@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use owas::config::{load, load_str};
-use owas::data::baseline;
+use owas::data::{baseline, separation};
 use owas::data::synth::{self, Hand, SynthConfig};
 use owas::data::{Split, Take};
 use owas::stream::{assemble_take, SyncConfig};
@@ -622,4 +622,34 @@ fn written_data_set_reads_back_and_gives_the_same_baseline() {
         baseline::evaluate_dir(&l, dir.path()).unwrap(),
         baseline::evaluate_takes(&l, &takes).unwrap()
     );
+}
+
+#[test]
+fn every_bimacs_novel_class_is_its_own_motion_but_not_trivially_told_apart() {
+    // A small set: the tasks with novel actions and those with their nearest known classes
+    // (hold, pour), 3 subjects, 2 recordings each.
+    let mut c = only(
+        &cfg("bimacs"),
+        &["pouring", "hard_drive", "free_hard_drive", "wiping", "cereals"],
+    );
+    c.subjects = 3;
+    c.takes_per_task = 2;
+    let l = Layout::bimacs();
+    let r = separation::evaluate_takes(&l, &synth::generate(&c).unwrap()).unwrap();
+    assert_eq!(r.novel.len(), l.novel_classes.len(), "{r:?}");
+    for n in &r.novel {
+        eprintln!(
+            "{}: nearest known {} {:.3} ({} vs {} windows)",
+            n.novel, n.nearest_known, n.pairwise_accuracy, n.novel_windows, n.known_windows
+        );
+        assert!(n.novel_windows >= 4, "{n:?}");
+        // Distinct in motion (well above chance), yet not a give-away.
+        assert!(
+            (0.6..=0.97).contains(&n.pairwise_accuracy),
+            "{}: pairwise separation from {} is {:.3}",
+            n.novel,
+            n.nearest_known,
+            n.pairwise_accuracy
+        );
+    }
 }

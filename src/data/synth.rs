@@ -31,7 +31,7 @@ use crate::msg::{FrameLabel, Header, Object, Objects, Point, Skeleton, Time};
 
 /// Version of the generator, recorded in every take so that bags made by different versions
 /// are never silently mixed.
-pub const GENERATOR_VERSION: &str = "owas-synth/1";
+pub const GENERATOR_VERSION: &str = "owas-synth/2";
 
 /// The knobs of the synthetic benchmark. Lengths are in millimetres for both layouts (H2O
 /// output is converted to metres), times in seconds.
@@ -68,8 +68,10 @@ pub struct SynthConfig {
     pub flicker_burst: f64,
     /// Segment boundaries of the labels move by up to this many frames.
     pub label_jitter: usize,
-    /// 0 = similar classes (cut/saw, stir/screw, …) draw their amplitudes, frequencies and
-    /// directions from disjoint ranges; 1 = from the same range.
+    /// 0 = similar known classes (cut/saw/hammer; stir toward small fast circles) draw their
+    /// amplitudes, frequencies and directions from disjoint ranges; 1 = from the same range.
+    /// Novel classes always keep their own ranges: they differ from every known class by
+    /// construction.
     pub overlap: f64,
     /// Range of the idle/background gaps between primitives, in seconds.
     pub gap_s: [f64; 2],

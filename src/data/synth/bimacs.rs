@@ -25,6 +25,9 @@ type V3 = Vector3<f64>;
 
 const FPS: f64 = 15.0;
 
+/// How far the elbow swivels (rad) per radian of twist of a held tool.
+const ELBOW_TWIST: f64 = 0.5;
+
 // Action ids (layout order).
 const IDLE: usize = 0;
 const APPROACH: usize = 1;
@@ -126,11 +129,13 @@ struct Style {
     stir_f: f64,
     stir_r: f64,
     screw_f: f64,
-    screw_r: f64,
+    screw_a: f64,
+    screw_sink: f64,
     wipe_f: f64,
     wipe_a: f64,
     pour_angle: f64,
     pour_f: f64,
+    pour_h: f64,
     drink_angle: f64,
     lift_h: f64,
     sway_a: f64,
@@ -157,12 +162,16 @@ impl Style {
             saw_dir: mix_dir(depth, vertical),
             stir_f: uniform(&mut r, overlapped([1.0, 2.0], [1.5, 3.0], o)),
             stir_r: uniform(&mut r, overlapped([30.0, 60.0], [10.0, 20.0], o)),
-            screw_f: uniform(&mut r, overlapped([1.5, 3.0], [1.0, 2.0], o)),
-            screw_r: uniform(&mut r, overlapped([10.0, 20.0], [30.0, 60.0], o)),
-            wipe_f: uniform(&mut r, overlapped([0.5, 1.0], [0.8, 1.5], o)),
-            wipe_a: uniform(&mut r, overlapped([150.0, 300.0], [100.0, 150.0], o)),
+            // Novel classes keep their own ranges whatever the overlap: they must differ from
+            // every known class by construction.
+            screw_f: uniform(&mut r, [0.8, 1.5]),
+            screw_a: uniform(&mut r, [60.0, 90.0]).to_radians(),
+            screw_sink: uniform(&mut r, [15.0, 35.0]),
+            wipe_f: uniform(&mut r, [0.5, 1.0]),
+            wipe_a: uniform(&mut r, [80.0, 160.0]),
             pour_angle: uniform(&mut r, [0.9, 1.4]),
             pour_f: uniform(&mut r, [0.2, 0.5]),
+            pour_h: uniform(&mut r, [200.0, 450.0]),
             drink_angle: uniform(&mut r, [0.8, 1.2]),
             lift_h: uniform(&mut r, [100.0, 250.0]),
             sway_a: uniform(&mut r, [3.0, 8.0]),
@@ -192,12 +201,15 @@ impl Scene {
     }
 }
 
-/// A held object: which one, its centre relative to the wrist at grasp time, and its tilt.
+/// A held object: which one, its centre relative to the wrist at grasp time, its tilt (about
+/// the depth axis: pour, drink) and its twist (about the vertical tool axis through the grip:
+/// the forearm turning a screwdriver).
 #[derive(Debug, Clone, Copy)]
 struct Grip {
     obj: usize,
     offset: V3,
     tilt: f64,
+    twist: f64,
 }
 
 /// One frame of a hand's plan: where the wrist should be and what it carries.
@@ -241,10 +253,22 @@ impl<'a> Track<'a> {
     }
 
     fn push(&mut self, class: usize, wrists: Vec<V3>, tilts: Option<Vec<f64>>) {
+        self.push_turned(class, wrists, tilts, None);
+    }
+
+    /// Like [`Track::push`], with a per-frame twist of the held object about the tool axis.
+    fn push_turned(
+        &mut self,
+        class: usize,
+        wrists: Vec<V3>,
+        tilts: Option<Vec<f64>>,
+        twists: Option<Vec<f64>>,
+    ) {
         let start = self.now();
         for (i, w) in wrists.iter().enumerate() {
             let grip = self.grip.map(|mut g| {
                 g.tilt = tilts.as_ref().map(|t| t[i]).unwrap_or(0.0);
+                g.twist = twists.as_ref().map(|t| t[i]).unwrap_or(0.0);
                 g
             });
             self.frames.push(HandFrame { wrist: *w, grip });
@@ -302,7 +326,9 @@ impl<'a> Track<'a> {
     }
 
     fn grasp_point(&self, obj: usize) -> V3 {
-        self.scene.at(obj, self.now()) + V3::new(0.0, (HEIGHT[obj] * 0.5).min(50.0) + 30.0, -50.0)
+        // A screwdriver is gripped at its handle, behind its centre.
+        let back = if obj == SCREWDRIVER { 70.0 } else { 50.0 };
+        self.scene.at(obj, self.now()) + V3::new(0.0, (HEIGHT[obj] * 0.5).min(50.0) + 30.0, -back)
     }
 
     fn approach(&mut self, obj: usize) {
@@ -339,6 +365,7 @@ impl<'a> Track<'a> {
                     obj,
                     offset: centre - self.pos,
                     tilt: 0.0,
+                    twist: 0.0,
                 });
             }
         }
@@ -468,14 +495,33 @@ impl<'a> Track<'a> {
         self.circle(STIR, work, [4.0, 7.0], f, r, 0.0);
     }
 
+    /// Screwing: the wrist moves over the hard drive, then stays nearly still and sinks
+    /// slowly with the screw, while the forearm turns the screwdriver back and forth about its
+    /// axis (the tool's centre swings about the grip: it moves relative to the wrist, which no
+    /// known class does; the elbow swings with the forearm).
     fn screw(&mut self, at: usize) {
         let work = self.scene.at(at, self.now()) + V3::new(0.0, 120.0, -40.0);
-        let (f, r) = (
+        let (f, a, sink) = (
             self.style.screw_f * self.jit(),
-            self.style.screw_r * self.jit(),
+            self.style.screw_a * self.jit(),
+            self.style.screw_sink * self.jit(),
         );
-        // Slow forward (downward) progress of the screw while the tip circles.
-        self.circle(SCREW, work, [4.0, 8.0], f, r, 40.0);
+        let n = self.n([4.0, 8.0]);
+        let from = self.pos;
+        let (ta, tf) = (self.style.tremor_a, self.style.tremor_f);
+        let mut wrists = Vec::with_capacity(n);
+        let mut twists = Vec::with_capacity(n);
+        for i in 0..n {
+            let t = (i + 1) as f64 / n as f64;
+            let s = i as f64 / FPS;
+            let w = 2.0 * std::f64::consts::PI;
+            let base = from + (work - from) * min_jerk(t / 0.25);
+            let down = V3::new(0.0, -sink * min_jerk((t - 0.2) / 0.8), 0.0);
+            let tremor = V3::new(ta * (w * tf * s).sin(), 0.6 * ta * (1.3 * w * tf * s).sin(), 0.0);
+            wrists.push(base + down + tremor);
+            twists.push(a * envelope(t, 0.2) * (w * f * s).sin());
+        }
+        self.push_turned(SCREW, wrists, None, Some(twists));
     }
 
     fn wipe(&mut self) {
@@ -526,13 +572,16 @@ impl<'a> Track<'a> {
 
     fn pour(&mut self, into: usize) {
         let target = self.scene.at(into, self.now());
-        let work = target + V3::new(-110.0, HEIGHT[into] * 0.5 + 200.0, -60.0);
+        let above = self.style.pour_h * self.jit();
+        let work = target + V3::new(-110.0, HEIGHT[into] * 0.5 + above, -60.0);
         let (a, f) = (self.style.pour_angle * self.jit(), self.style.pour_f);
         self.tilted(POUR, work, [3.0, 6.0], a, f, false);
     }
 
     fn drink(&mut self) {
-        let work = self.geo.mouth + V3::new(0.0, -60.0, 120.0);
+        // The cup comes up to the mouth, the subject bowing toward it by a varying amount.
+        let bow = self.rng.random_range(120.0..260.0);
+        let work = self.geo.mouth + V3::new(0.0, -60.0 - bow, 120.0 + 0.3 * bow);
         let a = self.style.drink_angle * self.jit();
         self.tilted(DRINK, work, [2.5, 4.0], a, 0.3, true);
     }
@@ -775,13 +824,16 @@ fn simulate_world(
         let wd = dom_frames[i].wrist;
         let ws = sup_frames[i].wrist;
         let t = i as f64 / FPS;
-        let (joints, actual) = body(hip, s, subject.swivel, wd, ws, t);
+        // Turning a held tool about its axis swings the forearm, and the elbow with it.
+        let swivels = [&dom_frames[i], &sup_frames[i]]
+            .map(|hf| subject.swivel + ELBOW_TWIST * hf.grip.map_or(0.0, |g| g.twist));
+        let (joints, actual) = body(hip, s, swivels, wd, ws, t);
         for (h, hf) in [(0usize, &dom_frames[i]), (1, &sup_frames[i])] {
             if let Some(g) = hf.grip {
                 let rot = Rotation3::from_axis_angle(
                     &V3::z_axis(),
                     if h == 0 { -g.tilt } else { g.tilt },
-                );
+                ) * Rotation3::from_axis_angle(&V3::y_axis(), g.twist);
                 obj_pos[g.obj] = Some(actual[h] + rot * g.offset);
             }
         }
@@ -871,6 +923,8 @@ fn dominant_script(d: &mut Track<'_>, task: &str, novel: bool, gap: [f64; 2]) {
                 d.idle(gap);
                 d.approach(CUP);
                 d.lift();
+                d.drink();
+                d.hold([0.6, 1.5]);
                 d.drink();
                 d.place_back();
                 d.retreat();
@@ -1045,7 +1099,7 @@ fn support_script(t: &mut Track<'_>, task: &str, dom: &dyn Fn(usize) -> Vec<(usi
 /// Body joints for one frame; returns the 15 canonical joints (12 layout joints with the
 /// dominant arm in the right slots, then support shoulder, elbow, wrist) and the wrist
 /// positions the arms actually reach.
-fn body(hip: V3, s: f64, swivel: f64, wd: V3, ws: V3, t: f64) -> (Vec<[f64; 3]>, [V3; 2]) {
+fn body(hip: V3, s: f64, swivel: [f64; 2], wd: V3, ws: V3, t: f64) -> (Vec<[f64; 3]>, [V3; 2]) {
     let sway = V3::new(
         6.0 * (0.31 * t).sin(),
         3.0 * (0.23 * t + 1.0).sin(),
@@ -1074,8 +1128,8 @@ fn body(hip: V3, s: f64, swivel: f64, wd: V3, ws: V3, t: f64) -> (Vec<[f64; 3]>,
         * Rotation3::from_axis_angle(&V3::x_axis(), lean * 0.5 + 0.2);
     let nose = neck + r_head * V3::new(0.0, 190.0 * s, 70.0 * s);
     let head = |v: V3| nose + r_head * (v * s);
-    let (e_d, w_d) = arm(sh[0], wd, 300.0 * s, 270.0 * s, swivel, -1.0);
-    let (e_s, w_s) = arm(sh[1], ws, 300.0 * s, 270.0 * s, swivel, 1.0);
+    let (e_d, w_d) = arm(sh[0], wd, 300.0 * s, 270.0 * s, swivel[0], -1.0);
+    let (e_s, w_s) = arm(sh[1], ws, 300.0 * s, 270.0 * s, swivel[1], 1.0);
     let r_hip = Rotation3::from_axis_angle(&V3::y_axis(), yaw_body * 0.4);
     let pts = [
         nose,

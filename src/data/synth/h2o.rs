@@ -97,6 +97,8 @@ struct Style {
     rub_f: f64,
     rub_r: f64,
     read_f: f64,
+    shake_f: f64,
+    shake_a: f64,
     sway: f64,
     /// Finger bone length scale per finger (thumb … little).
     fingers: [f64; 5],
@@ -121,6 +123,8 @@ impl Style {
             rub_f: uniform(&mut r, [1.0, 2.0]),
             rub_r: uniform(&mut r, [15.0, 35.0]),
             read_f: uniform(&mut r, [0.2, 0.4]),
+            shake_f: uniform(&mut r, [1.5, 2.5]),
+            shake_a: uniform(&mut r, [0.5, 0.9]),
             sway: uniform(&mut r, [2.0, 6.0]),
             fingers,
         }
@@ -515,6 +519,57 @@ impl<'a> Sim<'a> {
         Ok(())
     }
 
+    /// Put in (cocoa, cappuccino: the novel variant): the other hand empties a sachet into
+    /// the held box. It comes over the opening pinched, stays there and shakes the sachet by
+    /// flicking the wrist back and forth, then leaves. Unlike the known put in (one reach with
+    /// a dip and the fingers opening), the hand does not travel while the fingers oscillate
+    /// about the wrist.
+    fn empty_into(&mut self) -> Result<()> {
+        let c = self.class(&format!("put in {}", self.label))?;
+        let n = self.n([2.5, 4.0]);
+        let d = self.dom;
+        let o = self.other();
+        let work = self.work_pose(60.0, 0.35);
+        let (_, p, q) = self.obj.held.unwrap_or((d, V3::zeros(), Q::identity()));
+        let centre = work.wrist + work.rot * p;
+        let top = centre + (work.rot * q) * V3::new(0.0, self.size.y * 0.5, 0.0);
+        let over = HandPose {
+            wrist: top + V3::new(self.side(o) * 30.0, 70.0, -60.0),
+            rot: orient(0.0, 1.0, self.side(o) * 0.6),
+            flex: [0.7, 0.75, 0.85, 0.9, 0.9],
+        };
+        let back = self.rest[o];
+        let (f, a) = (
+            self.style.shake_f * self.rng.random_range(0.9..1.1),
+            self.style.shake_a * self.rng.random_range(0.9..1.1),
+        );
+        let n1 = (n * 3) / 4;
+        self.segment(
+            c,
+            n1,
+            [Some(work), Some(over)],
+            [(0.0, 0.3), (0.0, 0.35)],
+            &move |t, s, p| {
+                let mut p = *p;
+                let env = envelope((t - 0.35) / 0.65, 0.2);
+                // Wrist flexion/extension: the fingers swing about the wrist.
+                let flick = a * env * (2.0 * PI * f * s).sin();
+                p[o].rot *= Q::from_axis_angle(&V3::x_axis(), flick);
+                p
+            },
+        );
+        let mut leave = back;
+        leave.flex = self.hands[o].flex;
+        self.segment(
+            c,
+            n - n1,
+            [None, Some(leave)],
+            [(0.0, 1.0), (0.0, 1.0)],
+            &|_t, _s, p| *p,
+        );
+        Ok(())
+    }
+
     fn read(&mut self) -> Result<()> {
         let c = self.class(&format!("read {}", self.label))?;
         let n = self.n([3.0, 6.0]);
@@ -749,7 +804,7 @@ pub(crate) fn simulate(
             sim.container("take out")?;
             sim.background(gap)?;
             if novel {
-                sim.container("put in")?;
+                sim.empty_into()?;
                 sim.background(gap)?;
             }
         }
