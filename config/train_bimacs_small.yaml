@@ -1,8 +1,9 @@
 # The small CPU model that owas ships (models/epgcn_bimacs_small.safetensors), trained on the
 # synthetic Bimacs benchmark made by:
 #   owas synth --layout bimacs --out data/synth_bimacs
-# Same recipe as the paper (config/train_bimacs_epgcn.yaml) at reduced widths and epochs, so
-# that it trains on a 2-core CPU in well under an hour.
+# The paper's recipe (config/train_bimacs_epgcn.yaml: Mixup + L_TC with beta = 1, SGD lr 0.1,
+# weight decay 1e-3) at reduced widths, 20 epochs and windows every 40 frames, so that it
+# trains on a 2-core CPU in about an hour.
 # Any key can be overridden: owas train --config config/train_bimacs_small.yaml \
 #   --set data.train.0=other/train --set optim.epochs=5
 
@@ -58,17 +59,17 @@ loss:
     gamma: 0.9     # EMA factor of the class means
     delta: 1.0     # delta in 1 / (||mu_i - mu_j||^2 + delta)
     anchor: 20.0   # class means start at anchor * e_i
-    beta: 0.1      # weight of the clustering term
+    beta: 1.0      # weight of the clustering term
 
 optim:
-  lr: 0.05
+  lr: 0.1
   momentum: 0.9
   nesterov: true
-  weight_decay: 0.0005
+  weight_decay: 0.001
   # Learning rate multiplier per epoch.
   lr_decay: 0.95
   batch_size: 16
-  epochs: 5
+  epochs: 20
 
 augment:
   # Rotation about the vertical axis (degrees), scale range and shift (mm for bimacs).

@@ -15,6 +15,7 @@ use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
 use crate::bag::{BagHealth, BagStatus};
+use crate::config::Protocol;
 use crate::error::{Error, Result};
 use crate::figure::{Figure, Lane, Plot, ScatterGroup, Swatch};
 use crate::metrics::{self, EvalConfig, Report, SequenceRecords, TABLE_HEADER, UNKNOWN};
@@ -157,6 +158,48 @@ pub struct EvalReport {
     pub metrics: Option<Report>,
     /// Confusion counts; `None` without ground truth.
     pub confusion: Option<Confusion>,
+    /// The protocol of `metrics`, `sequences` and `confusion`.
+    #[serde(default)]
+    pub protocol: Protocol,
+    /// Every protocol evaluated (`owas eval --protocol both`), this report's first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub protocols: Vec<ProtocolMetrics>,
+}
+
+/// The Table I metrics of one protocol over the same test takes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProtocolMetrics {
+    /// Online or offline.
+    pub protocol: Protocol,
+    /// The novelty decision in effect (each protocol has its calibrated threshold).
+    pub detector: NoveltyDetector,
+    /// Pipeline settings under this protocol.
+    pub pipeline: PipelineConfig,
+    /// Every metric; `None` without ground truth.
+    pub metrics: Option<Report>,
+}
+
+impl EvalReport {
+    /// The report with the Table I rows of `others` (other protocols over the same takes)
+    /// after its own.
+    pub fn with_protocols(mut self, others: &[ProtocolMetrics]) -> Self {
+        if !others.is_empty() {
+            self.protocols = std::iter::once(self.protocol_metrics())
+                .chain(others.iter().cloned())
+                .collect();
+        }
+        self
+    }
+
+    /// This report's own protocol as a [`ProtocolMetrics`].
+    pub fn protocol_metrics(&self) -> ProtocolMetrics {
+        ProtocolMetrics {
+            protocol: self.protocol,
+            detector: self.model.detector.clone(),
+            pipeline: self.pipeline.clone(),
+            metrics: self.metrics.clone(),
+        }
+    }
 }
 
 /// Metric settings for `rt`'s model: M = its number of novel classes.
@@ -302,6 +345,8 @@ pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
         totals,
         metrics,
         confusion,
+        protocol: rt.config.protocol,
+        protocols: Vec::new(),
     })
 }
 
@@ -372,11 +417,28 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
         m.detector.kind, m.detector.threshold
     );
     let p = &report.pipeline;
-    let _ = writeln!(
-        s,
-        "- pipeline: window {}, hop {}, lookahead {}; online clusterer M = {}",
-        p.window, p.hop, p.lookahead, report.cluster.m
-    );
+    if report.protocol == Protocol::Offline {
+        let _ = writeln!(
+            s,
+            "- protocol: offline (each sequence through the model at once); online clusterer M = {}",
+            report.cluster.m
+        );
+    } else {
+        let _ = writeln!(
+            s,
+            "- protocol: online; pipeline: window {}, hop {}, lookahead {}, start {:?}, fusion \
+             {:?}, smoothing {}/{}/{} (novel enter/exit, min frames); online clusterer M = {}",
+            p.window,
+            p.hop,
+            p.lookahead,
+            p.start,
+            p.fusion,
+            p.smoothing.novel_enter,
+            p.smoothing.novel_exit,
+            p.smoothing.min_frames,
+            report.cluster.m
+        );
+    }
     let t = &report.totals;
     let _ = writeln!(
         s,
@@ -386,12 +448,40 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
     let _ = writeln!(s, "- bags: {}\n", t.bag_counts());
     match &report.metrics {
         Some(r) => {
-            let _ = writeln!(s, "## Table I row (paper's protocol)\n");
+            let _ = writeln!(s, "## Table I row (paper's metrics)\n");
             let cols: Vec<&str> = TABLE_HEADER.split(" | ").collect();
-            let _ = writeln!(s, "| {} |", cols.join(" | "));
-            let _ = writeln!(s, "|{}", " --- |".repeat(cols.len()));
-            let _ = writeln!(s, "| {} |\n", r.table_row());
-            let _ = writeln!(s, "## All metrics\n");
+            let own = [report.protocol_metrics()];
+            let rows = if report.protocols.is_empty() {
+                &own[..]
+            } else {
+                &report.protocols[..]
+            };
+            let _ = writeln!(s, "| protocol | {} | ACC_OOD e2e | h e2e |", cols.join(" | "));
+            let _ = writeln!(s, "|{}", " --- |".repeat(cols.len() + 3));
+            for pm in rows {
+                if let Some(m) = &pm.metrics {
+                    let _ = writeln!(
+                        s,
+                        "| {} | {} | {} | {} |",
+                        pm.protocol.name(),
+                        m.table_row(),
+                        fmt_opt(m.acc_ood_e2e),
+                        fmt_opt(m.h_score_e2e)
+                    );
+                }
+            }
+            s.push('\n');
+            if let Some(target) = report.model.calibration_recall {
+                let _ = writeln!(
+                    s,
+                    "ID recall (known frames kept known): target {:.2} (the threshold calibrated on \
+                     the validation bags; `owas info` names the pipeline it was measured under), \
+                     reached {}.\n",
+                    100.0 * target,
+                    fmt_opt(r.id_recall)
+                );
+            }
+            let _ = writeln!(s, "## All metrics ({} protocol)\n", report.protocol.name());
             let _ = writeln!(s, "| metric | value |\n| --- | --- |");
             let rows: Vec<(&str, String)> = vec![
                 ("ACC_close (known frames, arg-max)", fmt_opt(r.acc_close)),
@@ -918,9 +1008,10 @@ pub fn write_all(
     rt: &Runtime,
     results: &[SequenceResult],
     max_tsne_points: usize,
+    others: &[ProtocolMetrics],
 ) -> Result<(EvalReport, Vec<Figure>)> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let report = build(rt, results)?;
+    let report = build(rt, results)?.with_protocols(others);
     write_json(&dir.join("report.json"), &report)?;
     let figures = if report.metrics.is_some() {
         figures(rt, results, &report, max_tsne_points)

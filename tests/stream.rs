@@ -681,6 +681,40 @@ fn fusion_averages_every_window_that_covered_a_frame_before_its_decision() {
 }
 
 #[test]
+fn the_offline_pipeline_decides_each_sequence_from_one_inference_over_all_of_it() {
+    let (mut p, calls) = pipeline_with(
+        PipelineConfig {
+            window: 8,
+            hop: 3,
+            lookahead: 2,
+            sync: cfg(),
+            ..PipelineConfig::default()
+        }
+        .offline(),
+    );
+    let xs: Vec<f32> = (0..30).map(|i| (i % 3) as f32).collect();
+    let mut out = Vec::new();
+    for (i, &x) in xs.iter().enumerate() {
+        assert!(p.push_frame(frame_x(i, x)).unwrap().is_empty(), "frame {i}");
+    }
+    out.extend(p.new_stream().unwrap());
+    for (i, &x) in xs[..10].iter().enumerate() {
+        assert!(p.push_frame(frame_x(i, x)).unwrap().is_empty());
+    }
+    out.extend(p.flush().unwrap());
+    assert_eq!(out.len(), 40);
+    for d in &out {
+        let i = (d.index as usize) % 30;
+        assert_eq!(d.feat[0], xs[i]);
+    }
+    // One call per sequence, on all of it (30 and 10 frames padded to 32 and 12).
+    let calls = calls.lock().unwrap();
+    assert_eq!(calls.iter().map(|c| c.0).collect::<Vec<_>>(), vec![32, 12]);
+    assert_eq!(out[0].feat[1], 0.0);
+    assert_eq!(out[39].feat[1], 1.0);
+}
+
+#[test]
 fn smoothing_holds_off_short_novel_bursts_and_label_flickers() {
     // Class 0 with a one-frame flicker to class 1, then a one-frame novel blip (x = 7), then
     // a run of novel frames, then class 2.

@@ -82,15 +82,17 @@ fn eval_runs_the_protocol_on_the_test_split() {
     // M = the model's novel classes (screw, drink, wipe), whatever occurs in the data.
     assert_eq!(m.clusters, 3);
     assert!(m.novel_frames > 0 && m.known_frames > 0, "{m:?}");
-    // The printed table is the report's row.
+    // The printed table is the report's row (the online protocol only: the model has no
+    // offline threshold).
     assert!(
-        stdout.contains(&format!("model | {TABLE_HEADER}")),
+        stdout.contains(&format!("model | protocol | {TABLE_HEADER}")),
         "{stdout}"
     );
     assert!(
-        stdout.contains(&format!("tiny_bimacs | {}", m.table_row())),
+        stdout.contains(&format!("tiny_bimacs | online | {} |", m.table_row())),
         "{stdout}"
     );
+    assert!(rep.protocols.is_empty(), "{:?}", rep.protocols);
     assert!(out.join("report.md").exists() && out.join("plots/confusion.png").exists());
 
     // One implementation: a replay of the same bags gives the same metrics.
@@ -278,4 +280,62 @@ fn a_bag_logged_out_of_stamp_order_evaluates_as_the_plain_one() {
         assert_eq!(a[key], b[key], "{key}");
     }
     assert!(a["frames"].as_u64().unwrap() > 200, "{a}");
+}
+
+#[test]
+fn eval_reports_the_online_and_the_offline_protocol() {
+    let dir = tempdir("protocols");
+    let (root, _) = data(&dir);
+    let model = tiny_model(&dir);
+    // An offline threshold, as `owas calibrate` stores it.
+    let mut loaded = owas::checkpoint::load(&model, &candle_core::Device::Cpu).unwrap();
+    loaded.meta.offline_thresholds = vec![owas::openworld::NoveltyDetector {
+        kind: owas::openworld::ScoreKind::MaxSoftmax,
+        threshold: 2e-6,
+    }];
+    owas::checkpoint::save(&model, &loaded.model, &loaded.meta, &[]).unwrap();
+    let cfg = config(&dir);
+    let run = |out: &Path, protocol: &str| {
+        let o = owas(&[
+            "eval".as_ref(),
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--data".as_ref(),
+            root.as_os_str(),
+            "--config".as_ref(),
+            cfg.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+            "--no-plots".as_ref(),
+            "--protocol".as_ref(),
+            protocol.as_ref(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (
+            report::read_json(&out.join("report.json")).unwrap(),
+            String::from_utf8_lossy(&o.stdout).into_owned(),
+        )
+    };
+    let (both, stdout) = run(&dir.join("both"), "both");
+    let names: Vec<&str> = both.protocols.iter().map(|p| p.protocol.name()).collect();
+    assert_eq!(names, ["online", "offline"]);
+    let (on, off) = (&both.protocols[0], &both.protocols[1]);
+    assert_eq!(on.metrics, both.metrics, "the report is the online protocol's");
+    assert_eq!(on.pipeline.window, 32);
+    assert_eq!(off.pipeline.window, owas::stream::OFFLINE_WINDOW);
+    assert_eq!(off.detector.threshold, 2e-6, "the offline threshold");
+    let (mon, moff) = (on.metrics.as_ref().unwrap(), off.metrics.as_ref().unwrap());
+    assert_eq!(
+        (mon.frames, mon.novel_frames),
+        (moff.frames, moff.novel_frames),
+        "the same frames"
+    );
+    assert!(stdout.contains(&format!("| offline | {} |", moff.table_row())), "{stdout}");
+    let md = std::fs::read_to_string(dir.join("both/report.md")).unwrap();
+    assert!(md.contains("| online |") && md.contains("| offline |"), "{md}");
+
+    // The offline protocol alone gives the same offline row.
+    let (alone, _) = run(&dir.join("offline"), "offline");
+    assert_eq!(alone.protocol, owas::config::Protocol::Offline);
+    assert_eq!(alone.metrics, off.metrics);
 }

@@ -13,7 +13,7 @@
 use std::path::PathBuf;
 
 use super::{SetArgs, Shorthands};
-use owas::config::RuntimeConfig;
+use owas::config::{Protocol, RuntimeConfig};
 use owas::fsutil::write_atomic;
 use owas::metrics::TABLE_HEADER;
 use owas::replay::{replay_bags, test_bags, ReplayOptions};
@@ -50,6 +50,11 @@ pub struct Args {
     /// Novelty threshold (shorthand for `--set novelty.threshold=X`).
     #[arg(long)]
     pub threshold: Option<f32>,
+    /// Protocol: online (the node's pipeline, frame by frame), offline (the paper's: each
+    /// sequence through the model at once) or both (the report and plots are the online
+    /// protocol's; report.json and report.md carry both Table I rows).
+    #[arg(long, value_enum, default_value_t = ProtocolArg::Both)]
+    pub protocol: ProtocolArg,
     /// Do not draw plots.
     #[arg(long)]
     pub no_plots: bool,
@@ -59,6 +64,27 @@ pub struct Args {
     pub allow_damaged: bool,
 }
 
+/// `--protocol`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProtocolArg {
+    /// The node's pipeline.
+    Online,
+    /// Whole sequences.
+    Offline,
+    /// Both, online first.
+    Both,
+}
+
+impl ProtocolArg {
+    fn protocols(self) -> &'static [Protocol] {
+        match self {
+            ProtocolArg::Online => &[Protocol::Online],
+            ProtocolArg::Offline => &[Protocol::Offline],
+            ProtocolArg::Both => &[Protocol::Online, Protocol::Offline],
+        }
+    }
+}
+
 /// Runs `owas eval`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let flags = Shorthands::default()
@@ -66,7 +92,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .flag("pipeline.window", args.window)?
         .flag("pipeline.hop", args.hop)?
         .flag("novelty.threshold", args.threshold)?;
-    let cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
+    let mut cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
+    let protocols = args.protocol.protocols();
+    cfg.protocol = protocols[0];
     let rt = Runtime::load(&cfg, None)?;
     let all = find_bags(std::slice::from_ref(&args.data))?;
     let bags = if args.all {
@@ -94,13 +122,34 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         report::DEFAULT_TSNE_POINTS
     };
+    // The other protocols over the same bags: their Table I rows join the report.
+    let mut others = Vec::new();
+    for &p in &protocols[1..] {
+        let mut c = cfg.clone();
+        c.protocol = p;
+        if p == Protocol::Offline
+            && c.novelty.threshold.is_none()
+            && rt.meta.offline_thresholds.is_empty()
+        {
+            tracing::warn!(
+                "{} has no offline-protocol threshold (calibrated before there was one): only \
+                 the online protocol is evaluated; `owas calibrate` adds it",
+                rt.model_path.display()
+            );
+            continue;
+        }
+        let rt_p = Runtime::load(&c, None)?;
+        tracing::info!(protocol = p.name(), "evaluating");
+        let res = replay_bags(&rt_p, &bags, &opts)?;
+        others.push(report::build(&rt_p, &res)?.protocol_metrics());
+    }
     let rep = if args.no_plots {
-        let r = report::build(&rt, &results)?;
+        let r = report::build(&rt, &results)?.with_protocols(&others);
         report::write_json(&args.out.join("report.json"), &r)?;
         write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
         r
     } else {
-        let (r, figures) = report::write_all(&args.out, &rt, &results, points)?;
+        let (r, figures) = report::write_all(&args.out, &rt, &results, points, &others)?;
         crate::plot::draw_all(&args.out, &figures)?;
         r
     };
@@ -124,14 +173,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         m.known_frames,
         m.novel_frames
     );
-    println!("model | {TABLE_HEADER}");
-    println!("{name} | {}", m.table_row());
-    println!(
-        "edit {:.2}; ACC_OOD end-to-end {}; h end-to-end {}",
-        m.edit,
-        m.acc_ood_e2e.map_or("-".into(), |v| format!("{v:.2}")),
-        m.h_score_e2e.map_or("-".into(), |v| format!("{v:.2}"))
-    );
+    println!("model | protocol | {TABLE_HEADER} | ACC_OOD e2e | h e2e");
+    let own = [rep.protocol_metrics()];
+    let rows = if rep.protocols.is_empty() {
+        &own[..]
+    } else {
+        &rep.protocols[..]
+    };
+    let opt = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2}"));
+    for pm in rows {
+        if let Some(pm_m) = &pm.metrics {
+            println!(
+                "{name} | {} | {} | {} | {}",
+                pm.protocol.name(),
+                pm_m.table_row(),
+                opt(pm_m.acc_ood_e2e),
+                opt(pm_m.h_score_e2e)
+            );
+        }
+    }
+    println!("edit {:.2} ({} protocol)", m.edit, rep.protocol.name());
     println!("report in {}", args.out.join("report.md").display());
     if let Some(msg) = verdict {
         anyhow::bail!(msg);

@@ -86,7 +86,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
         r
     } else {
-        let (r, figures) = report::write_all(&args.out, &rt, &results, points)?;
+        let (r, figures) = report::write_all(&args.out, &rt, &results, points, &[])?;
         crate::plot::draw_all(&args.out, &figures)?;
         r
     };
