@@ -106,6 +106,23 @@ impl Runtime {
         config.model = Some(origin.clone());
         if config.protocol == crate::config::Protocol::Offline {
             config.pipeline = config.pipeline.offline();
+        } else if let Some(f) = &meta.feature_stats {
+            let p = &config.pipeline;
+            if config.novelty.threshold.is_none()
+                && (f.window, f.hop, f.lookahead) != (p.window, p.hop, p.lookahead)
+            {
+                tracing::warn!(
+                    "the model's thresholds were calibrated at window {}, hop {}, lookahead {}; \
+                     this pipeline runs at {}, {}, {}: ID recall may miss its target (`owas \
+                     calibrate` with this config measures them again)",
+                    f.window,
+                    f.hop,
+                    f.lookahead,
+                    p.window,
+                    p.hop,
+                    p.lookahead
+                );
+            }
         }
         tracing::info!(
             model = %origin.display(),

@@ -85,6 +85,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     {
         println!("               also {} > {:.4}", d.kind.name(), d.threshold);
     }
+    if !meta.offline_thresholds.is_empty() {
+        println!(
+            "offline:       {} (the offline protocol's thresholds, whole sequences)",
+            meta.offline_thresholds
+                .iter()
+                .map(|d| format!("{} > {:.4}", d.kind.name(), d.threshold))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     match &meta.feature_stats {
         Some(f) => println!(
             "feature stats: {} classes ({} training frames), shared covariance over {} \
