@@ -3,7 +3,9 @@
 #   1. the Rust test suite, inside a loopback-only network namespace on a non-default
 #      ROS_DOMAIN_ID (the node and DDS tests speak real DDS there; nothing leaves the machine);
 #   2. the independent-reader checks of the bags (Python mcap + mcap-ros2-support, rclpy);
-#   3. among those, the rclpy (ROS 2 Jazzy, PyPI wheels) harness against the owas node.
+#   3. among those, the rclpy (ROS 2 Jazzy, PyPI wheels) harness against the owas node;
+#   4. the shipped model's metrics recomputed from a replay's per-frame export by the
+#      reference metrics (numpy, scipy, scikit-learn; scripts/ci_metrics.sh).
 # The Python environment is created on first use (scripts/ros_venv.sh). OWAS_REQUIRE_DDS=1
 # makes the DDS tests fail, rather than skip, if they find no namespace or no rclpy.
 #
@@ -24,6 +26,10 @@ bash scripts/ros_venv.sh "$OWAS_ROS_VENV"
 
 echo "== bag interop with an independent reader"
 bash scripts/ci_interop.sh
+
+echo "== metrics recomputed independently from an exported replay"
+export OWAS_METRICS_VENV="${OWAS_METRICS_VENV:-$ROOT/.venv-metrics}"
+bash scripts/ci_metrics.sh
 
 echo "== rust tests, DDS and rclpy harness included (inside a loopback-only network namespace)"
 OWAS_REQUIRE_DDS=1 bash scripts/netns.sh cargo test --release --offline --workspace --no-fail-fast
