@@ -1,24 +1,35 @@
 //! The online pipeline: frames → ring-buffer window → model every `hop` frames → one decision
 //! per frame. The ROS node and the replay both drive this one type.
 //!
-//! # Window and padding
-//! The window holds the last `window` (T) frames. Before it is full the model sees what is
-//! there. The model needs a time length divisible by 4, so **the pipeline pads**: it appends
-//! zero frames up to the next multiple of 4, passes the padded length to
-//! [`WindowModel::infer`], and reads only the columns of real frames. A model that pads on its
-//! own therefore always receives a length it need not change.
+//! # Window and the start of a stream
+//! The window holds the last `window` (T) frames. While a stream is younger than that,
+//! [`StartPolicy`] decides what the model sees: by default ([`StartPolicy::Pad`]) the window is
+//! filled in front with copies of the stream's first frame, so every inference sees T frames,
+//! the way training cuts its windows that reach before a take's start ([`pad_front`] serves
+//! both). [`StartPolicy::Wait`] runs no inference before the window is full;
+//! [`StartPolicy::Short`] shows the model only the frames there are. The model needs a time
+//! length divisible by 4, so the pipeline appends zero frames up to the next multiple of 4,
+//! passes the padded length to [`WindowModel::infer`], and reads only the columns of real
+//! frames.
 //!
 //! # Decision policy
 //! Frames are numbered 0, 1, 2, … in the order the assembler emits them. An inference runs
 //! after every `hop`-th frame (after frames hop−1, 2·hop−1, …) on the window ending at the
-//! newest frame n. It decides every frame not yet decided whose index is ≤ n − `lookahead`.
-//! So each frame is decided exactly once, by the first inference in which it has at least
-//! `lookahead` later frames of context: the inference that covers it at the most recent
-//! position it will ever have with that much context. With the default `lookahead = 0` that
-//! is the newest `hop` frames of the window (lowest latency). `hop + lookahead ≤ window`
-//! keeps every undecided frame inside the window. [`Pipeline::flush`] (end of stream) runs one
-//! last inference on the current window and decides every frame still pending, whatever its
-//! context.
+//! newest frame n. Its column of each undecided frame is added to that frame's fused output
+//! ([`Fusion::Mean`]: the mean over every inference that covered it; [`Fusion::Last`]: the
+//! deciding one alone). It then decides every frame not yet decided whose index is
+//! ≤ n − `lookahead`: each frame is decided exactly once, by the first inference in which it
+//! has at least `lookahead` later frames of context, from about lookahead / hop + 1 windows.
+//! With the default `lookahead = 0` that is the newest `hop` frames of the window (lowest
+//! latency, one window). `hop + lookahead ≤ window` keeps every undecided frame inside the
+//! window. [`Pipeline::flush`] (end of stream) runs one last inference on the current window
+//! and decides every frame still pending, whatever its context. [`PipelineConfig::offline`]
+//! is the paper's protocol in the same code: one window as long as the sequence, decided at
+//! its end.
+//!
+//! [`SmoothingConfig`] then filters the decisions causally: the novelty flag changes after a
+//! run of frames on the other side of the threshold (hysteresis in time), a known label after
+//! a run of the new class.
 //!
 //! A decision reads the frame's columns of logits and features with [`Novelty::score`] under
 //! the detector's score kind (logit scores, or feature scores against the model's feature
