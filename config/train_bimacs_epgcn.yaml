@@ -86,3 +86,7 @@ calibration:
   # online pipeline on the training bags (class means, shared covariance, k-NN bank),
   # calibrate a threshold for every score and choose the default one on validation.
   feature_stats: true
+  # Runtime config whose pipeline (window, hop, lookahead, start, fusion, smoothing) decides
+  # the calibration frames: the deployment's, so that the thresholds hold where the model
+  # runs. null = the built-in runtime defaults. Its sync settings are data.sync's.
+  runtime: config/bimacs.yaml

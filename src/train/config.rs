@@ -159,6 +159,11 @@ pub struct CalibrationConfig {
     /// ([`crate::novelty`]).
     #[serde(default = "d_true")]
     pub feature_stats: bool,
+    /// Runtime config whose pipeline (window, hop, lookahead, start, fusion, smoothing)
+    /// decides the calibration frames, i.e. the deployment's; `None` = the built-in runtime
+    /// defaults. Its sync settings are replaced by `data.sync`.
+    #[serde(default)]
+    pub runtime: Option<PathBuf>,
 }
 
 fn d_true() -> bool {
@@ -171,6 +176,7 @@ impl Default for CalibrationConfig {
             score: ScoreKind::MaxSoftmax,
             target_id_recall: 0.95,
             feature_stats: true,
+            runtime: None,
         }
     }
 }

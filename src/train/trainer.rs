@@ -663,7 +663,8 @@ fn calibrate(
         threshold = Some(det);
     }
     if cfg.calibration.feature_stats {
-        let mut rc = crate::config::RuntimeConfig::default();
+        let mut rc: crate::config::RuntimeConfig =
+            crate::config::load(cfg.calibration.runtime.as_deref(), &[])?;
         rc.pipeline.sync = cfg.data.sync.clone();
         let opts = crate::novelty::CalibrationOptions {
             target_id_recall: cfg.calibration.target_id_recall,
