@@ -544,4 +544,28 @@ mod tests {
             .unwrap();
         assert_eq!((one.lam(), one.mixed_labels()), (1.0, one.labels()));
     }
+
+    #[test]
+    fn start_windows_are_front_padded_with_the_first_frame_and_unlabelled() {
+        // One node, 10 frames; frame i has x = i + 1 and class i % 3.
+        let seq = Sequence {
+            name: "s".into(),
+            coords: (0..10).flat_map(|i| [i as f32 + 1.0, 0.5, 0.5]).collect(),
+            labels: (0..10).map(|i| i % 3).collect(),
+        };
+        let (w, _) = cut_windows(std::slice::from_ref(&seq), 6, 4, 3);
+        let starts: Vec<(usize, usize)> = w.iter().map(|r| (r.start, r.lead)).collect();
+        // Regular windows at 0 and 4 (the tail), then 1, 3 and 5 real frames of the start.
+        assert_eq!(starts, vec![(0, 0), (4, 0), (0, 5), (0, 3), (0, 1)]);
+        let (c, l) = window_data(&seq, &w[3], 6, 1);
+        let xs: Vec<f32> = c.chunks(3).map(|f| f[0]).collect();
+        assert_eq!(xs, vec![1.0, 1.0, 1.0, 1.0, 2.0, 3.0]);
+        assert_eq!(l, vec![IGNORE, IGNORE, IGNORE, 0, 1, 2]);
+        // A novel frame among a start window's real frames drops it.
+        let mut novel = seq.clone();
+        novel.labels[2] = NOVEL;
+        let (w, dropped) = cut_windows(std::slice::from_ref(&novel), 6, 4, 3);
+        assert_eq!(dropped, 3, "the window at 0 and the start windows with 3 and 5 frames");
+        assert_eq!(w.len(), 2);
+    }
 }

@@ -230,7 +230,8 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 }
 
 /// The training recipe at tiny widths (8/8/16) on the given bag folders: windows of 32 frames
-/// every 32, Mixup and the temporal clustering loss on, 2 epochs of batches of 8, seed 11.
+/// every 32 plus one start window per take (16 real frames), Mixup and the temporal clustering
+/// loss on, 2 epochs of batches of 8, seed 11.
 pub fn tiny_train_config(train: Vec<PathBuf>, val: Vec<PathBuf>, out: &Path) -> TrainConfig {
     TrainConfig {
         layout: "bimacs".into(),
@@ -241,7 +242,7 @@ pub fn tiny_train_config(train: Vec<PathBuf>, val: Vec<PathBuf>, out: &Path) -> 
             val,
             window: 32,
             stride: 32,
-            start_windows: 3,
+            start_windows: 1,
             novel_classes: None,
             sync: Default::default(),
         },
