@@ -3,7 +3,7 @@
 //! late, the ground truth all at the end, and the file order shuffled within blocks, as
 //! chunks that overlap in time leave it). The replay, the node's core fed in log-time order
 //! (as `ros2 bag play` publishes), and a session fed the take itself must decide every frame
-//! the same way.
+//! the same way, with window fusion, the padded start and smoothing on.
 
 mod common;
 
@@ -19,13 +19,23 @@ use owas::ros::{NodeConfig, NodeCore};
 use owas::runtime::Runtime;
 use owas::stream::{decided_frames, run_stream, take_session_inputs, SessionConfig};
 
-fn runtime(model: &Path) -> Runtime {
+fn runtime(model: &Path, threshold: f32) -> Runtime {
     let mut cfg = RuntimeConfig::default();
     cfg.pipeline.window = 32;
     cfg.pipeline.hop = 4;
-    // The untrained model is confident almost everywhere: a low threshold flags some frames,
-    // so that the clusterer's pseudo-classes are compared too.
-    cfg.novelty.threshold = Some(1e-4);
+    // Fusion over the windows within a lookahead, the padded start and smoothing all on: the
+    // decisions that depend on state across inferences must agree too.
+    cfg.pipeline.lookahead = 9;
+    cfg.pipeline.smoothing = owas::stream::SmoothingConfig {
+        novel_enter: 2,
+        novel_exit: 3,
+        min_frames: 3,
+    };
+    // The untrained model's softmax saturates on full windows; its energy varies from frame
+    // to frame, so a threshold inside its range flags some frames and the clusterer's
+    // pseudo-classes are compared too.
+    cfg.novelty.score = Some(owas::openworld::ScoreKind::Energy);
+    cfg.novelty.threshold = Some(threshold);
     Runtime::load(&cfg, Some(model)).unwrap()
 }
 
@@ -59,8 +69,8 @@ fn log_time_other_than_the_stamps_changes_no_decision() {
         .collect();
     assert!(logs.windows(2).any(|w| w[1] < w[0]));
 
-    let replay = |bag: &Path, out: &str| {
-        let rt = runtime(&model);
+    let replay_at = |bag: &Path, out: &str, thr: f32| {
+        let rt = runtime(&model, thr);
         let opts = ReplayOptions {
             out_dir: Some(dir.join(out)),
             ..Default::default()
@@ -69,6 +79,15 @@ fn log_time_other_than_the_stamps_changes_no_decision() {
             .unwrap()
             .remove(0)
     };
+    // The threshold: the median energy of the take's frames.
+    let mut scores: Vec<f32> = replay_at(&plain, "out-probe", f32::MAX)
+        .frames
+        .iter()
+        .map(|f| f.score)
+        .collect();
+    scores.sort_by(f32::total_cmp);
+    let thr = scores[scores.len() / 2];
+    let replay = |bag: &Path, out: &str| replay_at(bag, out, thr);
     let a = replay(&plain, "out-plain");
     let b = replay(&skewed, "out-skewed");
     assert!(a.frames.len() > 200, "{} frames", a.frames.len());
@@ -87,7 +106,7 @@ fn log_time_other_than_the_stamps_changes_no_decision() {
 
     // The node's core, fed the skewed bag's inputs in log-time order (labels are no topic
     // of the node).
-    let rt = runtime(&model);
+    let rt = runtime(&model, thr);
     let mut inputs: Vec<(u64, usize, Decoded)> = BagReader::open(&skewed)
         .unwrap()
         .enumerate()
@@ -125,7 +144,7 @@ fn log_time_other_than_the_stamps_changes_no_decision() {
     assert_eq!(node, published, "node: same decisions as the replay");
 
     // A session fed the take itself.
-    let mut session = runtime(&model)
+    let mut session = runtime(&model, thr)
         .session(SessionConfig {
             frame_id: rt.config.frame_id.clone(),
             ..SessionConfig::default()
