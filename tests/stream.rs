@@ -756,6 +756,29 @@ fn smoothing_holds_off_short_novel_bursts_and_label_flickers() {
         // one frame late; class 2 replaces class 0 after three frames.
         vec![0, 0, 0, 0, 0, 0, 0, 0, 0, 0, -1, -1, -1, -1, 0, 2, 2, 2]
     );
+    // With a lookahead the later frames confirm a change where it starts: the same filter
+    // keeps every true boundary in place.
+    let (mut p, _) = pipeline_with(PipelineConfig {
+        window: 8,
+        hop: 1,
+        lookahead: 4,
+        smoothing: SmoothingConfig {
+            novel_enter: 2,
+            novel_exit: 2,
+            min_frames: 3,
+        },
+        sync: cfg(),
+        ..PipelineConfig::default()
+    });
+    let (out, _) = decide_frames(&mut p, &xs);
+    let ahead: Vec<i32> = out
+        .iter()
+        .map(|d| if d.action.novel { -1 } else { d.action.label_id })
+        .collect();
+    assert_eq!(
+        ahead,
+        vec![0, 0, 0, 0, 0, 0, 0, 0, 0, -1, -1, -1, -1, 2, 2, 2, 2, 2]
+    );
     let bad = PipelineConfig {
         smoothing: SmoothingConfig {
             min_frames: 0,

@@ -134,9 +134,11 @@ impl Default for PipelineConfig {
     }
 }
 
-/// Causal smoothing of the per-frame decisions, in frames (1 everywhere = off). A pending
-/// change does not hold a frame back: frames keep the current state until the change has
-/// persisted, so smoothing adds no latency, only later switches.
+/// Smoothing of the per-frame decisions, in frames (1 everywhere = off). A change of state is
+/// taken once it has lasted the given number of frames, counting the frames already held back
+/// and the later frames the pipeline has outputs for (its lookahead): with enough lookahead a
+/// confirmed change is taken where it starts, without it a few frames late. Smoothing never
+/// holds a decision back, so it adds no latency.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SmoothingConfig {
@@ -181,8 +183,17 @@ struct Smoother {
 }
 
 impl Smoother {
-    /// The smoothed (novel, class) of a frame whose raw decision is (`novel`, `class`).
-    fn step(&mut self, cfg: &SmoothingConfig, novel: bool, class: usize) -> (bool, usize) {
+    /// The smoothed (novel, class) of a frame whose raw decision is (`novel`, `class`);
+    /// `ahead` holds the raw decisions of the frames after it that the pipeline already has
+    /// outputs for (within the lookahead), so a change that the next frames confirm is taken
+    /// at the frame where it starts, not frames later.
+    fn step(
+        &mut self,
+        cfg: &SmoothingConfig,
+        novel: bool,
+        class: usize,
+        ahead: &[(bool, usize)],
+    ) -> (bool, usize) {
         let Some((cur_novel, cur_class)) = self.state else {
             self.state = Some((novel, class));
             self.class_run = (class, 1);
@@ -194,7 +205,8 @@ impl Smoother {
         } else {
             self.flag_run += 1;
             let need = if novel { cfg.novel_enter } else { cfg.novel_exit };
-            if self.flag_run >= need {
+            let later = ahead.iter().take_while(|a| a.0 == novel).count();
+            if self.flag_run + later >= need {
                 self.flag_run = 0;
                 novel
             } else {
@@ -206,7 +218,8 @@ impl Smoother {
         } else {
             self.class_run = (class, 1);
         }
-        let class = if class == cur_class || self.class_run.1 >= cfg.min_frames {
+        let later = ahead.iter().take_while(|a| a.1 == class).count();
+        let class = if class == cur_class || self.class_run.1 + later >= cfg.min_frames {
             class
         } else {
             cur_class
@@ -581,6 +594,21 @@ impl Pipeline {
             fused.add(&y, t_in, col);
         }
         let until = until.min(self.stats.frames_in);
+        // Raw decisions of every undecided frame, for smoothing that looks ahead.
+        let smoothing = self.cfg.smoothing != SmoothingConfig::default();
+        let raw: Vec<(bool, usize)> = if smoothing {
+            self.pending
+                .iter()
+                .map(|f| {
+                    let (l, x) = f.peek_mean();
+                    let s = self.novelty.score(&l, &x);
+                    (self.novelty.is_novel(&s), s.class)
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let mut decided = 0usize;
         while self.next_decide < until {
             let idx = self.next_decide;
             let Some(fused) = self.pending.pop_front() else {
@@ -590,9 +618,11 @@ impl Pipeline {
             let (logits, feat) = fused.mean();
             let stamp = self.window[(idx - first) as usize].stamp;
             let s = self.novelty.score(&logits, &feat);
+            decided += 1;
+            let ahead = raw.get(decided..).unwrap_or(&[]);
             let (novel, class) =
                 self.smoother
-                    .step(&self.cfg.smoothing, self.novelty.is_novel(&s), s.class);
+                    .step(&self.cfg.smoothing, self.novelty.is_novel(&s), s.class, ahead);
             let action = if novel {
                 let j = self.clusterer.assign(&feat);
                 FrameAction {
@@ -659,6 +689,11 @@ impl Fused {
             *f += y.feat[c * t + col];
         }
         self.count += 1;
+    }
+
+    /// The mean so far, leaving the sums as they are.
+    fn peek_mean(&self) -> (Vec<f32>, Vec<f32>) {
+        self.clone().mean()
     }
 
     /// The mean (a single inference's column exactly as it came).
