@@ -1,7 +1,9 @@
 # Runtime configuration for the Bimacs layout (26 nodes: 12 body joints + 14 object
 # centres, mm, 15 fps), read by `owas replay`, `owas eval` and `owas node`:
 #   owas replay BAGS... --model MODEL --config config/bimacs.yaml
-# Every key is optional: a missing key takes the value shown here (the built-in default).
+# Every key is optional: a missing key takes its built-in default, which is the value shown
+# here except where a comment says "built-in default" (lookahead and smoothing: this file is
+# the deployment the shipped model was calibrated for).
 # Unknown keys are errors. Times are in nanoseconds, lengths in frames.
 # Any key can be overridden on the command line: --set pipeline.hop=8 --set node.name=owas2
 
@@ -31,8 +33,9 @@ pipeline:
   # means lower latency and more compute (one inference per `hop` frames).
   hop: 10
   # Frames a decision waits for, to see some future context (adds lookahead / fps seconds
-  # of latency). hop + lookahead must not exceed window.
-  lookahead: 0
+  # of latency). hop + lookahead must not exceed window. 15 = 1 s: chosen from the
+  # latency / F1 / h-score table in README.md (built-in default 0).
+  lookahead: 15
   # While a stream is younger than one window: pad (fill the window in front with copies
   # of the first frame, as training pads windows reaching before a take's start), wait (no
   # inference until the window is full; the first full window decides the frames before
@@ -44,10 +47,12 @@ pipeline:
   fusion: mean
   # Causal smoothing of the decisions, in frames; 1 = off. Frames keep the current state
   # until a change has lasted, so smoothing adds no latency, only later switches.
+  # Counted with the later frames already seen within the lookahead, so with enough
+  # lookahead a confirmed change is taken where it starts. (Built-in defaults: 1, 1, 1.)
   smoothing:
-    novel_enter: 1    # frames in a row scored novel before the novelty flag turns on
-    novel_exit: 1     # frames in a row scored known before it turns off
-    min_frames: 1     # frames in a row of a new known class before the label changes
+    novel_enter: 3    # frames in a row scored novel before the novelty flag turns on
+    novel_exit: 8     # frames in a row scored known before it turns off
+    min_frames: 8     # frames in a row of a new known class before the label changes
   # Pairing of skeleton and objects messages into graph frames.
   sync:
     # Largest |skeleton stamp - objects stamp| that still pairs (also used to match ground

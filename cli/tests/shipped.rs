@@ -14,7 +14,19 @@ fn shipped_model_describes_itself_and_is_calibrated() {
     let det = meta
         .novelty
         .expect("the shipped model carries a calibrated novelty threshold");
-    assert!(det.threshold > 0.0 && det.threshold < 1.0);
+    assert!(det.threshold.is_finite());
+    // Feature statistics, a threshold per score and the offline protocol's thresholds,
+    // calibrated under the shipped runtime config's pipeline.
+    assert!(meta.feature_stats.is_some() && !meta.thresholds.is_empty());
+    assert_eq!(meta.offline_thresholds.first().map(|d| d.kind), Some(det.kind));
+    let rc: owas::config::RuntimeConfig =
+        owas::config::load(Some(&root.join("config/bimacs.yaml")), &[]).unwrap();
+    let f = meta.feature_stats.as_ref().unwrap();
+    assert_eq!(
+        (f.window, f.hop, f.lookahead),
+        (rc.pipeline.window, rc.pipeline.hop, rc.pipeline.lookahead)
+    );
+    assert_eq!(rc.model.as_deref(), Some(std::path::Path::new(MODEL)));
     assert!(std::fs::metadata(root.join(MODEL)).unwrap().len() < 10 * 1024 * 1024);
 }
 
@@ -23,7 +35,7 @@ fn readme_replay_command_runs_on_the_sample_bags() {
     let root = common::root();
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
     assert!(
-        readme.contains(&format!("replay bags/bimacs/test --model {MODEL}")),
+        readme.contains("replay bags/bimacs/test --config config/bimacs.yaml"),
         "README's first command changed"
     );
     let out = std::env::temp_dir().join(format!("owas-shipped-{}", std::process::id()));
@@ -32,8 +44,8 @@ fn readme_replay_command_runs_on_the_sample_bags() {
         .args([
             "replay",
             "bags/bimacs/test",
-            "--model",
-            MODEL,
+            "--config",
+            "config/bimacs.yaml",
             "--no-plots",
             "--out",
         ])
