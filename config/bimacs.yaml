@@ -25,6 +25,11 @@ frame_id: camera
 # against).
 engine: fast
 
+# How frames are decided: online (the pipeline below, frame by frame, as the node decides)
+# or offline (each sequence through the model at once, the paper's protocol; replay and
+# eval only, with the model's offline thresholds). `owas eval --protocol` picks it too.
+protocol: online
+
 pipeline:
   # Window T: the model sees the last `window` frames (8 s at 15 fps; the training windows
   # have the same length).

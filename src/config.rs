@@ -658,7 +658,8 @@ mod tests {
     #[test]
     fn shipped_configs_parse_and_state_the_defaults() {
         // Each file promises that a missing key takes the value it shows: apart from the
-        // layout-specific lines, it must equal the built-in defaults.
+        // layout-specific lines and those it marks as differing from the built-in defaults,
+        // it must equal them.
         let b =
             RuntimeConfig::from_yaml(include_str!("../config/bimacs.yaml"), "bimacs.yaml").unwrap();
         assert_eq!(b.layout.as_deref(), Some("bimacs"));
@@ -669,10 +670,17 @@ mod tests {
                 "models/epgcn_bimacs_small.safetensors"
             ))
         );
-        let d = RuntimeConfig {
+        let mut d = RuntimeConfig {
             layout: b.layout.clone(),
             model: b.model.clone(),
             ..RuntimeConfig::default()
+        };
+        // The deployment the shipped model was calibrated for (marked in the file).
+        d.pipeline.lookahead = 15;
+        d.pipeline.smoothing = crate::stream::SmoothingConfig {
+            novel_enter: 3,
+            novel_exit: 8,
+            min_frames: 8,
         };
         assert_eq!(b, d);
         let h = RuntimeConfig::from_yaml(include_str!("../config/h2o.yaml"), "h2o.yaml").unwrap();
