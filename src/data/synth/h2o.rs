@@ -459,17 +459,24 @@ impl<'a> Sim<'a> {
         Ok(())
     }
 
+    /// The centre of the held box's top face when the holding hand is at `work`.
+    fn held_top(&self, work: &HandPose) -> V3 {
+        let (_, p, q) = self
+            .obj
+            .held
+            .unwrap_or((self.dom, V3::zeros(), Q::identity()));
+        let centre = work.wrist + work.rot * p;
+        centre + (work.rot * q) * V3::new(0.0, self.size.y * 0.5, 0.0)
+    }
+
     /// Take out / put in: the other hand reaches into the open top of the held box and
     /// pinches something out of it (or drops it in).
     fn container(&mut self, verb: &str) -> Result<()> {
         let c = self.class(&format!("{verb} {}", self.label))?;
         let n = self.n([2.0, 3.5]);
-        let d = self.dom;
         let o = self.other();
         let work = self.work_pose(60.0, 0.35);
-        let (_, p, q) = self.obj.held.unwrap_or((d, V3::zeros(), Q::identity()));
-        let centre = work.wrist + work.rot * p;
-        let top = centre + (work.rot * q) * V3::new(0.0, self.size.y * 0.5, 0.0);
+        let top = self.held_top(&work);
         let inside = HandPose {
             wrist: top + V3::new(0.0, 40.0, -70.0),
             rot: orient(0.0, 1.1, 0.0),
@@ -527,12 +534,9 @@ impl<'a> Sim<'a> {
     fn empty_into(&mut self) -> Result<()> {
         let c = self.class(&format!("put in {}", self.label))?;
         let n = self.n([2.5, 4.0]);
-        let d = self.dom;
         let o = self.other();
         let work = self.work_pose(60.0, 0.35);
-        let (_, p, q) = self.obj.held.unwrap_or((d, V3::zeros(), Q::identity()));
-        let centre = work.wrist + work.rot * p;
-        let top = centre + (work.rot * q) * V3::new(0.0, self.size.y * 0.5, 0.0);
+        let top = self.held_top(&work);
         let over = HandPose {
             wrist: top + V3::new(self.side(o) * 30.0, 70.0, -60.0),
             rot: orient(0.0, 1.0, self.side(o) * 0.6),
