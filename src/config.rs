@@ -329,16 +329,14 @@ impl RuntimeConfig {
                 .score
                 .or(meta.novelty.as_ref().map(|d| d.kind))
                 .unwrap_or_default();
-            return meta
-                .detector_under(kind, Protocol::Offline)
-                .ok_or_else(|| {
-                    Error::Config(format!(
-                        "{} has no offline-protocol threshold for {} (calibrate it again with \
+            return meta.detector_under(kind, Protocol::Offline).ok_or_else(|| {
+                Error::Config(format!(
+                    "{} has no offline-protocol threshold for {} (calibrate it again with \
                          `owas calibrate`, or set novelty.threshold)",
-                        model_path.display(),
-                        kind.name()
-                    ))
-                });
+                    model_path.display(),
+                    kind.name()
+                ))
+            });
         }
         match (self.novelty.threshold, &meta.novelty) {
             (Some(threshold), cal) => {

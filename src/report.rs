@@ -456,7 +456,11 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
             } else {
                 &report.protocols[..]
             };
-            let _ = writeln!(s, "| protocol | {} | ACC_OOD e2e | h e2e |", cols.join(" | "));
+            let _ = writeln!(
+                s,
+                "| protocol | {} | ACC_OOD e2e | h e2e |",
+                cols.join(" | ")
+            );
             let _ = writeln!(s, "|{}", " --- |".repeat(cols.len() + 3));
             for pm in rows {
                 if let Some(m) = &pm.metrics {

@@ -592,7 +592,11 @@ fn a_young_stream_is_padded_in_front_with_its_first_frame() {
     let (out, _) = decide_frames(&mut p, &xs);
     assert_eq!(out.len(), 10);
     for d in &out {
-        assert_eq!(d.feat[0], xs[d.index as usize], "column of frame {}", d.index);
+        assert_eq!(
+            d.feat[0], xs[d.index as usize],
+            "column of frame {}",
+            d.index
+        );
     }
     let calls = calls.lock().unwrap();
     // Every inference sees the whole window.
@@ -665,9 +669,7 @@ fn fusion_averages_every_window_that_covered_a_frame_before_its_decision() {
                 .filter(|&c| n_of(c) > i && n_of(c) <= i + window)
                 .collect();
             let want = match fusion {
-                Fusion::Mean => {
-                    covering.iter().sum::<usize>() as f32 / covering.len() as f32
-                }
+                Fusion::Mean => covering.iter().sum::<usize>() as f32 / covering.len() as f32,
                 Fusion::Last => deciding as f32,
             };
             assert!(
@@ -773,7 +775,13 @@ fn smoothing_holds_off_short_novel_bursts_and_label_flickers() {
     let (out, _) = decide_frames(&mut p, &xs);
     let ahead: Vec<i32> = out
         .iter()
-        .map(|d| if d.action.novel { -1 } else { d.action.label_id })
+        .map(|d| {
+            if d.action.novel {
+                -1
+            } else {
+                d.action.label_id
+            }
+        })
         .collect();
     assert_eq!(
         ahead,

@@ -320,7 +320,10 @@ fn eval_reports_the_online_and_the_offline_protocol() {
     let names: Vec<&str> = both.protocols.iter().map(|p| p.protocol.name()).collect();
     assert_eq!(names, ["online", "offline"]);
     let (on, off) = (&both.protocols[0], &both.protocols[1]);
-    assert_eq!(on.metrics, both.metrics, "the report is the online protocol's");
+    assert_eq!(
+        on.metrics, both.metrics,
+        "the report is the online protocol's"
+    );
     assert_eq!(on.pipeline.window, 32);
     assert_eq!(off.pipeline.window, owas::stream::OFFLINE_WINDOW);
     assert_eq!(off.detector.threshold, 2e-6, "the offline threshold");
@@ -330,9 +333,15 @@ fn eval_reports_the_online_and_the_offline_protocol() {
         (moff.frames, moff.novel_frames),
         "the same frames"
     );
-    assert!(stdout.contains(&format!("| offline | {} |", moff.table_row())), "{stdout}");
+    assert!(
+        stdout.contains(&format!("| offline | {} |", moff.table_row())),
+        "{stdout}"
+    );
     let md = std::fs::read_to_string(dir.join("both/report.md")).unwrap();
-    assert!(md.contains("| online |") && md.contains("| offline |"), "{md}");
+    assert!(
+        md.contains("| online |") && md.contains("| offline |"),
+        "{md}"
+    );
 
     // The offline protocol alone gives the same offline row.
     let (alone, _) = run(&dir.join("offline"), "offline");

@@ -18,7 +18,10 @@ fn shipped_model_describes_itself_and_is_calibrated() {
     // Feature statistics, a threshold per score and the offline protocol's thresholds,
     // calibrated under the shipped runtime config's pipeline.
     assert!(meta.feature_stats.is_some() && !meta.thresholds.is_empty());
-    assert_eq!(meta.offline_thresholds.first().map(|d| d.kind), Some(det.kind));
+    assert_eq!(
+        meta.offline_thresholds.first().map(|d| d.kind),
+        Some(det.kind)
+    );
     let rc: owas::config::RuntimeConfig =
         owas::config::load(Some(&root.join("config/bimacs.yaml")), &[]).unwrap();
     let f = meta.feature_stats.as_ref().unwrap();

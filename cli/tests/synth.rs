@@ -8,8 +8,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use owas::config::{load, load_str};
-use owas::data::{baseline, separation};
 use owas::data::synth::{self, Hand, SynthConfig};
+use owas::data::{baseline, separation};
 use owas::data::{Split, Take};
 use owas::stream::{assemble_take, SyncConfig};
 use owas::Layout;
@@ -630,7 +630,13 @@ fn every_bimacs_novel_class_is_its_own_motion_but_not_trivially_told_apart() {
     // (hold, pour), 3 subjects, 2 recordings each.
     let mut c = only(
         &cfg("bimacs"),
-        &["pouring", "hard_drive", "free_hard_drive", "wiping", "cereals"],
+        &[
+            "pouring",
+            "hard_drive",
+            "free_hard_drive",
+            "wiping",
+            "cereals",
+        ],
     );
     c.subjects = 3;
     c.takes_per_task = 2;

@@ -5,8 +5,8 @@
 //! through `stream`, so there is exactly one path from messages to model input.
 
 pub mod baseline;
-pub mod separation;
 pub mod import;
+pub mod separation;
 pub mod synth;
 
 pub use crate::take::{Split, Take};

@@ -277,7 +277,14 @@ fn dominant_freq(vel: &[P3], fps: f64) -> f64 {
 }
 
 /// Statistics of frames `a..b` for one limb, given the object tracks.
-fn limb_features(fr: &Frames<'_>, limb: &Limb, objects: &[Vec<usize>], a: usize, b: usize, fps: f64) -> Vec<f64> {
+fn limb_features(
+    fr: &Frames<'_>,
+    limb: &Limb,
+    objects: &[Vec<usize>],
+    a: usize,
+    b: usize,
+    fps: f64,
+) -> Vec<f64> {
     let wrist = |t: usize| fr.at(t, limb.wrist);
     let rel = |t: usize| -> Option<P3> {
         let w = wrist(t)?;
@@ -512,7 +519,8 @@ pub fn pairwise(windows: &[Window], n: usize, k: usize) -> (f64, f64, f64) {
     for r in recs {
         let train: Vec<&Window> = pair.iter().copied().filter(|w| w.recording != r).collect();
         let (mu, sd) = standardiser(&train, dim);
-        let split = |c: usize| -> Vec<&Window> { train.iter().copied().filter(|w| w.class == c).collect() };
+        let split =
+            |c: usize| -> Vec<&Window> { train.iter().copied().filter(|w| w.class == c).collect() };
         let (Some(cn), Some(ck)) = (centroid(&split(n), &mu, &sd), centroid(&split(k), &mu, &sd))
         else {
             // One class has no training windows without this recording: its windows count
@@ -530,7 +538,13 @@ pub fn pairwise(windows: &[Window], n: usize, k: usize) -> (f64, f64, f64) {
             hits[slot].0 += (says_n == (w.class == n)) as usize;
         }
     }
-    let rate = |h: (usize, usize)| if h.1 == 0 { 0.0 } else { h.0 as f64 / h.1 as f64 };
+    let rate = |h: (usize, usize)| {
+        if h.1 == 0 {
+            0.0
+        } else {
+            h.0 as f64 / h.1 as f64
+        }
+    };
     let (rn, rk) = (rate(hits[0]), rate(hits[1]));
     (0.5 * (rn + rk), rn, rk)
 }

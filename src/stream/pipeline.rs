@@ -204,7 +204,11 @@ impl Smoother {
             cur_novel
         } else {
             self.flag_run += 1;
-            let need = if novel { cfg.novel_enter } else { cfg.novel_exit };
+            let need = if novel {
+                cfg.novel_enter
+            } else {
+                cfg.novel_exit
+            };
             let later = ahead.iter().take_while(|a| a.0 == novel).count();
             if self.flag_run + later >= need {
                 self.flag_run = 0;
@@ -529,8 +533,7 @@ impl Pipeline {
         self.window.push_back(frame);
         self.stats.frames_in += 1;
         self.since_inference += 1;
-        let waiting =
-            self.cfg.start == StartPolicy::Wait && self.window.len() < self.cfg.window;
+        let waiting = self.cfg.start == StartPolicy::Wait && self.window.len() < self.cfg.window;
         if self.since_inference >= self.cfg.hop && !waiting {
             let until = self
                 .stats
@@ -620,9 +623,12 @@ impl Pipeline {
             let s = self.novelty.score(&logits, &feat);
             decided += 1;
             let ahead = raw.get(decided..).unwrap_or(&[]);
-            let (novel, class) =
-                self.smoother
-                    .step(&self.cfg.smoothing, self.novelty.is_novel(&s), s.class, ahead);
+            let (novel, class) = self.smoother.step(
+                &self.cfg.smoothing,
+                self.novelty.is_novel(&s),
+                s.class,
+                ahead,
+            );
             let action = if novel {
                 let j = self.clusterer.assign(&feat);
                 FrameAction {

@@ -565,7 +565,10 @@ mod tests {
         let mut novel = seq.clone();
         novel.labels[2] = NOVEL;
         let (w, dropped) = cut_windows(std::slice::from_ref(&novel), 6, 4, 3);
-        assert_eq!(dropped, 3, "the window at 0 and the start windows with 3 and 5 frames");
+        assert_eq!(
+            dropped, 3,
+            "the window at 0 and the start windows with 3 and 5 frames"
+        );
         assert_eq!(w.len(), 2);
     }
 }

@@ -517,7 +517,11 @@ impl<'a> Track<'a> {
             let w = 2.0 * std::f64::consts::PI;
             let base = from + (work - from) * min_jerk(t / 0.25);
             let down = V3::new(0.0, -sink * min_jerk((t - 0.2) / 0.8), 0.0);
-            let tremor = V3::new(ta * (w * tf * s).sin(), 0.6 * ta * (1.3 * w * tf * s).sin(), 0.0);
+            let tremor = V3::new(
+                ta * (w * tf * s).sin(),
+                0.6 * ta * (1.3 * w * tf * s).sin(),
+                0.0,
+            );
             wrists.push(base + down + tremor);
             twists.push(a * envelope(t, 0.2) * (w * f * s).sin());
         }
