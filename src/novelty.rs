@@ -303,6 +303,11 @@ impl Novelty {
         &self.detector
     }
 
+    /// Changes the threshold (a live parameter of the node); the score kind stays.
+    pub fn set_threshold(&mut self, threshold: f32) {
+        self.detector.threshold = threshold;
+    }
+
     /// The feature statistics, when the model has them.
     pub fn stats(&self) -> Option<&FeatureStats> {
         self.stats.as_deref()

@@ -569,6 +569,11 @@ impl StreamingClusterer {
         }
     }
 
+    /// The settings it runs with.
+    pub fn config(&self) -> &ClusterConfig {
+        &self.cfg
+    }
+
     /// Number of pseudo-classes.
     pub fn m(&self) -> usize {
         self.cfg.m

@@ -171,6 +171,11 @@ impl Peer {
                 && p.actions.get_publisher_count(&p.node) > 0
         });
         assert!(matched, "peer did not match the node");
+        // The counts above are the writers' side of discovery. A reader drops samples from a
+        // writer it has not matched yet and gets them again only on the writer's next
+        // heartbeat, a round later than their neighbours: in a test that publishes a burst,
+        // that reorders the topics. Give the node's readers time to match the peer's writers.
+        std::thread::sleep(Duration::from_millis(500));
         p
     }
 

@@ -3,6 +3,7 @@
 
 mod bench;
 mod cmd;
+mod logging;
 mod plot;
 mod progress;
 
@@ -34,13 +35,7 @@ fn tune_allocator(cmd: &cmd::Command) {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("OWAS_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    logging::init();
     let cli = cmd::Cli::parse();
     tune_allocator(&cli.command);
     match cmd::run(cli) {

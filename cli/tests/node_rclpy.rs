@@ -330,3 +330,256 @@ fn rclpy_publisher_to_node_matches_replay() {
     assert!(log.contains("owas node stopped"), "{log}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// rclpy's parameter client (what `ros2 param list/get/describe/set` use) against the node:
+/// every key is listed with its type and description, values given with `--ros-args -p` and
+/// `--params-file` are in effect, a live set changes the decisions of the frames that follow,
+/// and sets that cannot apply are refused with a reason and counted in `/diagnostics`.
+#[test]
+fn rclpy_parameter_client_lists_gets_and_sets() {
+    let Some(venv) = dds_allowed() else { return };
+    let domain: u16 = std::env::var("ROS_DOMAIN_ID")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&d| d != 0)
+        .unwrap_or(77);
+    let dir = common::tempdir("node-rclpy-params");
+    let model = common::tiny_model(&dir.join("model.safetensors"), "bimacs", None);
+    let bag_path = synth_bag(&dir, 60);
+    // Threshold 2: the max-softmax score never exceeds 1, so without the live set below no
+    // frame would be novel.
+    let cfg = write_config(&dir, 2.0, domain);
+    let params_file = dir.join("params.yaml");
+    std::fs::write(
+        &params_file,
+        "/**:\n  ros__parameters:\n    node:\n      stream_gap_s: 1.5\n\
+         /owas_test:\n  ros__parameters:\n    pipeline:\n      smoothing:\n        novel_exit: 3\n",
+    )
+    .unwrap();
+
+    // The node's own log lines arrive on /rosout too.
+    let _rosout = echo(
+        &venv,
+        &dir,
+        "/rosout",
+        "rcl_interfaces/msg/Log",
+        &["--quiet"],
+        domain,
+    );
+    let node_log = std::fs::File::create(dir.join("node.log")).unwrap();
+    let mut node = Kill(
+        common::owas()
+            .args(["node", "--config"])
+            .arg(&cfg)
+            .arg("--model")
+            .arg(&model)
+            .args(["--ros-args", "-p", "pipeline.smoothing.min_frames:=2"])
+            .arg("--params-file")
+            .arg(&params_file)
+            // The default filter: owas at info, its dependencies at warn.
+            .env_remove("OWAS_LOG")
+            .stderr(node_log)
+            .spawn()
+            .unwrap(),
+    );
+    let node_log_text = || std::fs::read_to_string(dir.join("node.log")).unwrap_or_default();
+    let out = Command::new(venv.join("bin/python"))
+        .arg(common::root().join("tests/ros/params.py"))
+        .arg("/owas_test")
+        .args(["--timeout", "40"])
+        .args(["--set", "novelty.threshold=-1.0"])
+        .args(["--set", "pipeline.window=60"])
+        .args(["--set", "pipeline.smoothing.novel_enter=0"])
+        .args(["--set", "node.backpressure.policy=drop_oldest"])
+        .args(["--set", "use_sim_time=true"])
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "parameter client failed: {}\nnode log:\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        node_log_text()
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let names: Vec<&str> = r["names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_str().unwrap())
+        .collect();
+    for n in [
+        "pipeline.window",
+        "pipeline.smoothing.min_frames",
+        "novelty.threshold",
+        "novelty.score",
+        "cluster.m",
+        "node.backpressure.policy",
+        "node.topics.actions",
+        "use_sim_time",
+    ] {
+        assert!(names.contains(&n), "{n} not listed: {names:?}");
+    }
+    let v = &r["values"];
+    assert_eq!(v["pipeline.window"], 32);
+    assert_eq!(v["pipeline.smoothing.min_frames"], 2, "-p not applied");
+    assert_eq!(
+        v["pipeline.smoothing.novel_exit"], 3,
+        "--params-file not applied"
+    );
+    assert_eq!(v["node.stream_gap_s"], 1.5, "--params-file /** not applied");
+    assert_eq!(v["novelty.threshold"], 2.0);
+    assert_eq!(v["node.name"], "owas_test");
+    let d = &r["descriptors"];
+    assert_eq!(d["pipeline.window"]["read_only"], true);
+    assert_eq!(d["pipeline.window"]["type"], 2);
+    assert_eq!(d["novelty.threshold"]["read_only"], false);
+    assert_eq!(d["novelty.threshold"]["type"], 3);
+    for n in &names {
+        let text = d[n]["description"].as_str().unwrap();
+        assert!(
+            !text.is_empty() && !text.contains("not implemented"),
+            "{n}: {text}"
+        );
+    }
+    let sets = r["sets"].as_array().unwrap();
+    let ok: Vec<bool> = sets
+        .iter()
+        .map(|s| s["successful"].as_bool().unwrap())
+        .collect();
+    assert_eq!(ok, [true, false, false, true, true], "{sets:?}");
+    assert!(
+        sets[1]["reason"].as_str().unwrap().contains("restart"),
+        "{sets:?}"
+    );
+    assert!(
+        sets[2]["reason"].as_str().unwrap().contains(">= 1"),
+        "{sets:?}"
+    );
+    let after = &r["after"];
+    assert_eq!(after["novelty.threshold"], -1.0);
+    assert_eq!(after["pipeline.window"], 32);
+    assert_eq!(after["pipeline.smoothing.novel_enter"], 1);
+    assert_eq!(after["node.backpressure.policy"], "drop_oldest");
+    assert_eq!(after["use_sim_time"], true);
+
+    // Under use_sim_time the node's own messages carry /clock's time.
+    let _clock = Kill(
+        Command::new(venv.join("bin/python"))
+            .arg(common::root().join("tests/ros/clock.py"))
+            .args(["4242", "--for", "60"])
+            .env("ROS_DOMAIN_ID", domain.to_string())
+            .spawn()
+            .unwrap(),
+    );
+
+    // The live threshold decides the frames published from now on: every one is novel.
+    let n = "60";
+    let mut actions = echo(
+        &venv,
+        &dir,
+        "/owas/actions",
+        "owas_msgs/msg/ActionSegmentation",
+        &["--frames", n],
+        domain,
+    );
+    let _diagnostics = echo(
+        &venv,
+        &dir,
+        "/diagnostics",
+        "diagnostic_msgs/msg/DiagnosticArray",
+        &["--quiet"],
+        domain,
+    );
+    let st = Command::new(venv.join("bin/python"))
+        .arg(common::root().join("tests/ros/publish_bag.py"))
+        .arg(&bag_path)
+        .args(["--fps", "60", "--wait", "30"])
+        .args([
+            "--wait-topic",
+            "/owas/actions",
+            "--wait-topic",
+            "/diagnostics",
+        ])
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .status()
+        .unwrap();
+    assert!(st.success(), "publisher failed");
+    let st =
+        wait_exit(&mut actions, Duration::from_secs(60)).expect("echo of /owas/actions timed out");
+    assert!(
+        st.success(),
+        "echo did not get all frames:\n{}",
+        node_log_text()
+    );
+    std::thread::sleep(Duration::from_millis(800));
+    assert!(Command::new("kill")
+        .args(["-TERM", &node.0.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let st = wait_exit(&mut node, Duration::from_secs(20)).expect("node did not stop on SIGTERM");
+    assert!(
+        st.success(),
+        "node exit status {st:?}:\n{}",
+        node_log_text()
+    );
+    std::thread::sleep(Duration::from_millis(500));
+
+    let frames: Vec<FrameAction> = jsonl(&dir.join("owas_actions.jsonl"))
+        .iter()
+        .flat_map(|m| {
+            m["frames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(frame_of)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(frames.len(), 60);
+    assert!(
+        frames.iter().all(|f| f.novel),
+        "the live threshold was not applied"
+    );
+    let diags = jsonl(&dir.join("diagnostics.jsonl"));
+    let last = diags.last().expect("no diagnostics received");
+    let kv = |k: &str| {
+        last["status"][0]["values"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["key"] == k)
+            .map(|x| x["value"].as_str().unwrap().to_string())
+    };
+    assert_eq!(kv("parameter_sets_refused").as_deref(), Some("2"));
+    assert_eq!(kv("parameter_sets_applied").as_deref(), Some("3"));
+    assert_eq!(
+        last["header"]["stamp"]["sec"], 4242,
+        "diagnostics not on /clock"
+    );
+    let log = node_log_text();
+    assert!(log.contains("parameter set refused"), "{log}");
+    assert!(
+        !log.contains("\u{1b}["),
+        "colour codes in a log that is not a terminal"
+    );
+    assert!(
+        log.contains("owas node running") && log.contains("owas node stopped"),
+        "{log}"
+    );
+    for noise in ["ros2_client", "Message size", "[rosout]"] {
+        assert!(!log.contains(noise), "`{noise}` in the default log:\n{log}");
+    }
+    let rosout = jsonl(&dir.join("rosout.jsonl"));
+    let refused: Vec<&serde_json::Value> = rosout
+        .iter()
+        .filter(|m| m["name"] == "owas_test" && m["level"] == 30)
+        .filter(|m| m["msg"].as_str().unwrap().contains("parameter set refused"))
+        .collect();
+    assert_eq!(refused.len(), 2, "/rosout: {rosout:?}");
+    assert!(rosout
+        .iter()
+        .any(|m| m["level"] == 20 && m["msg"].as_str().unwrap().contains("parameter set")));
+    let _ = std::fs::remove_dir_all(&dir);
+}

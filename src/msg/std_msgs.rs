@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::msg::{Header, Point, RosMessage};
+use crate::msg::{Header, Point, RosMessage, Time};
 
 /// `builtin_interfaces/Duration`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -155,6 +155,13 @@ impl DiagnosticStatus {
     pub const STALE: u8 = 3;
 }
 
+/// `rosgraph_msgs/Clock`: the simulated time `ros2 bag play --clock` publishes on `/clock`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Clock {
+    /// The current simulated time.
+    pub clock: Time,
+}
+
 /// `diagnostic_msgs/DiagnosticArray`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct DiagnosticArray {
@@ -191,6 +198,7 @@ fn definition(type_name: &str) -> Option<&'static str> {
             "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\n",
             "byte level\nstring name\nstring message\nstring hardware_id\nKeyValue[] values\n",
         ),
+        "rosgraph_msgs/msg/Clock" => "builtin_interfaces/Time clock\n",
         "diagnostic_msgs/msg/DiagnosticArray" => {
             "std_msgs/Header header\nDiagnosticStatus[] status\n"
         }
@@ -228,6 +236,7 @@ std_message! {
     KeyValue => "diagnostic_msgs/msg/KeyValue",
     DiagnosticStatus => "diagnostic_msgs/msg/DiagnosticStatus",
     DiagnosticArray => "diagnostic_msgs/msg/DiagnosticArray",
+    Clock => "rosgraph_msgs/msg/Clock",
 }
 
 #[cfg(test)]

@@ -93,6 +93,16 @@ impl NodeCore {
         self.session.pipeline()
     }
 
+    /// The pipeline, to change its live settings (threshold, smoothing).
+    pub fn pipeline_mut(&mut self) -> &mut Pipeline {
+        self.session.pipeline_mut()
+    }
+
+    /// Changes how long a stream may go without input before it is ended.
+    pub fn set_stream_gap_s(&mut self, s: f64) {
+        self.cfg.stream_gap_s = s;
+    }
+
     /// The node's own counters.
     pub fn stats(&self) -> NodeStats {
         self.session.stats()

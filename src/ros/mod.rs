@@ -14,10 +14,13 @@
 //! Every DDS participant is built for an explicit domain ([`domain_id`]): ros2-client's
 //! `Context::new` would ignore `ROS_DOMAIN_ID`.
 
+pub mod args;
 pub mod core;
 pub mod node;
+pub mod params;
 pub mod publish;
 pub mod queue;
+pub mod rosout;
 pub use crate::msg::std_msgs;
 
 use std::collections::BTreeMap;
@@ -181,6 +184,8 @@ pub struct NodeConfig {
     pub diagnostics_period_s: f64,
     /// Markers.
     pub markers: MarkersConfig,
+    /// Stamp the node's own messages with `/clock` (ROS's `use_sim_time` parameter).
+    pub use_sim_time: bool,
 }
 
 impl Default for NodeConfig {
@@ -199,6 +204,7 @@ impl Default for NodeConfig {
             stamp_reset_s: 2.0,
             diagnostics_period_s: 1.0,
             markers: MarkersConfig::default(),
+            use_sim_time: false,
         }
     }
 }
@@ -330,15 +336,15 @@ pub fn context(domain: u16) -> Result<Context> {
         .map_err(|e| Error::ros(format!("ROS 2 context on domain {domain}"), e))
 }
 
-/// A node named `name` in `namespace` (no rosout, no parameter services: the node is
-/// configured by its YAML file).
+/// A node named `name` in `namespace`, with a `/rosout` publisher ([`rosout`]) and without
+/// ros2-client's parameter services (the owas node serves its own, see [`params`]).
 pub fn new_node(ctx: &Context, namespace: &str, name: &str) -> Result<Node> {
     let nn = NodeName::new(namespace, name)
         .map_err(|e| Error::Config(format!("bad node name `{namespace}` `{name}`: {e:?}")))?;
     ctx.new_node(
         nn,
         NodeOptions::new()
-            .enable_rosout(false)
+            .enable_rosout(true)
             .start_parameter_services(false),
     )
     .map_err(|e| Error::ros(format!("creating node {name}"), e))

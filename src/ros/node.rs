@@ -17,7 +17,9 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use ros2_client::{Publisher, Subscription};
+use ros2_client::parameters::ParameterValue;
+use ros2_client::rcl_interfaces as rcl;
+use ros2_client::{Name, Node, Publisher, Server, ServiceMapping, ServiceTypeName, Subscription};
 use rustdds::mio1::{Events, Interest, Poll, Token};
 use serde::{Deserialize, Serialize};
 
@@ -27,9 +29,10 @@ use crate::msg::{ActionSegment, ActionSegmentation, Objects, RosMessage, Skeleto
 use crate::stream::{LogOrder, Pipeline, PipelineStats, RejectCounts};
 
 use super::core::{wall_time, NodeCore, NodeStats, Outputs};
+use super::params::{parameter_event, LiveSettings, ParamStats, Params};
 use super::queue::{Input, InputQueue, QueueStats};
 use super::{new_node, publisher, spawn_spinner, subscription, NodeConfig};
-use crate::msg::std_msgs::{DiagnosticArray, MarkerArray};
+use crate::msg::std_msgs::{Clock, DiagnosticArray, KeyValue, MarkerArray};
 
 /// Everything the node counted, returned when it stops.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -46,6 +49,9 @@ pub struct NodeReport {
     pub publish_errors: u64,
     /// Inference step time over the recent steps, p50 and p99, ms.
     pub inference_ms: Option<(f64, f64)>,
+    /// Parameter service requests, sets applied and refused.
+    #[serde(default)]
+    pub parameters: ParamStats,
 }
 
 /// A node running on its own thread (for tests, the replay and the benchmark).
@@ -142,6 +148,213 @@ impl Outs {
 
 const SKELETON: Token = Token(1);
 const OBJECTS: Token = Token(2);
+const CLOCK: Token = Token(3);
+const PARAMS: Token = Token(4);
+
+type Srv<Req, Resp> = Server<Req, Resp>;
+
+/// The six `rcl_interfaces` parameter services (see [`super::params`] for why the node
+/// serves them itself).
+struct ParamServices {
+    get: Srv<rcl::GetParametersRequest, rcl::GetParametersResponse>,
+    get_types: Srv<rcl::GetParameterTypesRequest, rcl::GetParameterTypesResponse>,
+    set: Srv<rcl::SetParametersRequest, rcl::SetParametersResponse>,
+    set_atomically: Srv<rcl::SetParametersRequest, rcl::SetParametersAtomicallyResponse>,
+    list: Srv<rcl::ListParametersRequest, rcl::ListParametersResponse>,
+    describe: Srv<rcl::DescribeParametersRequest, rcl::DescribeParametersResponse>,
+    events: Publisher<ros2_client::parameters::raw::ParameterEvent>,
+}
+
+impl ParamServices {
+    fn new(node: &mut Node, ctx: &ros2_client::Context) -> Result<Self> {
+        let fqn = node.fully_qualified_name();
+        // rclcpp's service QoS: reliable, volatile, keep last 10.
+        let qos = super::QosConfig::reliable().profile();
+        macro_rules! server {
+            ($srv:literal, $ty:literal) => {{
+                let name = Name::new(&fqn, $srv)
+                    .map_err(|e| Error::Ros(format!("service name {fqn}/{}: {e:?}", $srv)))?;
+                node.create_server(
+                    ServiceMapping::Enhanced,
+                    &name,
+                    &ServiceTypeName::new("rcl_interfaces", $ty),
+                    qos.clone(),
+                    qos.clone(),
+                )
+                .map_err(|e| Error::ros(format!("parameter service {fqn}/{}", $srv), e))?
+            }};
+        }
+        Ok(ParamServices {
+            get: server!("get_parameters", "GetParameters"),
+            get_types: server!("get_parameter_types", "GetParameterTypes"),
+            set: server!("set_parameters", "SetParameters"),
+            set_atomically: server!("set_parameters_atomically", "SetParametersAtomically"),
+            list: server!("list_parameters", "ListParameters"),
+            describe: server!("describe_parameters", "DescribeParameters"),
+            events: node
+                .create_publisher(&ctx.get_parameter_events_topic(), None)
+                .map_err(|e| Error::ros("publisher on /parameter_events", e))?,
+        })
+    }
+
+    fn register(&mut self, poll: &Poll) -> Result<()> {
+        let r = poll.registry();
+        let reg = |e: std::io::Error| Error::ros("registering a parameter service", e);
+        r.register(&mut self.get, PARAMS, Interest::READABLE)
+            .map_err(reg)?;
+        r.register(&mut self.get_types, PARAMS, Interest::READABLE)
+            .map_err(reg)?;
+        r.register(&mut self.set, PARAMS, Interest::READABLE)
+            .map_err(reg)?;
+        r.register(&mut self.set_atomically, PARAMS, Interest::READABLE)
+            .map_err(reg)?;
+        r.register(&mut self.list, PARAMS, Interest::READABLE)
+            .map_err(reg)?;
+        r.register(&mut self.describe, PARAMS, Interest::READABLE)
+            .map_err(reg)?;
+        Ok(())
+    }
+
+    /// Answers every pending request; returns the live settings when a set changed them.
+    fn serve(&self, params: &mut Params, fqn: &str) -> Option<LiveSettings> {
+        let mut changed: Vec<(String, ParameterValue)> = Vec::new();
+        macro_rules! each {
+            ($srv:expr, |$req:ident| $answer:expr) => {
+                loop {
+                    match $srv.receive_request() {
+                        Ok(Some((id, $req))) => {
+                            params.count_request();
+                            let resp = $answer;
+                            if let Err(e) = $srv.send_response(id, resp) {
+                                tracing::warn!("parameter service response failed: {e:?}");
+                            }
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            tracing::warn!("parameter service request unreadable: {e:?}");
+                            break;
+                        }
+                    }
+                }
+            };
+        }
+        each!(self.list, |req| rcl::ListParametersResponse {
+            result: params.list(&req.prefixes, req.depth),
+        });
+        each!(self.get, |req| rcl::GetParametersResponse {
+            values: req
+                .names
+                .iter()
+                .map(|n| params
+                    .get(n)
+                    .cloned()
+                    .unwrap_or(ParameterValue::NotSet)
+                    .into())
+                .collect(),
+        });
+        each!(self.get_types, |req| rcl::GetParameterTypesResponse {
+            values: req
+                .names
+                .iter()
+                .map(|n| {
+                    params
+                        .get(n)
+                        .map_or(0, ParameterValue::to_parameter_type_raw)
+                })
+                .collect(),
+        });
+        each!(self.describe, |req| rcl::DescribeParametersResponse {
+            values: req.names.iter().map(|n| params.describe(n)).collect(),
+        });
+        each!(self.set, |req| rcl::SetParametersResponse {
+            results: req
+                .parameter
+                .into_iter()
+                .map(|p| {
+                    let name = p.name.clone();
+                    match params.set(&p.name, p.value.into()) {
+                        Ok(v) => {
+                            changed.push((name, v));
+                            ok_result()
+                        }
+                        Err(why) => refused(why),
+                    }
+                })
+                .collect(),
+        });
+        each!(self.set_atomically, |req| {
+            let list = req
+                .parameter
+                .into_iter()
+                .map(|p| (p.name, ParameterValue::from(p.value)))
+                .collect();
+            rcl::SetParametersAtomicallyResponse {
+                result: match params.set_atomically(list) {
+                    Ok(v) => {
+                        changed.extend(v);
+                        ok_result()
+                    }
+                    Err(why) => refused(why),
+                },
+            }
+        });
+        if changed.is_empty() {
+            return None;
+        }
+        for (name, value) in &changed {
+            tracing::info!(parameter = %name, value = ?value, "parameter set");
+        }
+        let event = parameter_event(fqn, wall_time(), changed);
+        if let Err(e) = self.events.publish(event) {
+            tracing::warn!("publishing the parameter event failed: {e:?}");
+        }
+        Some(params.live())
+    }
+}
+
+fn ok_result() -> ros2_client::parameters::raw::SetParametersResult {
+    ros2_client::parameters::raw::SetParametersResult {
+        successful: true,
+        reason: String::new(),
+    }
+}
+
+fn refused(reason: String) -> ros2_client::parameters::raw::SetParametersResult {
+    ros2_client::parameters::raw::SetParametersResult {
+        successful: false,
+        reason,
+    }
+}
+
+/// The `/clock` subscription, registered with `poll`; `None` (logged) if it cannot be made.
+fn clock_subscription(node: &mut Node, poll: &Poll) -> Option<Subscription<Clock>> {
+    let made = subscription::<Clock>(node, "/clock", &super::QosConfig::sensor_data()).and_then(
+        |mut s| {
+            poll.registry()
+                .register(&mut s, CLOCK, Interest::READABLE)
+                .map_err(|e| Error::ros("registering the /clock subscription", e))?;
+            Ok(s)
+        },
+    );
+    match made {
+        Ok(s) => Some(s),
+        Err(e) => {
+            tracing::warn!("no /clock subscription, diagnostics stay on the wall clock: {e}");
+            None
+        }
+    }
+}
+
+/// The latest `/clock` time in ns, or -1 before any.
+#[derive(Debug, Default)]
+struct SimClock(std::sync::atomic::AtomicI64);
+
+impl SimClock {
+    fn now(&self) -> Option<i64> {
+        let ns = self.0.load(Ordering::Relaxed);
+        (ns >= 0).then_some(ns)
+    }
+}
 
 /// Runs the node until `stop` is set; `ready` is told once the topics exist.
 ///
@@ -157,8 +370,16 @@ pub fn run_node(
     let domain = cfg.domain()?;
     let ctx = super::context(domain)?;
     let mut node = new_node(&ctx, &cfg.namespace, &cfg.name)?;
-    let _spinner = spawn_spinner(&mut node)?;
-
+    let spinner = spawn_spinner(&mut node)?;
+    let fqn = node.fully_qualified_name();
+    let _rosout = super::rosout::Installed::new(node.logging_handle());
+    let mut params = Params::new(cfg, &pipeline)?;
+    let mut services = ParamServices::new(&mut node, &ctx)?;
+    let sim_clock = Arc::new(SimClock(std::sync::atomic::AtomicI64::new(-1)));
+    // ros2-client's spinner declares /clock with another type (builtin_interfaces/Time), so
+    // our rosgraph_msgs/Clock reader makes rustdds log an inconsistent topic: it is created
+    // only once use_sim_time is on.
+    let mut clock_sub: Option<Subscription<Clock>> = None;
     let t = &cfg.topics;
     let mut skel_sub: Subscription<Skeleton> =
         subscription(&mut node, &cfg.resolve(&t.skeleton), &cfg.input_qos)?;
@@ -187,6 +408,10 @@ pub fn run_node(
     poll.registry()
         .register(&mut obj_sub, OBJECTS, Interest::READABLE)
         .map_err(|e| Error::ros("registering the objects subscription", e))?;
+    services.register(&poll)?;
+    if params.live().use_sim_time {
+        clock_sub = clock_subscription(&mut node, &poll);
+    }
 
     let bp = cfg.backpressure;
     let queue = Arc::new(InputQueue::new(
@@ -196,13 +421,20 @@ pub fn run_node(
         pipeline.config().hop,
     ));
     let core = NodeCore::new(cfg, layout, pipeline);
+    let (live_tx, live_rx) = std::sync::mpsc::channel::<LiveSettings>();
+    let param_stats = Arc::new(std::sync::Mutex::new(ParamStats::default()));
     let worker = {
         let queue = queue.clone();
-        let cfg = cfg.clone();
         let hw = format!("{}{}", node.namespace(), cfg.name);
+        let ctl = Control {
+            live: params.live(),
+            updates: live_rx,
+            sim_clock: sim_clock.clone(),
+            param_stats: param_stats.clone(),
+        };
         std::thread::Builder::new()
             .name("owas-infer".into())
-            .spawn(move || inference_loop(&cfg, core, outs, &queue, &hw))
+            .spawn(move || inference_loop(core, outs, &queue, &hw, ctl))
             .map_err(|e| Error::ros("spawning the inference thread", e))?
     };
 
@@ -227,6 +459,22 @@ pub fn run_node(
         }
         // Edge-triggered readiness: drain both subscriptions every round, whatever fired.
         take_round(&skel_sub, &obj_sub, &queue);
+        if let Some(c) = &clock_sub {
+            while let Ok(Some((m, _))) = c.take() {
+                sim_clock.0.store(m.clock.to_nanos(), Ordering::Relaxed);
+            }
+        }
+        if let Some(live) = services.serve(&mut params, &fqn) {
+            if live.use_sim_time && clock_sub.is_none() {
+                clock_sub = clock_subscription(&mut node, &poll);
+            }
+            let bp = live.backpressure;
+            queue.set_limits(bp.policy, bp.max_queued_frames, bp.max_queued_objects);
+            let _ = live_tx.send(live);
+        }
+        if let Ok(mut st) = param_stats.lock() {
+            *st = params.stats();
+        }
     }
     tracing::info!("owas node stopping: flushing the pipeline");
     take_round(&skel_sub, &obj_sub, &queue);
@@ -236,9 +484,21 @@ pub fn run_node(
         .map_err(|_| Error::Ros("inference thread panicked".into()))?;
     // Let the DDS thread deliver the last reliable samples before the writers go away.
     std::thread::sleep(Duration::from_millis(300));
-    node.stop_spinner();
+    // Dropping the node stops its spinner; waiting for that releases the participant before
+    // this returns. (`stop_spinner` as well would make the drop log an error about the
+    // spinner's closed channel.)
+    drop(services);
+    drop(clock_sub);
+    drop(skel_sub);
+    drop(obj_sub);
+    drop(_rosout);
+    drop(node);
+    if spinner.join().is_err() {
+        tracing::warn!("the ROS spinner thread panicked");
+    }
     let mut report = report;
     report.queue = queue.stats();
+    report.parameters = params.stats();
     tracing::info!(
         frames = report.pipeline.frames_decided,
         skipped = report.queue.frames_skipped_backpressure,
@@ -305,17 +565,70 @@ fn drain<M: 'static + serde::de::DeserializeOwned>(
     out
 }
 
+/// What the inference thread needs besides its core: the live settings and their updates,
+/// the simulated clock and the parameter counters for diagnostics.
+struct Control {
+    live: LiveSettings,
+    updates: std::sync::mpsc::Receiver<LiveSettings>,
+    sim_clock: Arc<SimClock>,
+    param_stats: Arc<std::sync::Mutex<ParamStats>>,
+}
+
+impl Control {
+    /// Applies the settings that arrived since the last call.
+    fn apply_updates(&mut self, core: &mut NodeCore) {
+        while let Ok(live) = self.updates.try_recv() {
+            let p = core.pipeline_mut();
+            if let Err(e) = p.set_threshold(live.threshold) {
+                tracing::warn!("threshold not applied: {e}");
+            }
+            if let Err(e) = p.set_smoothing(live.smoothing) {
+                tracing::warn!("smoothing not applied: {e}");
+            }
+            core.set_stream_gap_s(live.stream_gap_s);
+            self.live = live;
+        }
+    }
+
+    /// The stamp of the node's own messages: `/clock` under `use_sim_time` once it ticked.
+    fn now(&self) -> crate::msg::Time {
+        match (self.live.use_sim_time, self.sim_clock.now()) {
+            (true, Some(ns)) => crate::msg::Time::from_nanos(ns),
+            _ => wall_time(),
+        }
+    }
+
+    fn diagnostics(&self, core: &NodeCore, queue: &InputQueue, hw: &str) -> DiagnosticArray {
+        let mut d = core.diagnostics(self.now(), &queue.stats(), hw);
+        let st = self.param_stats.lock().map(|s| *s).unwrap_or_default();
+        if let Some(status) = d.status.first_mut() {
+            for (k, v) in [
+                ("parameter_requests", st.requests),
+                ("parameter_sets_applied", st.sets_applied),
+                ("parameter_sets_refused", st.sets_refused),
+            ] {
+                status.values.push(KeyValue {
+                    key: k.into(),
+                    value: v.to_string(),
+                });
+            }
+        }
+        d
+    }
+}
+
 fn inference_loop(
-    cfg: &NodeConfig,
     mut core: NodeCore,
     mut outs: Outs,
     queue: &InputQueue,
     hardware_id: &str,
+    mut ctl: Control,
 ) -> NodeReport {
-    let gap = Duration::from_secs_f64(cfg.stream_gap_s);
-    let period = Duration::from_secs_f64(cfg.diagnostics_period_s);
-    let mut next_diag = Instant::now() + period;
+    let mut next_diag = Instant::now() + Duration::from_secs_f64(ctl.live.diagnostics_period_s);
     loop {
+        ctl.apply_updates(&mut core);
+        let gap = Duration::from_secs_f64(ctl.live.stream_gap_s);
+        let period = Duration::from_secs_f64(ctl.live.diagnostics_period_s);
         let batch = queue.pop_all(Duration::from_millis(20));
         let Some(batch) = batch else { break };
         for input in batch {
@@ -330,13 +643,13 @@ fn inference_loop(
         }
         if now >= next_diag {
             next_diag = now + period;
-            let d = core.diagnostics(wall_time(), &queue.stats(), hardware_id);
+            let d = ctl.diagnostics(&core, queue, hardware_id);
             Outs::publish_one(&mut outs.errors, &outs.diagnostics, d, "diagnostics");
         }
     }
     let o = core.end_stream();
     outs.publish(o);
-    let d = core.diagnostics(wall_time(), &queue.stats(), hardware_id);
+    let d = ctl.diagnostics(&core, queue, hardware_id);
     Outs::publish_one(&mut outs.errors, &outs.diagnostics, d, "diagnostics");
     NodeReport {
         node: core.stats(),
@@ -345,5 +658,6 @@ fn inference_loop(
         queue: queue.stats(),
         publish_errors: outs.errors,
         inference_ms: core.inference_ms(),
+        parameters: ParamStats::default(),
     }
 }

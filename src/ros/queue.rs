@@ -66,6 +66,9 @@ pub struct QueueStats {
 
 struct State {
     items: VecDeque<Input>,
+    policy: Overload,
+    max_frames: usize,
+    max_objects: usize,
     frames: usize,
     objects: usize,
     closed: bool,
@@ -76,9 +79,6 @@ struct State {
 pub struct InputQueue {
     state: Mutex<State>,
     ready: Condvar,
-    policy: Overload,
-    max_frames: usize,
-    max_objects: usize,
     hop: usize,
 }
 
@@ -89,15 +89,15 @@ impl InputQueue {
         InputQueue {
             state: Mutex::new(State {
                 items: VecDeque::new(),
+                policy,
+                max_frames: max_frames.max(1),
+                max_objects: max_objects.max(1),
                 frames: 0,
                 objects: 0,
                 closed: false,
                 stats: QueueStats::default(),
             }),
             ready: Condvar::new(),
-            policy,
-            max_frames: max_frames.max(1),
-            max_objects: max_objects.max(1),
             hop: hop.max(1),
         }
     }
@@ -115,9 +115,9 @@ impl InputQueue {
         }
         match &input {
             Input::Skeleton(..) => {
-                if s.frames >= self.max_frames {
+                if s.frames >= s.max_frames {
                     s.stats.overloads += 1;
-                    let n = match self.policy {
+                    let n = match s.policy {
                         Overload::SkipHops => self.hop.min(s.frames),
                         Overload::DropOldest => 1,
                     };
@@ -128,7 +128,7 @@ impl InputQueue {
                 s.stats.max_frames_waiting = s.stats.max_frames_waiting.max(s.frames as u64);
             }
             Input::Objects(..) => {
-                if s.objects >= self.max_objects {
+                if s.objects >= s.max_objects {
                     s.stats.overloads += 1;
                     if let Some(i) = s.items.iter().position(|x| matches!(x, Input::Objects(..))) {
                         s.items.remove(i);
@@ -159,7 +159,7 @@ impl InputQueue {
                     s.stats.frames_skipped_backpressure += 1;
                     dropped += 1;
                 }
-                Input::Objects(..) if self.policy == Overload::SkipHops => {
+                Input::Objects(..) if s.policy == Overload::SkipHops => {
                     s.items.remove(i);
                     s.objects -= 1;
                     s.stats.objects_skipped_backpressure += 1;
@@ -170,6 +170,15 @@ impl InputQueue {
         if dropped > 0 {
             tracing::debug!(dropped, "inference behind: frames skipped");
         }
+    }
+
+    /// Changes the overload policy and the queue bounds (live parameters of the node); a
+    /// backlog over the new bounds is trimmed by the next push.
+    pub fn set_limits(&self, policy: Overload, max_frames: usize, max_objects: usize) {
+        let mut s = self.lock();
+        s.policy = policy;
+        s.max_frames = max_frames.max(1);
+        s.max_objects = max_objects.max(1);
     }
 
     /// Takes the whole backlog, waiting up to `timeout` for the first message. Returns an

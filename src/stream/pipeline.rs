@@ -161,7 +161,8 @@ impl Default for SmoothingConfig {
 }
 
 impl SmoothingConfig {
-    fn validate(&self) -> Result<()> {
+    /// Checks that every count is at least 1.
+    pub fn validate(&self) -> Result<()> {
         if self.novel_enter == 0 || self.novel_exit == 0 || self.min_frames == 0 {
             return Err(Error::Config(
                 "pipeline.smoothing counts must be >= 1 (1 = no smoothing)".into(),
@@ -410,6 +411,31 @@ impl Pipeline {
     /// The configuration in use.
     pub fn config(&self) -> &PipelineConfig {
         &self.cfg
+    }
+
+    /// The novelty rule in effect.
+    pub fn novelty(&self) -> &Novelty {
+        &self.novelty
+    }
+
+    /// Changes the novelty threshold from the next decision on (frames already decided keep
+    /// theirs).
+    pub fn set_threshold(&mut self, threshold: f32) -> Result<()> {
+        if !threshold.is_finite() {
+            return Err(Error::Config(format!(
+                "novelty threshold must be finite, got {threshold}"
+            )));
+        }
+        self.novelty.set_threshold(threshold);
+        Ok(())
+    }
+
+    /// Changes the decision smoothing from the next decision on; the run counts so far are
+    /// kept, so a flag that is on stays on until the new exit count is met.
+    pub fn set_smoothing(&mut self, smoothing: SmoothingConfig) -> Result<()> {
+        smoothing.validate()?;
+        self.cfg.smoothing = smoothing;
+        Ok(())
     }
 
     /// Names of the model's known classes.

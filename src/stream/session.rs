@@ -211,6 +211,11 @@ impl Session {
         &self.pipeline
     }
 
+    /// The pipeline, to change its live settings (threshold, smoothing).
+    pub fn pipeline_mut(&mut self) -> &mut Pipeline {
+        &mut self.pipeline
+    }
+
     /// The session's counters.
     pub fn stats(&self) -> SessionStats {
         SessionStats {

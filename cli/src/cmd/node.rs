@@ -36,6 +36,12 @@ pub struct Args {
     /// Print the effective node config as YAML and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// ROS 2 arguments, as `ros2 run` and launch files pass them (everything after it):
+    /// `-p NAME:=VALUE`, `--params-file FILE` (ROS 2 YAML parameters, as `ros2 param dump`
+    /// writes them), `-r FROM:=TO`, `-r __node:=NAME`, `-r __ns:=NS`. Parameter names are
+    /// the config's dotted keys (`ros2 param list /owas`); applied after `--set`.
+    #[arg(long = "ros-args", num_args = 0.., allow_hyphen_values = true, value_name = "ARGS")]
+    pub ros_args: Option<Vec<String>>,
 }
 
 /// The runtime config with the command line applied.
@@ -46,8 +52,29 @@ pub fn effective_config(args: &Args) -> anyhow::Result<RuntimeConfig> {
         .flag("node.namespace", args.namespace.as_ref())?
         .flag("node.domain_id", args.domain_id)?;
     let mut cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
+    let mut ros_remaps = Vec::new();
+    if let Some(ros) = &args.ros_args {
+        // A parameters file picks its sections by the node's name, so the name comes first.
+        let r = owas::ros::args::parse_ros_args(ros, &cfg.node.name, &cfg.node.namespace)?;
+        let mut sets = args.sets.set.clone();
+        let flags = Shorthands::default()
+            .flag("model", args.model.as_ref())?
+            .flag("node.name", args.name.as_ref())?
+            .flag("node.namespace", args.namespace.as_ref())?
+            .flag("node.domain_id", args.domain_id)?;
+        sets.extend(r.sets);
+        if let Some(name) = &r.name {
+            sets.push(owas::config::Override::new("node.name", name)?);
+        }
+        if let Some(ns) = &r.namespace {
+            sets.push(owas::config::Override::new("node.namespace", ns)?);
+        }
+        cfg = super::SetArgs { set: sets }.load(args.config.as_deref(), flags)?;
+        ros_remaps = r.remaps;
+    }
     let n = &mut cfg.node;
     n.add_remaps(args.remap.iter().map(String::as_str))?;
+    n.add_remaps(ros_remaps.iter().map(String::as_str))?;
     if n.frame_id.is_empty() {
         n.frame_id = cfg.frame_id.clone();
     }
