@@ -2,11 +2,13 @@
 
     ros2 launch launch_scripts/owas_node.launch.py config:=config/bimacs.yaml \
         [model:=path/to/model.safetensors] [name:=owas] [namespace:=/] [remap:="a:=b c:=d"] \
-        [owas_bin:=owas]
+        [params_file:=params.yaml] [owas_bin:=owas]
 
 The owas binary is a ros2-client (RustDDS) node, not an rclcpp/rclpy one, so it is started
-with ExecuteProcess; its parameters come from the runtime config's `node:` section, which the
-arguments here override. ROS_DOMAIN_ID is passed through from the environment. SIGINT from
+with ExecuteProcess; its settings come from the runtime config, which the arguments here
+override. `params_file` is a ROS 2 parameters file (the format `ros2 param dump /owas` writes;
+parameter names are the config's dotted keys, e.g. `novelty.threshold`), applied last, as
+`--ros-args --params-file`. While the node runs, `ros2 param get/set/describe/dump` reach it. ROS_DOMAIN_ID is passed through from the environment. SIGINT from
 `ros2 launch` (Ctrl-C) shuts the node down cleanly.
 """
 
@@ -26,6 +28,8 @@ def _node(context, *args, **kwargs):
         cmd += ["--namespace", get("namespace")]
     for rule in get("remap").split():
         cmd += ["--remap", rule]
+    if get("params_file"):
+        cmd += ["--ros-args", "--params-file", get("params_file")]
     return [
         ExecuteProcess(
             cmd=cmd,
@@ -48,6 +52,8 @@ def generate_launch_description():
             DeclareLaunchArgument("namespace", default_value="", description="node namespace"),
             DeclareLaunchArgument("remap", default_value="",
                                   description="space-separated from:=to topic remaps"),
+            DeclareLaunchArgument("params_file", default_value="",
+                                  description="ROS 2 parameters file (ros2 param dump format)"),
             DeclareLaunchArgument("owas_bin", default_value="owas",
                                   description="path of the owas binary"),
             OpaqueFunction(function=_node),

@@ -7,11 +7,12 @@
 # The node honours ROS_DOMAIN_ID (or node.domain_id in the config, or --domain-id). It stops
 # cleanly on SIGINT/SIGTERM (Ctrl-C): the pipeline is flushed and the last decisions are
 # published. OWAS_BIN overrides the binary (default: `owas` on PATH, else the release build
-# of this checkout); OWAS_LOG sets the log filter (default info).
+# of this checkout); OWAS_LOG sets the log filter (default: owas at info, dependencies at
+# warn). Arguments after --ros-args go to ROS (-p NAME:=VALUE, --params-file FILE, -r A:=B).
 set -euo pipefail
 
 if [[ $# -lt 1 || "$1" == -h || "$1" == --help ]]; then
-  sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'
   exit 2
 fi
 CONFIG="$1"

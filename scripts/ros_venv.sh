@@ -45,8 +45,17 @@ PINS_BUILD=(
   "ros-jazzy-python-cmake-module==0.11.1"
 )
 
+# The real `ros2` command line (ros2cli, ros2topic, ros2node, ros2service, ros2param of Jazzy:
+# not on PyPI, shipped in the shared tools), for the `ros2 param` checks of the node.
+ROS2CLI="${OWAS_SHARED:-$ROOT/../shared}/tools/ros2cli-jazzy"
+PINS_ROS2CLI=("PyYAML==6.0.2" "psutil==7.2.2" "packaging==26.4" "argcomplete==3.9.1" "importlib-metadata==10.2.0")
+ROS2CLI_HASH="none"
+if [[ -d "$ROS2CLI" ]]; then
+  ROS2CLI_HASH="$(cd "$ROS2CLI" && find . -type f -name '*.py' | sort | xargs cat | sha256sum | cut -d' ' -f1)"
+fi
+
 MSG_HASH="$(cd "$ROOT" && cat msg/package.xml msg/CMakeLists.txt msg/msg/*.msg | sha256sum | cut -d' ' -f1)"
-STAMP_WANT="$(printf '%s\n' "${PINS_RUNTIME[@]}" "${PINS_BUILD[@]}" "$MSG_HASH" | sha256sum | cut -d' ' -f1)"
+STAMP_WANT="$(printf '%s\n' "${PINS_RUNTIME[@]}" "${PINS_BUILD[@]}" "$MSG_HASH" "${PINS_ROS2CLI[@]}" "$ROS2CLI_HASH" | sha256sum | cut -d' ' -f1)"
 STAMP_FILE="$VENV/.owas_ros_venv"
 
 check() {
@@ -87,6 +96,15 @@ cmake -S "$ROOT/msg" -B "$BUILD" -DCMAKE_INSTALL_PREFIX="$VENV" \
   || { cat "$BUILD/configure.log"; exit 1; }
 cmake --build "$BUILD" -j "$(nproc)" >"$BUILD/build.log" 2>&1 || { tail -50 "$BUILD/build.log"; exit 1; }
 cmake --install "$BUILD" >/dev/null
+
+if [[ -d "$ROS2CLI" ]]; then
+  # pip builds in the source tree, which may be read-only: build from a copy.
+  cp -r "$ROS2CLI" "$BUILD/ros2cli"
+  (cd "$BUILD/ros2cli" && "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check \
+    "${PINS_ROS2CLI[@]}" ./rosidl_runtime_py_pkg ./ros2cli ./ros2topic ./ros2node ./ros2service ./ros2param)
+else
+  echo "note: $ROS2CLI not found; the venv has no ros2 command line (its checks will skip)"
+fi
 
 check
 echo "$STAMP_WANT" >"$STAMP_FILE"

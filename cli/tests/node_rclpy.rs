@@ -583,3 +583,107 @@ fn rclpy_parameter_client_lists_gets_and_sets() {
         .any(|m| m["level"] == 20 && m["msg"].as_str().unwrap().contains("parameter set")));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The real `ros2 param` command line (ros2cli Jazzy over the rclpy wheels) against the node,
+/// and `ros2 param dump` fed back through `--ros-args --params-file`: a restarted node comes
+/// up with the values the running one had.
+#[test]
+fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
+    let Some(venv) = dds_allowed() else { return };
+    let ros2 = venv.join("bin/ros2");
+    if !ros2.exists() {
+        eprintln!("skipped: no ros2 command line in the venv (scripts/ros_venv.sh installs it from the shared tools)");
+        return;
+    }
+    let domain: u16 = std::env::var("ROS_DOMAIN_ID")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&d| d != 0)
+        .unwrap_or(77);
+    let dir = common::tempdir("node-ros2cli");
+    let model = common::tiny_model(&dir.join("model.safetensors"), "bimacs", None);
+    let cfg = write_config(&dir, 0.5, domain);
+    let start = |extra: &[&str], log: &str| {
+        Kill(
+            common::owas()
+                .args(["node", "--config"])
+                .arg(&cfg)
+                .arg("--model")
+                .arg(&model)
+                .args(extra)
+                .stderr(std::fs::File::create(dir.join(log)).unwrap())
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let ros2_cmd = |args: &[&str]| -> String {
+        let out = Command::new(&ros2)
+            .args(["param"])
+            .args(args)
+            .arg("--no-daemon")
+            .env("ROS_DOMAIN_ID", domain.to_string())
+            .output()
+            .unwrap();
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    };
+    // `ros2 param` gives up quickly when the node is not discovered yet: retry until it is.
+    let until_listed = || {
+        let end = Instant::now() + Duration::from_secs(40);
+        loop {
+            let text = ros2_cmd(&["list", "/owas_test"]);
+            if text.contains("novelty.threshold") || Instant::now() > end {
+                return text;
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
+    };
+    let stop = |node: &mut Kill| {
+        assert!(Command::new("kill")
+            .args(["-TERM", &node.0.id().to_string()])
+            .status()
+            .unwrap()
+            .success());
+        let st = wait_exit(node, Duration::from_secs(20)).expect("node did not stop");
+        assert!(st.success());
+    };
+
+    let mut node = start(&[], "node1.log");
+    let list = until_listed();
+    assert!(
+        list.contains("pipeline.smoothing.novel_enter") && list.contains("use_sim_time"),
+        "{list}"
+    );
+    let set = ros2_cmd(&["set", "/owas_test", "novelty.threshold", "0.25"]);
+    assert!(set.contains("Set parameter successful"), "{set}");
+    let set = ros2_cmd(&["set", "/owas_test", "pipeline.smoothing.min_frames", "5"]);
+    assert!(set.contains("Set parameter successful"), "{set}");
+    let refused = ros2_cmd(&["set", "/owas_test", "pipeline.window", "16"]);
+    assert!(
+        refused.contains("Setting parameter failed") && refused.contains("restart"),
+        "{refused}"
+    );
+    let described = ros2_cmd(&["describe", "/owas_test", "pipeline.hop"]);
+    assert!(
+        described.contains("Type: integer") && described.contains("Read only: true"),
+        "{described}"
+    );
+    let dump = ros2_cmd(&["dump", "/owas_test"]);
+    assert!(dump.contains("ros__parameters"), "{dump}");
+    let dump_file = dir.join("dump.yaml");
+    std::fs::write(&dump_file, &dump).unwrap();
+    stop(&mut node);
+
+    let dump_arg = dump_file.to_string_lossy().to_string();
+    let mut node = start(&["--ros-args", "--params-file", &dump_arg], "node2.log");
+    assert!(until_listed().contains("novelty.threshold"));
+    let got = ros2_cmd(&["get", "/owas_test", "novelty.threshold"]);
+    assert!(got.contains("0.25"), "{got}");
+    let got = ros2_cmd(&["get", "/owas_test", "pipeline.smoothing.min_frames"]);
+    assert!(got.contains("Integer value is: 5"), "{got}");
+    stop(&mut node);
+    let _ = std::fs::remove_dir_all(&dir);
+}
