@@ -8,6 +8,9 @@
 #   3. A bag that owas damaged and then repaired (`bag::repair`, as `owas bag repair` does) is
 #      read by Python `mcap`, by `rosbags` and by owas, and must hold exactly the messages of
 #      its intact chunks.
+#   4. rosbag2 directories that `owas synth --rosbag2` and `owas replay --rosbag2` write are
+#      opened by `rosbags`' rosbag2 reader: metadata version 9, counts, QoS, and type
+#      description hashes equal to the RIHS01 hashes rosbags computes.
 # Each checker is also run once against a deliberately altered dump and must fail, so a
 # checker that silently passes everything is caught. Exits non-zero on any mismatch.
 #
@@ -68,6 +71,17 @@ run "owas reads python_take.mcap" "$BIN" check "$WORK/py/python_take.mcap" "$WOR
 run "owas reads python_outputs.mcap" "$BIN" check "$WORK/py/python_outputs.mcap" "$WORK/py/python_outputs.json"
 alter "$WORK/py/python_take.json" "$WORK/py/altered.json"
 run_must_fail "owas rejects an altered dump" "$BIN" check "$WORK/py/python_take.mcap" "$WORK/py/altered.json" --take
+
+OWAS="${CARGO_TARGET_DIR:-$ROOT/target}/release/owas"
+cargo build --release -p owas-cli
+"$OWAS" synth --layout bimacs --out "$WORK/rb2/synth" --subjects 2 --takes-per-task 1 --tasks pouring --rosbag2 >/dev/null 2>&1
+"$OWAS" synth --layout h2o --out "$WORK/rb2/synth_h2o" --subjects 2 --set test_subject=2 --takes-per-task 1 --tasks milk --rosbag2 >/dev/null 2>&1
+"$OWAS" replay "$WORK/rb2/synth/test" --config config/bimacs.yaml --no-plots --rosbag2 -o "$WORK/rb2/replay" >/dev/null 2>&1
+mapfile -t DIRS < <(find "$WORK/rb2" -name metadata.yaml -printf '%h\n' | sort)
+run "rosbags opens ${#DIRS[@]} rosbag2 directories of synth and replay" "$PY" scripts/check_rosbag2.py "${DIRS[@]}"
+cp -r "${DIRS[0]}" "$WORK/rb2/altered"
+sed -i '0,/type_description_hash: RIHS01_/s//type_description_hash: RIHS01_0/' "$WORK/rb2/altered/metadata.yaml"
+run_must_fail "rosbags check rejects a wrong type hash" "$PY" scripts/check_rosbag2.py "$WORK/rb2/altered"
 
 echo "interop: $passed passed, $failed failed"
 [[ "$failed" -eq 0 ]]

@@ -25,6 +25,7 @@ use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOp
 use serde::{Deserialize, Serialize};
 
 mod repair;
+pub mod rosbag2;
 
 pub use repair::{inspect, repair, BagInfo, RepairSummary, TopicInfo};
 
@@ -194,9 +195,14 @@ impl BagWriter {
                 id
             }
         };
+        // As rosbag2 does: the QoS the topic is played back with, in the channel's metadata.
+        let metadata = BTreeMap::from([(
+            "offered_qos_profiles".to_string(),
+            rosbag2::channel_qos_yaml(),
+        )]);
         let id = self
             .writer
-            .add_channel(schema_id, topic, "cdr", &BTreeMap::new())
+            .add_channel(schema_id, topic, "cdr", &metadata)
             .map_err(|e| bag_err(&self.path, format!("cannot add channel {topic}: {e}")))?;
         self.channels.insert(topic.to_string(), (id, M::TYPE_NAME));
         Ok(id)
@@ -547,9 +553,11 @@ pub struct BagReader<R = File> {
 impl BagReader<File> {
     /// Opens `path` and reads ahead to the first message, so that metadata written before the
     /// messages (as [`write_take`] does) is available from [`BagReader::metadata`] at once.
+    /// A rosbag2 directory is read through the MCAP file its `metadata.yaml` names.
     pub fn open(path: &Path) -> Result<Self> {
-        let file = File::open(path).map_err(|e| Error::io(path, e))?;
-        Ok(Self::from_reader(file, path))
+        let file_path = rosbag2::resolve(path)?;
+        let file = File::open(&file_path).map_err(|e| Error::io(&file_path, e))?;
+        Ok(Self::from_reader(file, &file_path))
     }
 }
 
@@ -1595,10 +1603,13 @@ fn take_from_metadata(
     Ok(take)
 }
 
-/// All `*.mcap` files under `paths` (files as given, folders recursively), sorted.
+/// All bags under `paths`, sorted: `*.mcap` files as given or found in folders recursively, and
+/// rosbag2 directories (each one bag: the MCAP file its `metadata.yaml` names).
 pub fn find_bags(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     fn walk(p: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-        if p.is_dir() {
+        if rosbag2::is_directory(p) {
+            out.push(rosbag2::resolve(p)?);
+        } else if p.is_dir() {
             let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
                 .map_err(|e| Error::io(p, e))?
                 .filter_map(|e| e.ok().map(|e| e.path()))

@@ -23,6 +23,7 @@ pub fn labelled_frames(rt: &Runtime, bags: &[PathBuf]) -> Result<Frames> {
         keep_features: true,
         keep_logits: true,
         progress: None,
+        rosbag2: false,
     };
     let k = rt.class_names.len();
     let dim = rt.meta.model.feat_dim();

@@ -76,6 +76,9 @@ pub struct ReplayOptions {
     pub keep_logits: bool,
     /// Where to report the bags replayed; `None` reports nothing.
     pub progress: Option<Arc<dyn Progress>>,
+    /// Write each output bag as a rosbag2 directory (`NAME/NAME_0.mcap` and
+    /// `metadata.yaml`) instead of a bare `.mcap` file.
+    pub rosbag2: bool,
 }
 
 /// One decided frame of a replayed sequence, with its ground truth.
@@ -205,11 +208,19 @@ impl SequenceResult {
 struct Output {
     writer: BagWriter,
     path: PathBuf,
+    rosbag2: bool,
 }
 
 impl Output {
+    /// The finished bag: the file, or its rosbag2 directory.
     fn commit(self) -> Result<PathBuf> {
         self.writer.finish()?;
+        if self.rosbag2 {
+            crate::bag::rosbag2::write_directory_metadata(&self.path)?;
+            if let Some(dir) = self.path.parent() {
+                return Ok(dir.to_path_buf());
+            }
+        }
         Ok(self.path)
     }
 }
@@ -256,11 +267,17 @@ pub fn replay_bag(
     let mut out = match &opts.out_dir {
         Some(dir) => {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-            let file = bag
-                .file_name()
-                .map(PathBuf::from)
-                .unwrap_or_else(|| PathBuf::from(format!("{name}.mcap")));
-            let path = dir.join(&file);
+            let path = if opts.rosbag2 {
+                let d = dir.join(&name);
+                std::fs::create_dir_all(&d).map_err(|e| Error::io(&d, e))?;
+                crate::bag::rosbag2::directory_file(&d)
+            } else {
+                dir.join(
+                    bag.file_name()
+                        .map(PathBuf::from)
+                        .unwrap_or_else(|| PathBuf::from(format!("{name}.mcap"))),
+                )
+            };
             if same_file(&path, bag) {
                 return Err(Error::Input(format!(
                     "output bag {} would overwrite its input; choose another --out",
@@ -275,7 +292,11 @@ pub fn replay_bag(
             }
             writer.write_metadata(OWAS_METADATA, &md)?;
             writer.write_metadata("owas.replay", &replay_metadata(rt))?;
-            Some(Output { writer, path })
+            Some(Output {
+                writer,
+                path,
+                rosbag2: opts.rosbag2,
+            })
         }
         None => None,
     };

@@ -784,3 +784,89 @@ fn a_damaged_bag_costs_only_its_damaged_part() {
     assert!(rep.sequences[3].bag_status.reason.is_some());
     assert_eq!(rep.sequences[2].frames, intact[2].frames.len());
 }
+
+/// rosbag2 directories on both sides: `owas replay --rosbag2` writes `NAME/NAME_0.mcap` with
+/// a version-9 `metadata.yaml` (topics, types, counts, QoS, type hashes), and a replay of those
+/// directories, or of a folder holding them, decides exactly as the replay of the bare files.
+#[test]
+fn rosbag2_directories_in_and_out() {
+    let f = fixture("replay-rosbag2");
+    let out = f.dir.join("out-dirs");
+    let o = owas()
+        .arg("replay")
+        .args(&f.bags)
+        .args(["--no-plots", "--rosbag2", "--model"])
+        .arg(&f.model)
+        .arg("--config")
+        .arg(&f.config)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for t in &f.takes {
+        let dir = out.join(&t.name);
+        let meta = std::fs::read_to_string(dir.join("metadata.yaml")).unwrap();
+        let v: serde_json::Value = serde_norway::from_str(&meta).unwrap();
+        let info = &v["rosbag2_bagfile_information"];
+        assert_eq!(info["version"], 9);
+        assert_eq!(info["storage_identifier"], "mcap");
+        let file = format!("{}_0.mcap", t.name);
+        assert_eq!(info["relative_file_paths"][0], file.as_str());
+        assert!(dir.join(&file).exists());
+        let topics = info["topics_with_message_count"].as_array().unwrap();
+        let actions = topics
+            .iter()
+            .find(|x| x["topic_metadata"]["name"] == "/owas/actions")
+            .expect("no actions topic in the metadata");
+        assert_eq!(
+            actions["topic_metadata"]["type"],
+            "owas_msgs/msg/ActionSegmentation"
+        );
+        assert!(actions["message_count"].as_u64().unwrap() > 0);
+        assert!(actions["topic_metadata"]["type_description_hash"]
+            .as_str()
+            .unwrap()
+            .starts_with("RIHS01_"));
+        let total: u64 = topics
+            .iter()
+            .map(|x| x["message_count"].as_u64().unwrap())
+            .sum();
+        assert_eq!(info["message_count"].as_u64().unwrap(), total);
+    }
+    // The directories as input, one by one and as a folder, against the bare files.
+    let decisions = |inputs: &[PathBuf], tag: &str| -> String {
+        let csv = f.dir.join(format!("{tag}.csv"));
+        let o = owas()
+            .arg("replay")
+            .args(inputs)
+            .args(["--no-plots", "--model"])
+            .arg(&f.model)
+            .arg("--config")
+            .arg(&f.config)
+            .arg("--out")
+            .arg(f.dir.join(tag))
+            .arg("--export-frames")
+            .arg(&csv)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read_to_string(csv).unwrap()
+    };
+    let bare = decisions(&f.bags, "bare");
+    let dirs: Vec<PathBuf> = f.takes.iter().map(|t| out.join(&t.name)).collect();
+    assert_eq!(decisions(&dirs, "dirs"), bare);
+    assert_eq!(decisions(&[out.clone()], "folder"), bare);
+    // A folder that is not a bag says so.
+    let o = owas()
+        .arg("replay")
+        .arg(
+            f.dir
+                .join("out-dirs")
+                .join(&f.takes[0].name)
+                .join("nothing"),
+        )
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+}

@@ -47,8 +47,9 @@ pub struct BagInfo {
 
 /// Reads the whole bag (payloads are not decoded) and describes it.
 pub fn inspect(path: &Path) -> Result<BagInfo> {
-    let size = std::fs::metadata(path)
-        .map_err(|e| Error::io(path, e))?
+    let file = super::rosbag2::resolve(path)?;
+    let size = std::fs::metadata(&file)
+        .map_err(|e| Error::io(&file, e))?
         .len();
     let mut reader = BagReader::open(path)?;
     let mut topics: BTreeMap<String, TopicInfo> = BTreeMap::new();

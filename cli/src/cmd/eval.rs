@@ -115,6 +115,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         keep_features: true,
         keep_logits: false,
         progress: crate::progress::Bars::shared(),
+        rosbag2: false,
     };
     let results = replay_bags(&rt, &bags, &opts)?;
     let points = if args.no_plots {

@@ -35,6 +35,10 @@ pub struct Args {
     /// Write all bags directly into OUT instead of per-split subfolders.
     #[arg(long)]
     pub flat: bool,
+    /// Write each take as a rosbag2 directory (`<take>/<take>_0.mcap` with a
+    /// `metadata.yaml`, what `ros2 bag info` and `ros2 bag play` open).
+    #[arg(long)]
+    pub rosbag2: bool,
 }
 
 /// [`Format`] on the command line, with the same names.
@@ -77,8 +81,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             _ => args.out.clone(),
         };
         std::fs::create_dir_all(&dir).map_err(|e| owas::Error::io(&dir, e))?;
-        let path = dir.join(format!("{}.mcap", take.name));
-        owas::bag::write_take(&path, &take)?;
+        let path = if args.rosbag2 {
+            let d = dir.join(&take.name);
+            std::fs::create_dir_all(&d).map_err(|e| owas::Error::io(&d, e))?;
+            let file = owas::bag::rosbag2::directory_file(&d);
+            owas::bag::write_take(&file, &take)?;
+            owas::bag::rosbag2::write_directory_metadata(&file)?;
+            d
+        } else {
+            let path = dir.join(format!("{}.mcap", take.name));
+            owas::bag::write_take(&path, &take)?;
+            path
+        };
         tracing::info!(bag = %path.display(), frames = take.skeletons.len(), "wrote");
         let e = per_split.entry(split.to_string()).or_default();
         e.0 += 1;

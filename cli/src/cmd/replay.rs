@@ -48,6 +48,10 @@ pub struct Args {
     /// config's `node:` section), so `/owas/actions` can be echoed without a robot.
     #[arg(long)]
     pub publish: bool,
+    /// Write each output bag as a rosbag2 directory (NAME/NAME_0.mcap with a metadata.yaml,
+    /// what `ros2 bag info` and `ros2 bag play` open) instead of a bare .mcap file.
+    #[arg(long)]
+    pub rosbag2: bool,
     /// Playback speed for --publish: 1 = the bag's timing, 0 = as fast as possible.
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
@@ -73,6 +77,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         keep_features: true,
         keep_logits: false,
         progress: crate::progress::Bars::shared(),
+        rosbag2: args.rosbag2,
     };
     let results = replay_bags(&rt, &bags, &opts)?;
     if let Some(csv) = &args.export_frames {

@@ -22,7 +22,8 @@ pub struct Args {
     /// bimacs. Keys that the config and the overrides leave out take this layout's defaults.
     #[arg(long)]
     pub layout: Option<String>,
-    /// Output folder: `<split>/<take>.mcap` and `manifest.json` are written there.
+    /// Output folder: `<split>/<take>.mcap` (or rosbag2 directories) and `manifest.json`
+    /// are written there.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// YAML config (see `config/synth_<layout>.yaml`); missing keys take the layout defaults.
@@ -53,6 +54,10 @@ pub struct Args {
     /// Print the effective config as YAML and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// Write each take as a rosbag2 directory (`<split>/<take>/<take>_0.mcap` with a
+    /// `metadata.yaml`, what `ros2 bag info` and `ros2 bag play` open).
+    #[arg(long)]
+    pub rosbag2: bool,
 }
 
 /// Runs `owas synth`.
@@ -63,7 +68,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Ok(());
     }
     if let Some(out) = &args.out {
-        generate_to(&cfg, out, args.force)?;
+        generate_to(&cfg, out, args.force, args.rosbag2)?;
     }
     match (&args.baseline, &args.out) {
         (Some(Some(dir)), _) => run_baseline(dir, &cfg.layout)?,
@@ -85,8 +90,14 @@ fn effective_config(args: &Args) -> anyhow::Result<SynthConfig> {
     args.sets.load(args.config.as_deref(), flags)
 }
 
-/// Generates the whole plan into `out`, with a progress bar, and writes `manifest.json`.
-pub fn generate_to(cfg: &SynthConfig, out: &Path, force: bool) -> anyhow::Result<()> {
+/// Generates the whole plan into `out`, with a progress bar, and writes `manifest.json`;
+/// `rosbag2`: each take as a rosbag2 directory.
+pub fn generate_to(
+    cfg: &SynthConfig,
+    out: &Path,
+    force: bool,
+    rosbag2: bool,
+) -> anyhow::Result<()> {
     let manifest_path = out.join("manifest.json");
     if manifest_path.exists() && !force {
         bail!(
@@ -101,6 +112,8 @@ pub fn generate_to(cfg: &SynthConfig, out: &Path, force: bool) -> anyhow::Result
                 let p = e?.path();
                 if p.extension().is_some_and(|x| x == "mcap") {
                     std::fs::remove_file(&p)?;
+                } else if owas::bag::rosbag2::is_directory(&p) {
+                    std::fs::remove_dir_all(&p)?;
                 }
             }
         }
@@ -122,9 +135,19 @@ pub fn generate_to(cfg: &SynthConfig, out: &Path, force: bool) -> anyhow::Result
         let split = spec.split.as_str();
         let dir = out.join(split);
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let rel = format!("{split}/{}.mcap", take.name);
         bar.set_message(take.name.clone());
-        owas::bag::write_take(&out.join(&rel), &take)?;
+        let rel = if rosbag2 {
+            let d = out.join(split).join(&take.name);
+            std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
+            let file = owas::bag::rosbag2::directory_file(&d);
+            owas::bag::write_take(&file, &take)?;
+            owas::bag::rosbag2::write_directory_metadata(&file)?;
+            format!("{split}/{}", take.name)
+        } else {
+            let rel = format!("{split}/{}.mcap", take.name);
+            owas::bag::write_take(&out.join(&rel), &take)?;
+            rel
+        };
         let n = take.skeletons.len() as u64;
         *frames_by_split.entry(split).or_default() += n;
         let counts = class_frames
