@@ -5,7 +5,9 @@
 #   2. the independent-reader checks of the bags (Python mcap + mcap-ros2-support, rclpy);
 #   3. among those, the rclpy (ROS 2 Jazzy, PyPI wheels) harness against the owas node;
 #   4. the shipped model's metrics recomputed from a replay's per-frame export by the
-#      reference metrics (numpy, scipy, scikit-learn; scripts/ci_metrics.sh).
+#      reference metrics (numpy, scipy, scikit-learn; scripts/ci_metrics.sh);
+#   5. `colcon build` of the message package in msg/, imported by rclpy from its install
+#      space (scripts/ci_colcon.sh).
 # The Python environment is created on first use (scripts/ros_venv.sh). OWAS_REQUIRE_DDS=1
 # makes the DDS tests fail, rather than skip, if they find no namespace or no rclpy.
 #
@@ -26,6 +28,9 @@ bash scripts/ros_venv.sh "$OWAS_ROS_VENV"
 
 echo "== bag interop with an independent reader"
 bash scripts/ci_interop.sh
+
+echo "== colcon build of msg/ (owas_msgs), imported by rclpy"
+bash scripts/ci_colcon.sh
 
 echo "== metrics recomputed independently from an exported replay"
 export OWAS_METRICS_VENV="${OWAS_METRICS_VENV:-$ROOT/.venv-metrics}"

@@ -40,6 +40,18 @@ fn dds_allowed() -> Option<PathBuf> {
     Some(venv)
 }
 
+/// The DDS domain of test number `k`: `ROS_DOMAIN_ID` (default 77) plus `k`. The tests of this
+/// file run in parallel and use the same node and topic names, so each gets its own domain
+/// (still inside the loopback-only namespace).
+fn test_domain(k: u16) -> u16 {
+    let base: u16 = std::env::var("ROS_DOMAIN_ID")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&d| d != 0)
+        .unwrap_or(77);
+    base + k
+}
+
 /// One synthetic take cut to `frames` frames, as a bag.
 fn synth_bag(dir: &Path, frames: usize) -> PathBuf {
     let cfg = common::pouring(1);
@@ -164,11 +176,7 @@ fn frame_of(v: &serde_json::Value) -> FrameAction {
 #[test]
 fn rclpy_publisher_to_node_matches_replay() {
     let Some(venv) = dds_allowed() else { return };
-    let domain: u16 = std::env::var("ROS_DOMAIN_ID")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .filter(|&d| d != 0)
-        .unwrap_or(77);
+    let domain = test_domain(0);
     let dir = common::tempdir("node-rclpy");
     // A random-weight model without a threshold: the configs give one.
     let model = common::tiny_model(&dir.join("model.safetensors"), "bimacs", None);
@@ -338,11 +346,7 @@ fn rclpy_publisher_to_node_matches_replay() {
 #[test]
 fn rclpy_parameter_client_lists_gets_and_sets() {
     let Some(venv) = dds_allowed() else { return };
-    let domain: u16 = std::env::var("ROS_DOMAIN_ID")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .filter(|&d| d != 0)
-        .unwrap_or(77);
+    let domain = test_domain(1);
     let dir = common::tempdir("node-rclpy-params");
     let model = common::tiny_model(&dir.join("model.safetensors"), "bimacs", None);
     let bag_path = synth_bag(&dir, 60);
@@ -595,11 +599,7 @@ fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
         eprintln!("skipped: no ros2 command line in the venv (scripts/ros_venv.sh installs it from the shared tools)");
         return;
     }
-    let domain: u16 = std::env::var("ROS_DOMAIN_ID")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .filter(|&d| d != 0)
-        .unwrap_or(77);
+    let domain = test_domain(2);
     let dir = common::tempdir("node-ros2cli");
     let model = common::tiny_model(&dir.join("model.safetensors"), "bimacs", None);
     let cfg = write_config(&dir, 0.5, domain);
