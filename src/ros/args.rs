@@ -3,15 +3,14 @@
 //! Understood: `-p NAME:=VALUE` / `--param`, `--params-file FILE` (the ROS 2 YAML parameter
 //! format, as `ros2 param dump` writes it), `-r FROM:=TO` / `--remap` (with `__node` and
 //! `__ns`), and `-e`/`--enclave` (accepted and ignored: no security). Each parameter becomes
-//! an override of the runtime config key of the same dotted name ([`super::params`]), applied
-//! in the order given, after the config file and `--set`. Anything else is an error that
+//! a value for the runtime config key of the same dotted name ([`super::params`]), which the
+//! command line applies in the order given, after the config file and `--set`. Anything else is an error that
 //! names it, so a typo does not silently run the node with other settings.
 
 use std::path::Path;
 
 use serde_norway::Value;
 
-use crate::config::Override;
 use crate::error::{Error, Result};
 
 use super::params::{is_parameter, USE_SIM_TIME};
@@ -19,8 +18,8 @@ use super::params::{is_parameter, USE_SIM_TIME};
 /// What `--ros-args` said.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct RosArgs {
-    /// Config overrides from `-p` and `--params-file`, in order.
-    pub sets: Vec<Override>,
+    /// Config keys and values from `-p` and `--params-file`, in order.
+    pub sets: Vec<(String, Value)>,
     /// Topic remaps `from:=to`.
     pub remaps: Vec<String>,
     /// `-r __node:=NAME`.
@@ -93,8 +92,8 @@ enum Item {
     File(String),
 }
 
-/// The override a parameter stands for.
-fn param_override(name: &str, value: Value) -> Result<Override> {
+/// The config key and value a parameter stands for.
+fn param_override(name: &str, value: Value) -> Result<(String, Value)> {
     if !is_parameter(name) {
         return Err(Error::Config(format!(
             "`{name}` is not a parameter of the owas node (see `ros2 param list` or the \
@@ -121,20 +120,20 @@ fn param_override(name: &str, value: Value) -> Result<Override> {
         }
         (_, v) => v,
     };
-    Override::new(&key, value)
+    Ok((key, value))
 }
 
-/// The overrides of a ROS 2 parameters file for the node `name` in `ns`: the sections under
+/// The config keys and values of a ROS 2 parameters file for the node `name` in `ns`: the sections under
 /// `/**`, `**`, `/**/NAME`, `NAME`, `/NAME` or `NS/NAME`, each a `ros__parameters` mapping
 /// (nested mappings join into dotted names).
-pub fn params_file(path: &Path, name: &str, ns: &str) -> Result<Vec<Override>> {
+pub fn params_file(path: &Path, name: &str, ns: &str) -> Result<Vec<(String, Value)>> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| Error::Config(format!("parameters file {}: {e}", path.display())))?;
     params_text(&text, &path.display().to_string(), name, ns)
 }
 
 /// [`params_file`] on text (`origin` names it in errors).
-pub fn params_text(text: &str, origin: &str, name: &str, ns: &str) -> Result<Vec<Override>> {
+pub fn params_text(text: &str, origin: &str, name: &str, ns: &str) -> Result<Vec<(String, Value)>> {
     let root: Value = serde_norway::from_str(text)
         .map_err(|e| Error::Config(format!("parameters file {origin}: not YAML: {e}")))?;
     let Value::Mapping(nodes) = root else {
@@ -206,6 +205,12 @@ mod tests {
         s.split_whitespace().map(str::to_string).collect()
     }
 
+    fn text(sets: &[(String, Value)]) -> Vec<String> {
+        sets.iter()
+            .map(|(k, v)| format!("{k}={}", serde_norway::to_string(v).unwrap().trim()))
+            .collect()
+    }
+
     #[test]
     fn params_remaps_and_names() {
         let r = parse_ros_args(
@@ -214,7 +219,7 @@ mod tests {
             "/",
         )
         .unwrap();
-        let sets: Vec<String> = r.sets.iter().map(|o| o.to_string()).collect();
+        let sets = text(&r.sets);
         assert_eq!(sets, ["pipeline.hop=5", "node.use_sim_time=true"]);
         assert_eq!(r.name.as_deref(), Some("cam_owas"));
         assert_eq!(r.namespace.as_deref(), Some("/r1"));
@@ -233,7 +238,7 @@ mod tests {
 
     #[test]
     fn params_file_sections_by_node() {
-        let text = "\
+        let yaml = "\
 /**:
   ros__parameters:
     use_sim_time: true
@@ -249,11 +254,7 @@ mod tests {
     pipeline:
       hop: 99
 ";
-        let sets: Vec<String> = params_text(text, "t.yaml", "owas", "/r1")
-            .unwrap()
-            .iter()
-            .map(|o| o.to_string())
-            .collect();
+        let sets = text(&params_text(yaml, "t.yaml", "owas", "/r1").unwrap());
         assert_eq!(sets.len(), 4, "{sets:?}");
         assert!(sets.contains(&"node.use_sim_time=true".to_string()));
         assert!(sets.contains(&"novelty.threshold=0.25".to_string()));

@@ -62,7 +62,9 @@ pub fn effective_config(args: &Args) -> anyhow::Result<RuntimeConfig> {
             .flag("node.name", args.name.as_ref())?
             .flag("node.namespace", args.namespace.as_ref())?
             .flag("node.domain_id", args.domain_id)?;
-        sets.extend(r.sets);
+        for (key, value) in r.sets {
+            sets.push(owas::config::Override::new(&key, value)?);
+        }
         if let Some(name) = &r.name {
             sets.push(owas::config::Override::new("node.name", name)?);
         }
