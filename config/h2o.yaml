@@ -12,7 +12,7 @@ layout: h2o
 
 # Model file (self-describing safetensors: layout, classes, novel classes, calibrated
 # threshold). Relative paths are relative to the working directory. `--model` overrides it.
-# model: models/epgcn_h2o.safetensors
+model: models/epgcn_h2o_small.safetensors
 
 # frame_id of the headers of /owas/actions and /owas/segments.
 frame_id: camera
@@ -35,8 +35,9 @@ pipeline:
   # means lower latency and more compute (one inference per `hop` frames).
   hop: 10
   # Frames a decision waits for, to see some future context (adds lookahead / fps seconds
-  # of latency). hop + lookahead must not exceed window.
-  lookahead: 0
+  # of latency). hop + lookahead must not exceed window. 30 = 1 s: the latency that the
+  # Bimacs lookahead table in README.md chose, at this layout's 30 fps (built-in default 0).
+  lookahead: 30
   # While a stream is younger than one window: pad (fill the window in front with copies
   # of the first frame, as training pads windows reaching before a take's start), wait (no
   # inference until the window is full; the first full window decides the frames before
@@ -48,10 +49,11 @@ pipeline:
   fusion: mean
   # Causal smoothing of the decisions, in frames; 1 = off. Frames keep the current state
   # until a change has lasted, so smoothing adds no latency, only later switches.
+  # Here: Bimacs' 3/8/8 frames at 15 fps, as the same times at 30 fps.
   smoothing:
-    novel_enter: 1    # frames in a row scored novel before the novelty flag turns on
-    novel_exit: 1     # frames in a row scored known before it turns off
-    min_frames: 1     # frames in a row of a new known class before the label changes
+    novel_enter: 6    # frames in a row scored novel before the novelty flag turns on
+    novel_exit: 16    # frames in a row scored known before it turns off
+    min_frames: 16    # frames in a row of a new known class before the label changes
   # Pairing of skeleton and objects messages into graph frames.
   sync:
     # Largest |skeleton stamp - objects stamp| that still pairs (also used to match ground

@@ -683,11 +683,23 @@ mod tests {
         assert_eq!(b, d);
         let h = RuntimeConfig::from_yaml(include_str!("../config/h2o.yaml"), "h2o.yaml").unwrap();
         assert_eq!(h.layout.as_deref(), Some("h2o"));
+        assert_eq!(
+            h.model.as_deref(),
+            Some(std::path::Path::new("models/epgcn_h2o_small.safetensors"))
+        );
         let mut d = RuntimeConfig {
             layout: h.layout.clone(),
+            model: h.model.clone(),
             ..RuntimeConfig::default()
         };
         d.pipeline.sync.slop_ns = 12_000_000;
+        // The Bimacs deployment's times at 30 fps (marked in the file).
+        d.pipeline.lookahead = 30;
+        d.pipeline.smoothing = crate::stream::SmoothingConfig {
+            novel_enter: 6,
+            novel_exit: 16,
+            min_frames: 16,
+        };
         assert_eq!(h, d);
     }
 
