@@ -37,4 +37,6 @@ export OWAS_METRICS_VENV="${OWAS_METRICS_VENV:-$ROOT/.venv-metrics}"
 bash scripts/ci_metrics.sh
 
 echo "== rust tests, DDS and rclpy harness included (inside a loopback-only network namespace)"
-OWAS_REQUIRE_DDS=1 bash scripts/netns.sh cargo test --release --offline --workspace --no-fail-fast
+# One test at a time: the DDS tests share the loopback network and the two cores, and a test
+# that loads the machine must not delay another one's discovery.
+OWAS_REQUIRE_DDS=1 RUST_TEST_THREADS=1 bash scripts/netns.sh cargo test --release --offline --workspace --no-fail-fast

@@ -53,6 +53,15 @@ fn pipeline(layout: &Layout, hop: usize, delay: Duration) -> Pipeline {
     .unwrap()
 }
 
+/// The tests of this file share one DDS domain and a 2-core machine: run one at a time
+/// (whatever the test harness's thread count), so that one test's load cannot delay another's
+/// discovery or deliveries.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 fn domain() -> u16 {
     std::env::var("ROS_DOMAIN_ID")
         .ok()
@@ -175,7 +184,7 @@ impl Peer {
         // writer it has not matched yet and gets them again only on the writer's next
         // heartbeat, a round later than their neighbours: in a test that publishes a burst,
         // that reorders the topics. Give the node's readers time to match the peer's writers.
-        std::thread::sleep(Duration::from_millis(500));
+        std::thread::sleep(Duration::from_millis(1000));
         p
     }
 
@@ -231,6 +240,7 @@ fn bad_input_and_a_returning_publisher_do_not_stop_the_node() {
     if !dds_allowed() {
         return;
     }
+    let _serial = serial();
     let layout = Layout::bimacs();
     let node = NodeHandle::spawn(
         node_config("owas_bad", "/bad"),
@@ -304,6 +314,7 @@ fn a_slow_model_skips_and_counts_frames_instead_of_queueing() {
     if !dds_allowed() {
         return;
     }
+    let _serial = serial();
     let layout = Layout::bimacs();
     let mut cfg = node_config("owas_slow", "/slow");
     cfg.backpressure.policy = Overload::SkipHops;
@@ -341,6 +352,7 @@ fn publish_bag_sends_the_outputs_of_a_bag() {
     if !dds_allowed() {
         return;
     }
+    let _serial = serial();
     let layout = Layout::bimacs();
     let dir = std::env::temp_dir().join(format!("owas-publish-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -386,7 +398,7 @@ fn publish_bag_sends_the_outputs_of_a_bag() {
     };
     let st = owas::ros::publish::publish_bag(&bag_path, &cfg, &opts).unwrap();
     assert_eq!((st.actions, st.skeletons, st.errors), (5, 5, 0));
-    let end = Instant::now() + Duration::from_secs(5);
+    let end = Instant::now() + Duration::from_secs(20);
     let mut got = Vec::new();
     while got.len() < 5 && Instant::now() < end {
         match sub.take() {
@@ -404,6 +416,7 @@ fn late_objects_over_dds_are_decided_as_the_node_core_decides_them() {
     if !dds_allowed() {
         return;
     }
+    let _serial = serial();
     let layout = Layout::bimacs();
     let mut cfg = node_config("owas_late", "/late");
     // The whole burst may wait: this test is about order, not back-pressure.
@@ -435,6 +448,12 @@ fn late_objects_over_dds_are_decided_as_the_node_core_decides_them() {
     )
     .unwrap();
     let peer = Peer::new("/late", "late");
+    // DDS keeps each writer's order but not the order between the two writers; a burst
+    // sent faster than it is delivered can reach the node with one topic rounds ahead of the
+    // other, and a skeleton would then give up waiting for objects that are on their way
+    // (after 250 ms of later skeleton stamps) where the core, fed in publication order, pairs
+    // them. A millisecond between messages bounds that skew; the node still takes rounds that
+    // hold both topics, out of stamp order.
     for (s, o) in order.iter().cloned() {
         if let Some(s) = s {
             peer.skel.publish(s).unwrap();
@@ -442,6 +461,7 @@ fn late_objects_over_dds_are_decided_as_the_node_core_decides_them() {
         if let Some(o) = o {
             peer.objs.publish(o).unwrap();
         }
+        std::thread::sleep(Duration::from_millis(1));
     }
     // The tail is decided when the stream gap ends the stream.
     let got = peer.frames(60, Duration::from_secs(15));

@@ -173,6 +173,32 @@ fn frame_of(v: &serde_json::Value) -> FrameAction {
     }
 }
 
+/// Stops a node with SIGTERM, as a service manager would, and checks that it exits cleanly.
+fn stop_node(node: &mut Kill, log: impl Fn() -> String) {
+    assert!(Command::new("kill")
+        .args(["-TERM", &node.0.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let st = wait_exit(node, Duration::from_secs(20)).expect("node did not stop on SIGTERM");
+    assert!(st.success(), "node exit status {st:?}:\n{}", log());
+}
+
+/// Every frame of the `/owas/actions` messages an echo wrote to `path`.
+fn echoed_frames(path: &Path) -> Vec<FrameAction> {
+    jsonl(path)
+        .iter()
+        .flat_map(|m| {
+            m["frames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(frame_of)
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
 #[test]
 fn rclpy_publisher_to_node_matches_replay() {
     let Some(venv) = dds_allowed() else { return };
@@ -272,31 +298,10 @@ fn rclpy_publisher_to_node_matches_replay() {
     assert!(wait_exit(&mut markers, Duration::from_secs(10)).is_some_and(|s| s.success()));
     // Let a diagnostics period pass, then stop the node as a service manager would.
     std::thread::sleep(Duration::from_millis(800));
-    let pid = node.0.id().to_string();
-    assert!(Command::new("kill")
-        .args(["-TERM", &pid])
-        .status()
-        .unwrap()
-        .success());
-    let st = wait_exit(&mut node, Duration::from_secs(20)).expect("node did not stop on SIGTERM");
-    assert!(
-        st.success(),
-        "node exit status {st:?}:\n{}",
-        node_log_text()
-    );
+    stop_node(&mut node, node_log_text);
     std::thread::sleep(Duration::from_millis(500));
 
-    let got: Vec<FrameAction> = jsonl(&dir.join("owas_actions.jsonl"))
-        .iter()
-        .flat_map(|m| {
-            m["frames"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(frame_of)
-                .collect::<Vec<_>>()
-        })
-        .collect();
+    let got = echoed_frames(&dir.join("owas_actions.jsonl"));
     assert_eq!(got.len(), expected.len());
     for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
         assert_eq!(g, e, "frame {i} differs");
@@ -517,30 +522,10 @@ fn rclpy_parameter_client_lists_gets_and_sets() {
         node_log_text()
     );
     std::thread::sleep(Duration::from_millis(800));
-    assert!(Command::new("kill")
-        .args(["-TERM", &node.0.id().to_string()])
-        .status()
-        .unwrap()
-        .success());
-    let st = wait_exit(&mut node, Duration::from_secs(20)).expect("node did not stop on SIGTERM");
-    assert!(
-        st.success(),
-        "node exit status {st:?}:\n{}",
-        node_log_text()
-    );
+    stop_node(&mut node, node_log_text);
     std::thread::sleep(Duration::from_millis(500));
 
-    let frames: Vec<FrameAction> = jsonl(&dir.join("owas_actions.jsonl"))
-        .iter()
-        .flat_map(|m| {
-            m["frames"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(frame_of)
-                .collect::<Vec<_>>()
-        })
-        .collect();
+    let frames = echoed_frames(&dir.join("owas_actions.jsonl"));
     assert_eq!(frames.len(), 60);
     assert!(
         frames.iter().all(|f| f.novel),
@@ -641,15 +626,7 @@ fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
             std::thread::sleep(Duration::from_millis(500));
         }
     };
-    let stop = |node: &mut Kill| {
-        assert!(Command::new("kill")
-            .args(["-TERM", &node.0.id().to_string()])
-            .status()
-            .unwrap()
-            .success());
-        let st = wait_exit(node, Duration::from_secs(20)).expect("node did not stop");
-        assert!(st.success());
-    };
+    let log = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
 
     let mut node = start(&[], "node1.log");
     let list = until_listed();
@@ -675,7 +652,7 @@ fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
     assert!(dump.contains("ros__parameters"), "{dump}");
     let dump_file = dir.join("dump.yaml");
     std::fs::write(&dump_file, &dump).unwrap();
-    stop(&mut node);
+    stop_node(&mut node, || log("node1.log"));
 
     let dump_arg = dump_file.to_string_lossy().to_string();
     let mut node = start(&["--ros-args", "--params-file", &dump_arg], "node2.log");
@@ -684,6 +661,6 @@ fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
     assert!(got.contains("0.25"), "{got}");
     let got = ros2_cmd(&["get", "/owas_test", "pipeline.smoothing.min_frames"]);
     assert!(got.contains("Integer value is: 5"), "{got}");
-    stop(&mut node);
+    stop_node(&mut node, || log("node2.log"));
     let _ = std::fs::remove_dir_all(&dir);
 }
