@@ -173,6 +173,23 @@ fn frame_of(v: &serde_json::Value) -> FrameAction {
     }
 }
 
+/// Starts `owas node` on `cfg` and `model` with `extra` arguments, its stderr in `log`;
+/// `filter` is its `OWAS_LOG` (`None`: the default filter).
+fn start_node(cfg: &Path, model: &Path, extra: &[&str], log: &Path, filter: Option<&str>) -> Kill {
+    let mut cmd = common::owas();
+    cmd.args(["node", "--config"])
+        .arg(cfg)
+        .arg("--model")
+        .arg(model)
+        .args(extra)
+        .stderr(std::fs::File::create(log).unwrap());
+    match filter {
+        Some(f) => cmd.env("OWAS_LOG", f),
+        None => cmd.env_remove("OWAS_LOG"),
+    };
+    Kill(cmd.spawn().unwrap())
+}
+
 /// Stops a node with SIGTERM, as a service manager would, and checks that it exits cleanly.
 fn stop_node(node: &mut Kill, log: impl Fn() -> String) {
     assert!(Command::new("kill")
@@ -253,18 +270,7 @@ fn rclpy_publisher_to_node_matches_replay() {
         &["--quiet"],
         domain,
     );
-    let node_log = std::fs::File::create(dir.join("node.log")).unwrap();
-    let mut node = Kill(
-        common::owas()
-            .args(["node", "--config"])
-            .arg(&cfg)
-            .arg("--model")
-            .arg(&model)
-            .env("OWAS_LOG", "info")
-            .stderr(node_log)
-            .spawn()
-            .unwrap(),
-    );
+    let mut node = start_node(&cfg, &model, &[], &dir.join("node.log"), Some("info"));
     let st = Command::new(venv.join("bin/python"))
         .arg(common::root().join("tests/ros/publish_bag.py"))
         .arg(&bag_path)
@@ -375,21 +381,20 @@ fn rclpy_parameter_client_lists_gets_and_sets() {
         &["--quiet"],
         domain,
     );
-    let node_log = std::fs::File::create(dir.join("node.log")).unwrap();
-    let mut node = Kill(
-        common::owas()
-            .args(["node", "--config"])
-            .arg(&cfg)
-            .arg("--model")
-            .arg(&model)
-            .args(["--ros-args", "-p", "pipeline.smoothing.min_frames:=2"])
-            .arg("--params-file")
-            .arg(&params_file)
-            // The default filter: owas at info, its dependencies at warn.
-            .env_remove("OWAS_LOG")
-            .stderr(node_log)
-            .spawn()
-            .unwrap(),
+    let params_arg = params_file.to_string_lossy().to_string();
+    // The default filter: owas at info, its dependencies at warn.
+    let mut node = start_node(
+        &cfg,
+        &model,
+        &[
+            "--ros-args",
+            "-p",
+            "pipeline.smoothing.min_frames:=2",
+            "--params-file",
+            &params_arg,
+        ],
+        &dir.join("node.log"),
+        None,
     );
     let node_log_text = || std::fs::read_to_string(dir.join("node.log")).unwrap_or_default();
     let out = Command::new(venv.join("bin/python"))
@@ -588,19 +593,7 @@ fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
     let dir = common::tempdir("node-ros2cli");
     let model = common::tiny_model(&dir.join("model.safetensors"), "bimacs", None);
     let cfg = write_config(&dir, 0.5, domain);
-    let start = |extra: &[&str], log: &str| {
-        Kill(
-            common::owas()
-                .args(["node", "--config"])
-                .arg(&cfg)
-                .arg("--model")
-                .arg(&model)
-                .args(extra)
-                .stderr(std::fs::File::create(dir.join(log)).unwrap())
-                .spawn()
-                .unwrap(),
-        )
-    };
+    let start = |extra: &[&str], log: &str| start_node(&cfg, &model, extra, &dir.join(log), None);
     let ros2_cmd = |args: &[&str]| -> String {
         let out = Command::new(&ros2)
             .args(["param"])

@@ -198,20 +198,19 @@ impl ParamServices {
     }
 
     fn register(&mut self, poll: &Poll) -> Result<()> {
-        let r = poll.registry();
-        let reg = |e: std::io::Error| Error::ros("registering a parameter service", e);
-        r.register(&mut self.get, PARAMS, Interest::READABLE)
-            .map_err(reg)?;
-        r.register(&mut self.get_types, PARAMS, Interest::READABLE)
-            .map_err(reg)?;
-        r.register(&mut self.set, PARAMS, Interest::READABLE)
-            .map_err(reg)?;
-        r.register(&mut self.set_atomically, PARAMS, Interest::READABLE)
-            .map_err(reg)?;
-        r.register(&mut self.list, PARAMS, Interest::READABLE)
-            .map_err(reg)?;
-        r.register(&mut self.describe, PARAMS, Interest::READABLE)
-            .map_err(reg)?;
+        let servers: [&mut dyn rustdds::mio1::event::Source; 6] = [
+            &mut self.get,
+            &mut self.get_types,
+            &mut self.set,
+            &mut self.set_atomically,
+            &mut self.list,
+            &mut self.describe,
+        ];
+        for s in servers {
+            poll.registry()
+                .register(s, PARAMS, Interest::READABLE)
+                .map_err(|e| Error::ros("registering a parameter service", e))?;
+        }
         Ok(())
     }
 
