@@ -16,7 +16,7 @@ use owas::msg::{ActionSegmentation, FrameAction, Header, Object, Objects, Point,
 use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
 use owas::ros::std_msgs::DiagnosticArray;
 use owas::ros::{self, NodeConfig, NodeHandle, NodeReport, Overload, QosConfig, Reliability};
-use owas::stream::{Pipeline, PipelineConfig};
+use owas::stream::{Pipeline, PipelineConfig, SyncConfig};
 
 fn dds_allowed() -> bool {
     if ros::in_loopback_namespace() {
@@ -31,6 +31,10 @@ fn dds_allowed() -> bool {
 }
 
 fn pipeline(layout: &Layout, hop: usize, delay: Duration) -> Pipeline {
+    pipeline_with_sync(layout, hop, delay, SyncConfig::default())
+}
+
+fn pipeline_with_sync(layout: &Layout, hop: usize, delay: Duration, sync: SyncConfig) -> Pipeline {
     Pipeline::new(
         layout,
         Box::new(MeanX { delay }),
@@ -47,6 +51,7 @@ fn pipeline(layout: &Layout, hop: usize, delay: Duration) -> Pipeline {
         &PipelineConfig {
             window: 16,
             hop,
+            sync,
             ..Default::default()
         },
     )
@@ -396,9 +401,12 @@ fn publish_bag_sends_the_outputs_of_a_bag() {
         wait_for_subscriber_s: 20.0,
         inputs: true,
     };
-    let st = owas::ros::publish::publish_bag(&bag_path, &cfg, &opts).unwrap();
-    assert_eq!((st.actions, st.skeletons, st.errors), (5, 5, 0));
-    let end = Instant::now() + Duration::from_secs(20);
+    // The listener takes while the bag is published, as any subscriber does: rustdds stops
+    // handing out a reliable writer's untaken samples once that writer has left, so samples
+    // read only after `publish_bag` returned may be gone.
+    let bag = bag_path.clone();
+    let publishing = std::thread::spawn(move || owas::ros::publish::publish_bag(&bag, &cfg, &opts));
+    let end = Instant::now() + Duration::from_secs(30);
     let mut got = Vec::new();
     while got.len() < 5 && Instant::now() < end {
         match sub.take() {
@@ -406,6 +414,8 @@ fn publish_bag_sends_the_outputs_of_a_bag() {
             _ => std::thread::sleep(Duration::from_millis(5)),
         }
     }
+    let st = publishing.join().unwrap().unwrap();
+    assert_eq!((st.actions, st.skeletons, st.errors), (5, 5, 0));
     let ids: Vec<i32> = got.iter().map(|m| m.frames[0].label_id).collect();
     assert_eq!(ids, vec![0, 1, 2, 3, 4]);
     let _ = std::fs::remove_dir_all(&dir);
@@ -441,19 +451,25 @@ fn late_objects_over_dds_are_decided_as_the_node_core_decides_them() {
         order.push((None, Some(moving(i))));
     }
 
-    let node = NodeHandle::spawn(
-        cfg.clone(),
-        layout.clone(),
-        pipeline(&layout, 4, Duration::ZERO),
-    )
-    .unwrap();
-    let peer = Peer::new("/late", "late");
     // DDS keeps each writer's order but not the order between the two writers; a burst
     // sent faster than it is delivered can reach the node with one topic rounds ahead of the
     // other, and a skeleton would then give up waiting for objects that are on their way
-    // (after 250 ms of later skeleton stamps) where the core, fed in publication order, pairs
-    // them. A millisecond between messages bounds that skew; the node still takes rounds that
+    // where the core, fed in publication order, pairs them. With the default 250 ms of later
+    // skeleton stamps, objects three frames late leave one frame of margin: a few
+    // milliseconds of skew on a loaded machine. A skeleton here waits one second of stamps
+    // (twelve frames of margin) and 2 ms separate messages; the node still takes rounds that
     // hold both topics, out of stamp order.
+    let sync = SyncConfig {
+        max_wait_ns: 1_000_000_000,
+        ..Default::default()
+    };
+    let node = NodeHandle::spawn(
+        cfg.clone(),
+        layout.clone(),
+        pipeline_with_sync(&layout, 4, Duration::ZERO, sync.clone()),
+    )
+    .unwrap();
+    let peer = Peer::new("/late", "late");
     for (s, o) in order.iter().cloned() {
         if let Some(s) = s {
             peer.skel.publish(s).unwrap();
@@ -461,14 +477,18 @@ fn late_objects_over_dds_are_decided_as_the_node_core_decides_them() {
         if let Some(o) = o {
             peer.objs.publish(o).unwrap();
         }
-        std::thread::sleep(Duration::from_millis(1));
+        std::thread::sleep(Duration::from_millis(2));
     }
     // The tail is decided when the stream gap ends the stream.
     let got = peer.frames(60, Duration::from_secs(15));
     let report = node.join().unwrap();
     assert_eq!(report.queue.frames_skipped_backpressure, 0);
 
-    let mut core = owas::ros::NodeCore::new(&cfg, &layout, pipeline(&layout, 4, Duration::ZERO));
+    let mut core = owas::ros::NodeCore::new(
+        &cfg,
+        &layout,
+        pipeline_with_sync(&layout, 4, Duration::ZERO, sync),
+    );
     let mut want = Vec::new();
     for (s, o) in order {
         let now = Instant::now();
