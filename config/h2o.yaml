@@ -148,3 +148,34 @@ node:
     scale: null                   # layout units to metres; null = from the layout (mm: 0.001)
     joint_size: 0.04              # joint sphere diameter, m
     text_size: 0.08               # label text height, m
+  # Stamp the node's own messages (diagnostics) with /clock instead of the wall clock, as
+  # under `ros2 bag play --clock` (ROS's use_sim_time parameter).
+  use_sim_time: false
+  # The message types on topics.skeleton and topics.objects. TF, markers and poses are in
+  # metres (REP-103) and scaled to the layout's unit; owas_msgs are in the layout's unit.
+  sources:
+    skeleton:
+      # owas (owas_msgs/Skeleton), tf (tf2_msgs/TFMessage, one transform per joint: point
+      # topics.skeleton at /tf) or markers (visualization_msgs/MarkerArray, one marker per
+      # joint, as the Azure Kinect ROS driver's /body_tracking_data).
+      format: owas
+      # Tracker joint names to the layout's joints: a shipped map (mediapipe_hands for this layout;
+      # config/joint_maps/) or a map file. Empty: the tracker uses the layout's names.
+      joint_map: ""
+      # tf: only transforms from this parent frame are joints; empty = any parent.
+      tf_parent_frame: ""
+      # tf: child frame of a joint; {joint} a tracker joint name, {body} the body id.
+      tf_frame_pattern: "{joint}_{body}"
+      # tf: a frame whose transforms stopped arriving is complete after this long (s).
+      tf_frame_timeout_s: 0.1
+      # markers: marker id = body id x stride + joint index.
+      marker_id_stride: 100
+      # With several people in view: nearest (to the sensor), most_confident, or fixed
+      # (body_id). The body followed is reported in /diagnostics.
+      body: nearest
+      body_id: 0
+    objects:
+      # owas (owas_msgs/Objects) or pose_array (geometry_msgs/PoseArray; not for H2O,
+    #   which needs box corners).
+      format: owas
+      labels: []

@@ -54,7 +54,8 @@ if [[ -d "$ROS2CLI" ]]; then
   ROS2CLI_HASH="$(cd "$ROS2CLI" && find . -type f -name '*.py' | sort | xargs cat | sha256sum | cut -d' ' -f1)"
 fi
 
-MSG_HASH="$(cd "$ROOT" && cat msg/package.xml msg/CMakeLists.txt msg/msg/*.msg | sha256sum | cut -d' ' -f1)"
+MSG_HASH="$(cd "$ROOT" && cat msg/package.xml msg/CMakeLists.txt msg/msg/*.msg tests/ros/tf2_msgs/package.xml \
+  tests/ros/tf2_msgs/CMakeLists.txt tests/ros/tf2_msgs/msg/*.msg | sha256sum | cut -d' ' -f1)"
 STAMP_WANT="$(printf '%s\n' "${PINS_RUNTIME[@]}" "${PINS_BUILD[@]}" "$MSG_HASH" "${PINS_ROS2CLI[@]}" "$ROS2CLI_HASH" | sha256sum | cut -d' ' -f1)"
 STAMP_FILE="$VENV/.owas_ros_venv"
 
@@ -63,6 +64,7 @@ check() {
 import rclpy, mcap, mcap_ros2, numpy, rosbags  # noqa: F401
 from rclpy.serialization import serialize_message
 from owas_msgs.msg import Skeleton, Objects, ActionSegmentation, FrameLabel, ActionSegment  # noqa: F401
+from tf2_msgs.msg import TFMessage  # noqa: F401
 assert serialize_message(Skeleton())[:2] == b"\x00\x01"
 PY
 }
@@ -91,11 +93,15 @@ fi
 BUILD="$(mktemp -d)"
 trap 'rm -rf "$BUILD"' EXIT
 export AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" PATH="$VENV/bin:$PATH"
-cmake -S "$ROOT/msg" -B "$BUILD" -DCMAKE_INSTALL_PREFIX="$VENV" \
-  -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release >"$BUILD/configure.log" 2>&1 \
-  || { cat "$BUILD/configure.log"; exit 1; }
-cmake --build "$BUILD" -j "$(nproc)" >"$BUILD/build.log" 2>&1 || { tail -50 "$BUILD/build.log"; exit 1; }
-cmake --install "$BUILD" >/dev/null
+# owas_msgs, and tf2_msgs/TFMessage for the harness's TF publisher (not among the wheels).
+for PKG in "$ROOT/msg" "$ROOT/tests/ros/tf2_msgs"; do
+  B="$BUILD/$(basename "$PKG")"
+  cmake -S "$PKG" -B "$B" -DCMAKE_INSTALL_PREFIX="$VENV" \
+    -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release >"$BUILD/configure.log" 2>&1 \
+    || { cat "$BUILD/configure.log"; exit 1; }
+  cmake --build "$B" -j "$(nproc)" >"$BUILD/build.log" 2>&1 || { tail -50 "$BUILD/build.log"; exit 1; }
+  cmake --install "$B" >/dev/null
+done
 
 if [[ -d "$ROS2CLI" ]]; then
   # pip builds in the source tree, which may be read-only: build from a copy.

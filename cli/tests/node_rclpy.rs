@@ -52,8 +52,8 @@ fn test_domain(k: u16) -> u16 {
     base + k
 }
 
-/// One synthetic take cut to `frames` frames, as a bag.
-fn synth_bag(dir: &Path, frames: usize) -> PathBuf {
+/// One synthetic take cut to `frames` frames.
+fn synth_take(frames: usize) -> owas::take::Take {
     let cfg = common::pouring(1);
     let spec = &synth::plan(&cfg).unwrap()[0];
     let mut t = synth::generate_take(&cfg, spec).unwrap();
@@ -61,13 +61,29 @@ fn synth_bag(dir: &Path, frames: usize) -> PathBuf {
     let last = t.skeletons.last().unwrap().header.stamp;
     t.objects.retain(|o| o.header.stamp <= last);
     t.labels.retain(|l| l.stamp <= last);
+    t
+}
+
+/// One synthetic take cut to `frames` frames, as a bag.
+fn synth_bag(dir: &Path, frames: usize) -> PathBuf {
     let p = dir.join("take.mcap");
-    bag::write_take(&p, &t).unwrap();
+    bag::write_take(&p, &synth_take(frames)).unwrap();
     p
 }
 
 fn write_config(dir: &Path, threshold: f32, domain: u16) -> PathBuf {
-    let p = dir.join("node.yaml");
+    write_config_with(dir, "node.yaml", threshold, domain, "")
+}
+
+/// A runtime config named `name`, with `node_extra` (indented YAML) added to its node section.
+fn write_config_with(
+    dir: &Path,
+    name: &str,
+    threshold: f32,
+    domain: u16,
+    node_extra: &str,
+) -> PathBuf {
+    let p = dir.join(name);
     std::fs::write(
         &p,
         format!(
@@ -79,7 +95,7 @@ fn write_config(dir: &Path, threshold: f32, domain: u16) -> PathBuf {
                domain_id: {domain}\n  \
                input_qos: {{reliability: reliable, depth: 100}}\n  \
                stream_gap_s: 1.0\n  \
-               diagnostics_period_s: 0.5\n"
+               diagnostics_period_s: 0.5\n{node_extra}"
         ),
     )
     .unwrap();
@@ -655,5 +671,194 @@ fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
     let got = ros2_cmd(&["get", "/owas_test", "pipeline.smoothing.min_frames"]);
     assert!(got.contains("Integer value is: 5"), "{got}");
     stop_node(&mut node, || log("node2.log"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// What the node sees of a take sent in metres by a tracker: each coordinate through
+/// metres and back (`x · 0.001 · 1000`, as the publisher and the node compute it), and with
+/// `mid_hip_from_hips` the layout's MidHip as the mean of the hips (a tracker without a
+/// mid-hip joint, such as the Azure Kinect). Objects' centres go through metres when they are
+/// sent as poses.
+fn as_tracker_sends(
+    take: &owas::take::Take,
+    mid_hip_from_hips: bool,
+    poses: bool,
+) -> owas::take::Take {
+    let m = |v: f64| v * 0.001 * 1000.0;
+    let through = |p: &owas::msg::Point| owas::msg::Point {
+        x: m(p.x),
+        y: m(p.y),
+        z: m(p.z),
+    };
+    let mut t = take.clone();
+    for s in &mut t.skeletons {
+        for p in &mut s.positions {
+            *p = through(p);
+        }
+        if mid_hip_from_hips {
+            let at = |n: &str| s.joint_names.iter().position(|j| j == n).unwrap();
+            let (mid, r, l) = (at("MidHip"), at("RHip"), at("LHip"));
+            if s.confidence[r] > 0.0 && s.confidence[l] > 0.0 {
+                let (pl, pr) = (s.positions[l], s.positions[r]);
+                // The node's mean: 0 + left/2 + right/2 (the map lists HIP_LEFT first).
+                s.positions[mid] = owas::msg::Point {
+                    x: 0.0 + pl.x / 2.0 + pr.x / 2.0,
+                    y: 0.0 + pl.y / 2.0 + pr.y / 2.0,
+                    z: 0.0 + pl.z / 2.0 + pr.z / 2.0,
+                };
+                s.confidence[mid] = 1.0;
+            } else {
+                s.confidence[mid] = 0.0;
+            }
+        }
+    }
+    if poses {
+        for o in t.objects.iter_mut().flat_map(|o| o.objects.iter_mut()) {
+            o.center = through(&o.center);
+        }
+    }
+    t
+}
+
+/// Skeletons as a body tracker publishes them (TF frames per joint with OpenPose names, or an
+/// Azure Kinect body-tracking MarkerArray), objects as a PoseArray, with a second person
+/// farther away: the node follows the nearest body and decides every frame exactly as `owas
+/// replay` decides the same frames sent as owas_msgs, and reports the body in `/diagnostics`.
+#[test]
+fn tracker_sources_decide_as_the_same_frames_in_owas_msgs() {
+    let Some(venv) = dds_allowed() else { return };
+    let domain = test_domain(3);
+    let dir = common::tempdir("node-rclpy-sources");
+    let model = common::tiny_model(&dir.join("model.safetensors"), "bimacs", None);
+    let take = synth_take(60);
+    let bag_path = dir.join("take.mcap");
+    bag::write_take(&bag_path, &take).unwrap();
+    let joints = owas::layout::BIMACS_JOINTS.join(",");
+    let labels = owas::layout::BIMACS_OBJECTS.join(",");
+    let maps = common::root().join("config/joint_maps");
+
+    let cases = [
+        (
+            "tf",
+            "  sources:\n    skeleton: {format: tf, joint_map: openpose_body25, tf_parent_frame: camera}\n    objects:\n      format: pose_array\n      labels: [LABELS]\n",
+            maps.join("openpose_body25.yaml"),
+            false,
+            true,
+        ),
+        (
+            "markers",
+            "  sources:\n    skeleton: {format: markers, joint_map: azure_kinect, body: nearest}\n",
+            maps.join("azure_kinect.yaml"),
+            true,
+            false,
+        ),
+    ];
+    for (k, (form, extra, map, mid_hip, poses)) in cases.into_iter().enumerate() {
+        let extra = extra.replace("LABELS", &labels);
+        let sub = dir.join(form);
+        std::fs::create_dir_all(&sub).unwrap();
+        let seen = sub.join("take.mcap");
+        bag::write_take(&seen, &as_tracker_sends(&take, mid_hip, poses)).unwrap();
+        let d = domain + 10 * k as u16;
+        // A threshold at the median novelty, so that known and novel decisions are compared.
+        let probe = write_config_with(&dir, &format!("probe-{form}.yaml"), 0.5, d, &extra);
+        let (probe_frames, _) = replay(&dir, &probe, &model, &seen);
+        let mut scores: Vec<f32> = probe_frames.iter().map(|f| f.novelty_score).collect();
+        scores.sort_by(f32::total_cmp);
+        let cfg = write_config_with(
+            &dir,
+            &format!("{form}.yaml"),
+            scores[scores.len() / 2],
+            d,
+            &extra,
+        );
+        let (expected, _) = replay(&dir, &cfg, &model, &seen);
+        assert!(expected.len() >= 50, "{form}: {} frames", expected.len());
+        assert!(expected.iter().any(|f| f.novel) && expected.iter().any(|f| !f.novel));
+
+        let n = expected.len().to_string();
+        let mut actions = echo(
+            &venv,
+            &sub,
+            "/owas/actions",
+            "owas_msgs/msg/ActionSegmentation",
+            &["--frames", &n],
+            d,
+        );
+        let _diagnostics = echo(
+            &venv,
+            &sub,
+            "/diagnostics",
+            "diagnostic_msgs/msg/DiagnosticArray",
+            &["--quiet"],
+            d,
+        );
+        let log = sub.join("node.log");
+        let mut node = start_node(&cfg, &model, &[], &log, Some("info"));
+        let mut publish = Command::new(venv.join("bin/python"));
+        publish
+            .arg(common::root().join("tests/ros/publish_bag.py"))
+            .arg(&bag_path)
+            .args(["--fps", "30", "--wait", "30", "--scale", "0.001"])
+            .args(["--skeleton-form", form, "--second-body"])
+            .arg("--joint-map")
+            .arg(&map)
+            .args(["--layout", "bimacs", "--layout-joints", &joints])
+            .args([
+                "--wait-topic",
+                "/owas/actions",
+                "--wait-topic",
+                "/diagnostics",
+            ])
+            .env("ROS_DOMAIN_ID", d.to_string());
+        if poses {
+            publish.args(["--objects-form", "poses", "--labels", &labels]);
+        }
+        assert!(
+            publish.status().unwrap().success(),
+            "{form}: publisher failed"
+        );
+        let node_log_text = || std::fs::read_to_string(&log).unwrap_or_default();
+        let st = wait_exit(&mut actions, Duration::from_secs(60)).expect("echo timed out");
+        assert!(
+            st.success(),
+            "{form}: echo did not get all frames; node log:\n{}",
+            node_log_text()
+        );
+        std::thread::sleep(Duration::from_millis(800));
+        stop_node(&mut node, node_log_text);
+        std::thread::sleep(Duration::from_millis(500));
+
+        let got = echoed_frames(&sub.join("owas_actions.jsonl"));
+        assert_eq!(got.len(), expected.len(), "{form}");
+        for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
+            assert_eq!(g, e, "{form}: frame {i} differs");
+        }
+        let diags = jsonl(&sub.join("diagnostics.jsonl"));
+        let last = diags.last().expect("no diagnostics received");
+        let values: std::collections::BTreeMap<String, String> = last["status"][0]["values"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|kv| {
+                (
+                    kv["key"].as_str().unwrap().to_string(),
+                    kv["value"].as_str().unwrap().to_string(),
+                )
+            })
+            .collect();
+        assert_eq!(values["body_rule"], "nearest", "{form}");
+        assert_eq!(values["body_followed"], "1", "{form}");
+        assert_eq!(values["bodies_in_view"], "2", "{form}");
+        assert_eq!(values["body_switches"], "0", "{form}");
+        assert_eq!(values["source_skeletons_made"], n, "{form}");
+        assert_eq!(values["frames_decided"], n, "{form}");
+        if form == "tf" {
+            // The robot's own frame, once per skeleton.
+            assert_eq!(values["tf_transforms_ignored"], n, "{form}");
+            assert_eq!(values["tf_transforms_late"], "0");
+            assert_eq!(values["poses_unlabelled"], "0");
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,6 +1,8 @@
-//! Rust mirrors of the standard ROS 2 (Jazzy) messages the node publishes besides its own:
-//! `visualization_msgs/MarkerArray` (for RViz and Foxglove) and
-//! `diagnostic_msgs/DiagnosticArray` (for `/diagnostics`). Field order follows the Jazzy
+//! Rust mirrors of the standard ROS 2 (Jazzy) messages the node speaks besides its own: it
+//! publishes `visualization_msgs/MarkerArray` (for RViz and Foxglove) and
+//! `diagnostic_msgs/DiagnosticArray` (for `/diagnostics`), and reads skeletons from body
+//! trackers as `tf2_msgs/TFMessage` or `visualization_msgs/MarkerArray` and object centres as
+//! `geometry_msgs/PoseArray` (see [`crate::ros::sources`]). Field order follows the Jazzy
 //! `.msg` files exactly, because CDR is positional; they travel through the same
 //! [`crate::msg::cdr`] and [`RosMessage`] machinery as the project's own messages.
 
@@ -49,6 +51,34 @@ pub struct Vector3 {
     pub x: f64,
     pub y: f64,
     pub z: f64,
+}
+
+/// `geometry_msgs/Transform`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Transform {
+    pub translation: Vector3,
+    pub rotation: Quaternion,
+}
+
+/// `geometry_msgs/TransformStamped`: the pose of `child_frame_id` in `header.frame_id`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct TransformStamped {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub transform: Transform,
+}
+
+/// `tf2_msgs/TFMessage`: what `/tf` carries.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct TFMessage {
+    pub transforms: Vec<TransformStamped>,
+}
+
+/// `geometry_msgs/PoseArray`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct PoseArray {
+    pub header: Header,
+    pub poses: Vec<Pose>,
 }
 
 /// `std_msgs/ColorRGBA`.
@@ -176,6 +206,12 @@ fn definition(type_name: &str) -> Option<&'static str> {
         "geometry_msgs/msg/Quaternion" => "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n",
         "geometry_msgs/msg/Pose" => "Point position\nQuaternion orientation\n",
         "geometry_msgs/msg/Vector3" => "float64 x\nfloat64 y\nfloat64 z\n",
+        "geometry_msgs/msg/Transform" => "Vector3 translation\nQuaternion rotation\n",
+        "geometry_msgs/msg/TransformStamped" => {
+            "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"
+        }
+        "tf2_msgs/msg/TFMessage" => "geometry_msgs/TransformStamped[] transforms\n",
+        "geometry_msgs/msg/PoseArray" => "std_msgs/Header header\nPose[] poses\n",
         "std_msgs/msg/ColorRGBA" => "float32 r\nfloat32 g\nfloat32 b\nfloat32 a\n",
         "sensor_msgs/msg/CompressedImage" => "std_msgs/Header header\nstring format\nuint8[] data\n",
         "visualization_msgs/msg/UVCoordinate" => "float32 u\nfloat32 v\n",
@@ -227,6 +263,10 @@ std_message! {
     Quaternion => "geometry_msgs/msg/Quaternion",
     Pose => "geometry_msgs/msg/Pose",
     Vector3 => "geometry_msgs/msg/Vector3",
+    Transform => "geometry_msgs/msg/Transform",
+    TransformStamped => "geometry_msgs/msg/TransformStamped",
+    TFMessage => "tf2_msgs/msg/TFMessage",
+    PoseArray => "geometry_msgs/msg/PoseArray",
     ColorRGBA => "std_msgs/msg/ColorRGBA",
     CompressedImage => "sensor_msgs/msg/CompressedImage",
     UVCoordinate => "visualization_msgs/msg/UVCoordinate",

@@ -21,6 +21,7 @@ pub mod params;
 pub mod publish;
 pub mod queue;
 pub mod rosout;
+pub mod sources;
 pub use crate::msg::std_msgs;
 
 use std::collections::BTreeMap;
@@ -186,6 +187,9 @@ pub struct NodeConfig {
     pub markers: MarkersConfig,
     /// Stamp the node's own messages with `/clock` (ROS's `use_sim_time` parameter).
     pub use_sim_time: bool,
+    /// The message types of the inputs on `topics.skeleton` and `topics.objects`: owas_msgs,
+    /// or what body trackers and detectors publish (TF, markers, pose arrays).
+    pub sources: sources::SourcesConfig,
 }
 
 impl Default for NodeConfig {
@@ -205,6 +209,7 @@ impl Default for NodeConfig {
             diagnostics_period_s: 1.0,
             markers: MarkersConfig::default(),
             use_sim_time: false,
+            sources: sources::SourcesConfig::default(),
         }
     }
 }
@@ -244,6 +249,7 @@ impl NodeConfig {
         ] {
             topic_name(&self.resolve(t))?;
         }
+        self.sources.validate()?;
         if self.backpressure.max_queued_frames == 0 || self.backpressure.max_queued_objects == 0 {
             return Err(Error::Config(
                 "node backpressure queue sizes must be >= 1".into(),

@@ -2,8 +2,9 @@
 //! [`NodeCore`].
 //!
 //! Threads:
-//! - the calling thread takes samples off the two subscriptions (mio poll) and puts them in
-//!   the bounded [`InputQueue`]; it never waits for inference;
+//! - the calling thread takes samples off the two subscriptions (mio poll), turns tracker
+//!   messages into owas_msgs ([`Sources`]) and puts them in the bounded [`InputQueue`]; it
+//!   never waits for inference;
 //! - the inference thread drains the queue, drives the pipeline through [`NodeCore`] and
 //!   publishes actions, segments, markers and diagnostics;
 //! - the spinner thread does ros2-client's discovery bookkeeping.
@@ -31,8 +32,9 @@ use crate::stream::{LogOrder, Pipeline, PipelineStats, RejectCounts};
 use super::core::{wall_time, NodeCore, NodeStats, Outputs};
 use super::params::{parameter_event, LiveSettings, ParamStats, Params};
 use super::queue::{Input, InputQueue, QueueStats};
+use super::sources::{ObjectsFormat, SkeletonFormat, SourceStats, Sources};
 use super::{new_node, publisher, spawn_spinner, subscription, NodeConfig};
-use crate::msg::std_msgs::{Clock, DiagnosticArray, KeyValue, MarkerArray};
+use crate::msg::std_msgs::{Clock, DiagnosticArray, KeyValue, MarkerArray, PoseArray, TFMessage};
 
 /// Everything the node counted, returned when it stops.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -52,6 +54,9 @@ pub struct NodeReport {
     /// Parameter service requests, sets applied and refused.
     #[serde(default)]
     pub parameters: ParamStats,
+    /// What the input sources made and ignored (tracker messages, the body followed).
+    #[serde(default)]
+    pub sources: SourceStats,
 }
 
 /// A node running on its own thread (for tests, the replay and the benchmark).
@@ -380,10 +385,9 @@ pub fn run_node(
     // only once use_sim_time is on.
     let mut clock_sub: Option<Subscription<Clock>> = None;
     let t = &cfg.topics;
-    let mut skel_sub: Subscription<Skeleton> =
-        subscription(&mut node, &cfg.resolve(&t.skeleton), &cfg.input_qos)?;
-    let mut obj_sub: Subscription<Objects> =
-        subscription(&mut node, &cfg.resolve(&t.objects), &cfg.input_qos)?;
+    let mut sources = Sources::new(&cfg.sources, layout)?;
+    let mut skel_sub = SkeletonSub::new(&mut node, cfg)?;
+    let mut obj_sub = ObjectsSub::new(&mut node, cfg)?;
     let outs = Outs {
         actions: publisher(&mut node, &cfg.resolve(&t.actions), &cfg.output_qos)?,
         segments: publisher(&mut node, &cfg.resolve(&t.segments), &cfg.output_qos)?,
@@ -401,11 +405,11 @@ pub fn run_node(
     };
 
     let mut poll = Poll::new().map_err(|e| Error::ros("mio poll", e))?;
-    poll.registry()
-        .register(&mut skel_sub, SKELETON, Interest::READABLE)
+    skel_sub
+        .register(&poll)
         .map_err(|e| Error::ros("registering the skeleton subscription", e))?;
-    poll.registry()
-        .register(&mut obj_sub, OBJECTS, Interest::READABLE)
+    obj_sub
+        .register(&poll)
         .map_err(|e| Error::ros("registering the objects subscription", e))?;
     services.register(&poll)?;
     if params.live().use_sim_time {
@@ -422,6 +426,7 @@ pub fn run_node(
     let core = NodeCore::new(cfg, layout, pipeline);
     let (live_tx, live_rx) = std::sync::mpsc::channel::<LiveSettings>();
     let param_stats = Arc::new(std::sync::Mutex::new(ParamStats::default()));
+    let source_stats = Arc::new(std::sync::Mutex::new(sources.stats()));
     let worker = {
         let queue = queue.clone();
         let hw = format!("{}{}", node.namespace(), cfg.name);
@@ -430,6 +435,12 @@ pub fn run_node(
             updates: live_rx,
             sim_clock: sim_clock.clone(),
             param_stats: param_stats.clone(),
+            source_stats: source_stats.clone(),
+            report_sources: cfg.sources != super::sources::SourcesConfig::default(),
+            body_rule: match cfg.sources.skeleton.format {
+                SkeletonFormat::Owas if cfg.sources.skeleton.joint_map.is_empty() => None,
+                _ => Some(cfg.sources.skeleton.body),
+            },
         };
         std::thread::Builder::new()
             .name("owas-infer".into())
@@ -441,7 +452,9 @@ pub fn run_node(
         node = %node.fully_qualified_name(),
         domain,
         skeleton = %cfg.resolve(&t.skeleton),
+        skeleton_format = ?cfg.sources.skeleton.format,
         objects = %cfg.resolve(&t.objects),
+        objects_format = ?cfg.sources.objects.format,
         actions = %cfg.resolve(&t.actions),
         "owas node running"
     );
@@ -457,7 +470,10 @@ pub fn run_node(
             }
         }
         // Edge-triggered readiness: drain both subscriptions every round, whatever fired.
-        take_round(&skel_sub, &obj_sub, &queue);
+        take_round(&skel_sub, &obj_sub, &mut sources, &queue);
+        if let Ok(mut st) = source_stats.lock() {
+            *st = sources.stats();
+        }
         if let Some(c) = &clock_sub {
             while let Ok(Some((m, _))) = c.take() {
                 sim_clock.0.store(m.clock.to_nanos(), Ordering::Relaxed);
@@ -476,7 +492,13 @@ pub fn run_node(
         }
     }
     tracing::info!("owas node stopping: flushing the pipeline");
-    take_round(&skel_sub, &obj_sub, &queue);
+    take_round(&skel_sub, &obj_sub, &mut sources, &queue);
+    for sk in sources.flush_tf(Instant::now() + Duration::from_secs(3600)) {
+        queue.push(Input::Skeleton(sk, Instant::now()));
+    }
+    if let Ok(mut st) = source_stats.lock() {
+        *st = sources.stats();
+    }
     queue.close();
     let report = worker
         .join()
@@ -498,6 +520,7 @@ pub fn run_node(
     let mut report = report;
     report.queue = queue.stats();
     report.parameters = params.stats();
+    report.sources = sources.stats();
     tracing::info!(
         frames = report.pipeline.frames_decided,
         skipped = report.queue.frames_skipped_backpressure,
@@ -506,26 +529,118 @@ pub fn run_node(
     Ok(report)
 }
 
+/// The skeleton subscription, of the type the source's format names.
+enum SkeletonSub {
+    Owas(Subscription<Skeleton>),
+    Tf(Subscription<TFMessage>),
+    Markers(Subscription<MarkerArray>),
+}
+
+impl SkeletonSub {
+    fn new(node: &mut Node, cfg: &NodeConfig) -> Result<Self> {
+        let topic = cfg.resolve(&cfg.topics.skeleton);
+        let q = &cfg.input_qos;
+        Ok(match cfg.sources.skeleton.format {
+            SkeletonFormat::Owas => SkeletonSub::Owas(subscription(node, &topic, q)?),
+            SkeletonFormat::Tf => SkeletonSub::Tf(subscription(node, &topic, q)?),
+            SkeletonFormat::Markers => SkeletonSub::Markers(subscription(node, &topic, q)?),
+        })
+    }
+
+    fn register(&mut self, poll: &Poll) -> std::io::Result<()> {
+        let r = poll.registry();
+        match self {
+            SkeletonSub::Owas(s) => r.register(s, SKELETON, Interest::READABLE),
+            SkeletonSub::Tf(s) => r.register(s, SKELETON, Interest::READABLE),
+            SkeletonSub::Markers(s) => r.register(s, SKELETON, Interest::READABLE),
+        }
+    }
+}
+
+/// The objects subscription, of the type the source's format names.
+enum ObjectsSub {
+    Owas(Subscription<Objects>),
+    Poses(Subscription<PoseArray>),
+}
+
+impl ObjectsSub {
+    fn new(node: &mut Node, cfg: &NodeConfig) -> Result<Self> {
+        let topic = cfg.resolve(&cfg.topics.objects);
+        let q = &cfg.input_qos;
+        Ok(match cfg.sources.objects.format {
+            ObjectsFormat::Owas => ObjectsSub::Owas(subscription(node, &topic, q)?),
+            ObjectsFormat::PoseArray => ObjectsSub::Poses(subscription(node, &topic, q)?),
+        })
+    }
+
+    fn register(&mut self, poll: &Poll) -> std::io::Result<()> {
+        let r = poll.registry();
+        match self {
+            ObjectsSub::Owas(s) => r.register(s, OBJECTS, Interest::READABLE),
+            ObjectsSub::Poses(s) => r.register(s, OBJECTS, Interest::READABLE),
+        }
+    }
+}
+
 /// Takes everything both subscriptions hold and queues it in publication order: by the
 /// samples' source timestamps (the publishers' send times), skeleton first on equal times.
 /// A bag played into the node is published in log-time order, so the node sees it in the
 /// order the replay feeds it however the samples were batched on the way; draining one topic
 /// wholly before the other would let a burst of skeletons run ahead of their objects. A
-/// sample without a source timestamp is placed by its header stamp.
-fn take_round(skel: &Subscription<Skeleton>, objs: &Subscription<Objects>, queue: &InputQueue) {
+/// sample without a source timestamp is placed by its header stamp. Tracker messages become
+/// owas messages here; a TF frame is queued when the message that completes it is.
+fn take_round(skel: &SkeletonSub, objs: &ObjectsSub, sources: &mut Sources, queue: &InputQueue) {
     let now = Instant::now();
     // The replay's reorder buffer, unbounded over one round: released by send time, ties in
     // push order (skeletons are pushed first).
     let mut order = LogOrder::new(usize::MAX);
     let send_ns = |t: i64| u64::try_from(t).unwrap_or(0);
-    for (m, t) in drain(skel, queue, |m| m.header.stamp.to_nanos()) {
-        order.push(send_ns(t), Input::Skeleton(m, now));
+    match skel {
+        SkeletonSub::Owas(sub) => {
+            for (m, t) in drain(sub, queue, |m| m.header.stamp.to_nanos()) {
+                order.push(send_ns(t), Input::Skeleton(sources.skeleton(m), now));
+            }
+        }
+        SkeletonSub::Tf(sub) => {
+            let stamp = |m: &TFMessage| {
+                m.transforms
+                    .first()
+                    .map_or(0, |t| t.header.stamp.to_nanos())
+            };
+            for (m, t) in drain(sub, queue, stamp) {
+                for sk in sources.tf(&m, now) {
+                    order.push(send_ns(t), Input::Skeleton(sk, now));
+                }
+            }
+        }
+        SkeletonSub::Markers(sub) => {
+            let stamp =
+                |m: &MarkerArray| m.markers.first().map_or(0, |k| k.header.stamp.to_nanos());
+            for (m, t) in drain(sub, queue, stamp) {
+                if let Some(sk) = sources.markers(&m) {
+                    order.push(send_ns(t), Input::Skeleton(sk, now));
+                }
+            }
+        }
     }
-    for (m, t) in drain(objs, queue, |m| m.header.stamp.to_nanos()) {
-        order.push(send_ns(t), Input::Objects(m, now));
+    match objs {
+        ObjectsSub::Owas(sub) => {
+            for (m, t) in drain(sub, queue, |m| m.header.stamp.to_nanos()) {
+                order.push(send_ns(t), Input::Objects(m, now));
+            }
+        }
+        ObjectsSub::Poses(sub) => {
+            for (m, t) in drain(sub, queue, |m| m.header.stamp.to_nanos()) {
+                order.push(send_ns(t), Input::Objects(sources.poses(&m), now));
+            }
+        }
     }
     for (_, input) in order.drain() {
         queue.push(input);
+    }
+    // TF frames whose transforms stopped (the last of a stream) follow what arrived.
+    for sk in sources.flush_tf(now) {
+        queue.push(Input::Skeleton(sk, now));
     }
 }
 
@@ -571,6 +686,11 @@ struct Control {
     updates: std::sync::mpsc::Receiver<LiveSettings>,
     sim_clock: Arc<SimClock>,
     param_stats: Arc<std::sync::Mutex<ParamStats>>,
+    source_stats: Arc<std::sync::Mutex<SourceStats>>,
+    /// Whether the inputs are not plain owas_msgs (then the source counters are reported).
+    report_sources: bool,
+    /// The multi-person rule, reported when the skeletons come from a tracker.
+    body_rule: Option<super::sources::BodyRule>,
 }
 
 impl Control {
@@ -610,6 +730,24 @@ impl Control {
                     key: k.into(),
                     value: v.to_string(),
                 });
+            }
+            if let Some(rule) = self.body_rule {
+                status.values.push(KeyValue {
+                    key: "body_rule".into(),
+                    value: serde_json::to_value(rule)
+                        .ok()
+                        .and_then(|v| v.as_str().map(str::to_string))
+                        .unwrap_or_default(),
+                });
+            }
+            if self.report_sources {
+                let st = self.source_stats.lock().map(|s| *s).unwrap_or_default();
+                for (k, v) in st.key_values() {
+                    status.values.push(KeyValue {
+                        key: k.into(),
+                        value: v,
+                    });
+                }
             }
         }
         d
@@ -658,5 +796,6 @@ fn inference_loop(
         publish_errors: outs.errors,
         inference_ms: core.inference_ms(),
         parameters: ParamStats::default(),
+        sources: SourceStats::default(),
     }
 }
