@@ -674,13 +674,14 @@ fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// What the node sees of a take sent in metres by a tracker: each coordinate through
-/// metres and back (`x · 0.001 · 1000`, as the publisher and the node compute it), and with
-/// `mid_hip_from_hips` the layout's MidHip as the mean of the hips (a tracker without a
+/// What the node sees of a take sent by a tracker: with `metres` each joint coordinate
+/// through metres and back (`x · 0.001 · 1000`, as the publisher and the node compute it),
+/// with `mid_hip_from_hips` the layout's MidHip as the mean of the hips (a tracker without a
 /// mid-hip joint, such as the Azure Kinect). Objects' centres go through metres when they are
 /// sent as poses.
 fn as_tracker_sends(
     take: &owas::take::Take,
+    metres: bool,
     mid_hip_from_hips: bool,
     poses: bool,
 ) -> owas::take::Take {
@@ -692,8 +693,10 @@ fn as_tracker_sends(
     };
     let mut t = take.clone();
     for s in &mut t.skeletons {
-        for p in &mut s.positions {
-            *p = through(p);
+        if metres {
+            for p in &mut s.positions {
+                *p = through(p);
+            }
         }
         if mid_hip_from_hips {
             let at = |n: &str| s.joint_names.iter().position(|j| j == n).unwrap();
@@ -742,23 +745,28 @@ fn tracker_sources_decide_as_the_same_frames_in_owas_msgs() {
             "tf",
             "  sources:\n    skeleton: {format: tf, joint_map: openpose_body25, tf_parent_frame: camera}\n    objects:\n      format: pose_array\n      labels: [LABELS]\n",
             maps.join("openpose_body25.yaml"),
-            false,
-            true,
+            (true, false, true),
         ),
         (
             "markers",
             "  sources:\n    skeleton: {format: markers, joint_map: azure_kinect, body: nearest}\n",
             maps.join("azure_kinect.yaml"),
-            true,
-            false,
+            (true, true, false),
+        ),
+        // owas_msgs/Skeleton in the Azure Kinect's joint names (in the layout's unit).
+        (
+            "named",
+            "  sources:\n    skeleton: {format: owas, joint_map: azure_kinect}\n",
+            maps.join("azure_kinect.yaml"),
+            (false, true, false),
         ),
     ];
-    for (k, (form, extra, map, mid_hip, poses)) in cases.into_iter().enumerate() {
+    for (k, (form, extra, map, (metres, mid_hip, poses))) in cases.into_iter().enumerate() {
         let extra = extra.replace("LABELS", &labels);
         let sub = dir.join(form);
         std::fs::create_dir_all(&sub).unwrap();
         let seen = sub.join("take.mcap");
-        bag::write_take(&seen, &as_tracker_sends(&take, mid_hip, poses)).unwrap();
+        bag::write_take(&seen, &as_tracker_sends(&take, metres, mid_hip, poses)).unwrap();
         let d = domain + 10 * k as u16;
         // A threshold at the median novelty, so that known and novel decisions are compared.
         let probe = write_config_with(&dir, &format!("probe-{form}.yaml"), 0.5, d, &extra);
@@ -799,8 +807,13 @@ fn tracker_sources_decide_as_the_same_frames_in_owas_msgs() {
         publish
             .arg(common::root().join("tests/ros/publish_bag.py"))
             .arg(&bag_path)
-            .args(["--fps", "30", "--wait", "30", "--scale", "0.001"])
-            .args(["--skeleton-form", form, "--second-body"])
+            .args(["--fps", "30", "--wait", "30"])
+            .args(["--scale", if metres { "0.001" } else { "1" }])
+            .args(["--skeleton-form", form]);
+        if form != "named" {
+            publish.arg("--second-body");
+        }
+        publish
             .arg("--joint-map")
             .arg(&map)
             .args(["--layout", "bimacs", "--layout-joints", &joints])
@@ -847,10 +860,17 @@ fn tracker_sources_decide_as_the_same_frames_in_owas_msgs() {
                 )
             })
             .collect();
-        assert_eq!(values["body_rule"], "nearest", "{form}");
-        assert_eq!(values["body_followed"], "1", "{form}");
-        assert_eq!(values["bodies_in_view"], "2", "{form}");
-        assert_eq!(values["body_switches"], "0", "{form}");
+        if form == "named" {
+            assert!(
+                !values.contains_key("body_rule"),
+                "one body per owas skeleton"
+            );
+        } else {
+            assert_eq!(values["body_rule"], "nearest", "{form}");
+            assert_eq!(values["body_followed"], "1", "{form}");
+            assert_eq!(values["bodies_in_view"], "2", "{form}");
+            assert_eq!(values["body_switches"], "0", "{form}");
+        }
         assert_eq!(values["source_skeletons_made"], n, "{form}");
         assert_eq!(values["frames_decided"], n, "{form}");
         if form == "tf" {

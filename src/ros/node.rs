@@ -371,6 +371,8 @@ pub fn run_node(
     ready: Option<std::sync::mpsc::Sender<()>>,
 ) -> Result<NodeReport> {
     cfg.validate()?;
+    // Before any DDS entity exists: a source that does not fit the layout is a config error.
+    let mut sources = Sources::new(&cfg.sources, layout)?;
     let domain = cfg.domain()?;
     let ctx = super::context(domain)?;
     let mut node = new_node(&ctx, &cfg.namespace, &cfg.name)?;
@@ -385,7 +387,6 @@ pub fn run_node(
     // only once use_sim_time is on.
     let mut clock_sub: Option<Subscription<Clock>> = None;
     let t = &cfg.topics;
-    let mut sources = Sources::new(&cfg.sources, layout)?;
     let mut skel_sub = SkeletonSub::new(&mut node, cfg)?;
     let mut obj_sub = ObjectsSub::new(&mut node, cfg)?;
     let outs = Outs {
@@ -437,8 +438,9 @@ pub fn run_node(
             param_stats: param_stats.clone(),
             source_stats: source_stats.clone(),
             report_sources: cfg.sources != super::sources::SourcesConfig::default(),
+            // An owas skeleton is one body: there is nothing to choose.
             body_rule: match cfg.sources.skeleton.format {
-                SkeletonFormat::Owas if cfg.sources.skeleton.joint_map.is_empty() => None,
+                SkeletonFormat::Owas => None,
                 _ => Some(cfg.sources.skeleton.body),
             },
         };

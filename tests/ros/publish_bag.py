@@ -18,6 +18,7 @@ layout's unit to metres):
   `<tracker joint>_<body>`, each frame in two messages, with a frame of the robot that is not
   a joint;
 - `markers`: visualization_msgs/MarkerArray, marker id = body x 100 + tracker joint index;
+- `named`: owas_msgs/Skeleton in the tracker's joint names (and the layout's unit);
 - `poses`: geometry_msgs/PoseArray, pose i the object labelled `--labels[i]` (NaN if unseen).
 The joint map names each layout joint's tracker joint; layout joints that map to several
 tracker joints (an average) are not sent, their parts are. With `--second-body`, a second
@@ -65,6 +66,8 @@ class Forms:
             self.tracker = list(self.joints)
 
     def skeleton_type(self):
+        if self.a.skeleton_form == "named":
+            return Skeleton
         if self.a.skeleton_form == "tf":
             from tf2_msgs.msg import TFMessage
             return TFMessage
@@ -97,6 +100,15 @@ class Forms:
         return out
 
     def skeleton(self, msg):
+        if self.a.skeleton_form == "named":
+            out = Skeleton(header=msg.header)
+            for t, (x, y, z) in self.bodies(msg)[0][1]:
+                out.joint_names.append(t)
+                p = type(msg.positions[0])()
+                p.x, p.y, p.z = x, y, z
+                out.positions.append(p)
+                out.confidence.append(1.0)
+            return [out]
         if self.a.skeleton_form == "markers":
             arr = MarkerArray()
             for body, joints in self.bodies(msg):
@@ -156,7 +168,7 @@ def main():
     ap.add_argument("--objects-topic", default="/owas/objects")
     ap.add_argument("--wait-topic", action="append", default=[],
                     help="also wait until this topic has a publisher and a subscriber (repeatable)")
-    ap.add_argument("--skeleton-form", choices=["owas", "tf", "markers"], default="owas")
+    ap.add_argument("--skeleton-form", choices=["owas", "named", "tf", "markers"], default="owas")
     ap.add_argument("--objects-form", choices=["owas", "poses"], default="owas")
     ap.add_argument("--joint-map", help="owas joint map YAML (tracker names)")
     ap.add_argument("--layout", default="bimacs")
