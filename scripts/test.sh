@@ -7,7 +7,8 @@
 #   4. the shipped model's metrics recomputed from a replay's per-frame export by the
 #      reference metrics (numpy, scipy, scikit-learn; scripts/ci_metrics.sh);
 #   5. `colcon build` of the message package in msg/, imported by rclpy from its install
-#      space (scripts/ci_colcon.sh).
+#      space (scripts/ci_colcon.sh);
+#   6. a 2-minute soak of the node with faults injected (`owas bench soak`).
 # The Python environment is created on first use (scripts/ros_venv.sh). OWAS_REQUIRE_DDS=1
 # makes the DDS tests fail, rather than skip, if they find no namespace or no rclpy.
 #
@@ -40,3 +41,8 @@ echo "== rust tests, DDS and rclpy harness included (inside a loopback-only netw
 # One test at a time: the DDS tests share the loopback network and the two cores, and a test
 # that loads the machine must not delay another one's discovery.
 OWAS_REQUIRE_DDS=1 RUST_TEST_THREADS=1 bash scripts/netns.sh cargo test --release --offline --workspace --no-fail-fast
+
+echo "== soak: the node for 2 minutes, faults injected (the 1-hour figures are in README)"
+# The shipped model at 15 fps; a 10x burst, a publisher that dies and comes back, a
+# QoS-incompatible peer and garbage CDR; fails if a check fails (FAIL lines).
+ROS_DOMAIN_ID=$((ROS_DOMAIN_ID + 40)) bash scripts/netns.sh target/release/owas bench soak --seconds 120 --block 30

@@ -26,7 +26,29 @@ pub fn init() {
                 .with_ansi(std::io::stderr().is_terminal()),
         )
         .with(Rosout)
+        .with(QuietUnmatched)
         .init();
+}
+
+/// ros2-client logs an ERROR ("get_subscription_count: Publisher … not known to node") each
+/// time a publisher's or subscription's match count is asked before its first match. The
+/// count is 0 then, which is the answer: a peer polling for its first match (the bag
+/// publisher, the benchmarks, the soak) printed hundreds of these in normal operation.
+struct QuietUnmatched;
+
+impl<S: tracing::Subscriber> Layer<S> for QuietUnmatched {
+    fn event_enabled(&self, event: &tracing::Event<'_>, _ctx: Context<'_, S>) -> bool {
+        if *event.metadata().level() != tracing::Level::ERROR {
+            return true;
+        }
+        // ros2-client logs through `log`: the record's target travels as a field.
+        let mut text = Text::default();
+        event.record(&mut text);
+        let from_node = event.metadata().target() == "ros2_client::node"
+            || text.0.contains("log.target=\"ros2_client::node\"")
+            || text.0.contains("log.target=ros2_client::node");
+        !(from_node && text.0.contains("not known to node"))
+    }
 }
 
 /// Hands owas's events at info and above to [`owas::ros::rosout`].

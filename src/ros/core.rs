@@ -267,6 +267,7 @@ impl NodeCore {
             }
         }
         let rejected = rejects.skeletons_rejected() + rejects.objects_rejected();
+        kv("input_rejected", rejected.to_string());
         let skipped = queue.frames_skipped_backpressure + queue.objects_skipped_backpressure;
         let idle = self
             .last_input

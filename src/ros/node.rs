@@ -57,6 +57,9 @@ pub struct NodeReport {
     /// What the input sources made and ignored (tracker messages, the body followed).
     #[serde(default)]
     pub sources: SourceStats,
+    /// Publishers on the input topics whose QoS cannot serve the node's subscriptions.
+    #[serde(default)]
+    pub incompatible_qos_publishers: u64,
 }
 
 /// A node running on its own thread (for tests, the replay and the benchmark).
@@ -428,6 +431,14 @@ pub fn run_node(
     let (live_tx, live_rx) = std::sync::mpsc::channel::<LiveSettings>();
     let param_stats = Arc::new(std::sync::Mutex::new(ParamStats::default()));
     let source_stats = Arc::new(std::sync::Mutex::new(sources.stats()));
+    let incompatible = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let mut qos_watch = QosWatch::new(
+        [
+            cfg.qualify(&cfg.resolve(&t.skeleton)),
+            cfg.qualify(&cfg.resolve(&t.objects)),
+        ],
+        cfg.input_qos.reliability,
+    );
     let worker = {
         let queue = queue.clone();
         let hw = format!("{}{}", node.namespace(), cfg.name);
@@ -437,6 +448,7 @@ pub fn run_node(
             sim_clock: sim_clock.clone(),
             param_stats: param_stats.clone(),
             source_stats: source_stats.clone(),
+            incompatible: incompatible.clone(),
             report_sources: cfg.sources != super::sources::SourcesConfig::default(),
             // An owas skeleton is one body: there is nothing to choose.
             body_rule: match cfg.sources.skeleton.format {
@@ -475,6 +487,9 @@ pub fn run_node(
         take_round(&skel_sub, &obj_sub, &mut sources, &queue);
         if let Ok(mut st) = source_stats.lock() {
             *st = sources.stats();
+        }
+        if let Some(n) = qos_watch.check(&node, &skel_sub, &obj_sub) {
+            incompatible.store(n, Ordering::Relaxed);
         }
         if let Some(c) = &clock_sub {
             while let Ok(Some((m, _))) = c.take() {
@@ -523,6 +538,7 @@ pub fn run_node(
     report.queue = queue.stats();
     report.parameters = params.stats();
     report.sources = sources.stats();
+    report.incompatible_qos_publishers = incompatible.load(Ordering::Relaxed);
     tracing::info!(
         frames = report.pipeline.frames_decided,
         skipped = report.queue.frames_skipped_backpressure,
@@ -549,6 +565,15 @@ impl SkeletonSub {
         })
     }
 
+    /// Publishers matched.
+    fn matched(&self, node: &Node) -> usize {
+        match self {
+            SkeletonSub::Owas(s) => s.get_publisher_count(node),
+            SkeletonSub::Tf(s) => s.get_publisher_count(node),
+            SkeletonSub::Markers(s) => s.get_publisher_count(node),
+        }
+    }
+
     fn register(&mut self, poll: &Poll) -> std::io::Result<()> {
         let r = poll.registry();
         match self {
@@ -556,6 +581,68 @@ impl SkeletonSub {
             SkeletonSub::Tf(s) => r.register(s, SKELETON, Interest::READABLE),
             SkeletonSub::Markers(s) => r.register(s, SKELETON, Interest::READABLE),
         }
+    }
+}
+
+/// Publishers on the input topics that were discovered but do not match. rustdds refuses a
+/// writer whose QoS cannot serve a reader (a best-effort publisher for a reliable
+/// subscription) and ros2-client 0.12 does not pass the DDS incompatible-QoS status on, so
+/// the node compares discovery with its matches every second: a difference that lasts two
+/// checks is a QoS mismatch, logged and counted as rclcpp does with the status.
+struct QosWatch {
+    topics: [String; 2],
+    reliability: super::Reliability,
+    previous: [usize; 2],
+    reported: [usize; 2],
+    total: u64,
+    next: Instant,
+}
+
+impl QosWatch {
+    fn new(topics: [String; 2], reliability: super::Reliability) -> Self {
+        QosWatch {
+            topics,
+            reliability,
+            previous: [0; 2],
+            reported: [0; 2],
+            total: 0,
+            next: Instant::now() + Duration::from_secs(1),
+        }
+    }
+
+    /// The count so far, when a check ran.
+    fn check(&mut self, node: &Node, skel: &SkeletonSub, objs: &ObjectsSub) -> Option<u64> {
+        let now = Instant::now();
+        if now < self.next {
+            return None;
+        }
+        self.next = now + Duration::from_secs(1);
+        for k in 0..2 {
+            let discovered = node.publisher_count(&self.topics[k]);
+            // Asking for the matches before the first one logs an error in ros2-client.
+            let matched = if discovered == 0 {
+                0
+            } else if k == 0 {
+                skel.matched(node)
+            } else {
+                objs.matched(node)
+            };
+            let unmatched = discovered.saturating_sub(matched);
+            tracing::debug!(topic = %self.topics[k], discovered, matched, "qos watch");
+            let lasting = unmatched.min(self.previous[k]);
+            if lasting > self.reported[k] {
+                self.total += (lasting - self.reported[k]) as u64;
+                tracing::warn!(
+                    "New publisher discovered on topic '{}', offering incompatible QoS. No messages will be received from it (the subscription is {:?}); {} so far",
+                    self.topics[k],
+                    self.reliability,
+                    self.total
+                );
+            }
+            self.reported[k] = lasting;
+            self.previous[k] = unmatched;
+        }
+        Some(self.total)
     }
 }
 
@@ -573,6 +660,14 @@ impl ObjectsSub {
             ObjectsFormat::Owas => ObjectsSub::Owas(subscription(node, &topic, q)?),
             ObjectsFormat::PoseArray => ObjectsSub::Poses(subscription(node, &topic, q)?),
         })
+    }
+
+    /// Publishers matched.
+    fn matched(&self, node: &Node) -> usize {
+        match self {
+            ObjectsSub::Owas(s) => s.get_publisher_count(node),
+            ObjectsSub::Poses(s) => s.get_publisher_count(node),
+        }
     }
 
     fn register(&mut self, poll: &Poll) -> std::io::Result<()> {
@@ -689,6 +784,7 @@ struct Control {
     sim_clock: Arc<SimClock>,
     param_stats: Arc<std::sync::Mutex<ParamStats>>,
     source_stats: Arc<std::sync::Mutex<SourceStats>>,
+    incompatible: Arc<std::sync::atomic::AtomicU64>,
     /// Whether the inputs are not plain owas_msgs (then the source counters are reported).
     report_sources: bool,
     /// The multi-person rule, reported when the skeletons come from a tracker.
@@ -727,6 +823,10 @@ impl Control {
                 ("parameter_requests", st.requests),
                 ("parameter_sets_applied", st.sets_applied),
                 ("parameter_sets_refused", st.sets_refused),
+                (
+                    "incompatible_qos_publishers",
+                    self.incompatible.load(Ordering::Relaxed),
+                ),
             ] {
                 status.values.push(KeyValue {
                     key: k.into(),
@@ -799,5 +899,6 @@ fn inference_loop(
         inference_ms: core.inference_ms(),
         parameters: ParamStats::default(),
         sources: SourceStats::default(),
+        incompatible_qos_publishers: 0,
     }
 }

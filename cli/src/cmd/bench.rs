@@ -63,6 +63,77 @@ pub enum What {
     /// The node's end-to-end latency over DDS (full-size EPGCN): only inside a loopback-only
     /// network namespace (e.g. `scripts/ci_ros.sh --bench`), so not part of --all.
     Node(NodeArgs),
+    /// The node soaked for an hour (default) with the shipped model at 15 fps, with faults
+    /// injected, reported per block: only inside a loopback-only network namespace, so not
+    /// part of --all.
+    Soak(SoakArgs),
+}
+
+/// Arguments of `owas bench soak`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SoakArgs {
+    /// Runtime config; its model is soaked.
+    #[arg(long, default_value = "config/bimacs.yaml")]
+    pub config: PathBuf,
+    /// Bags (files or folders) whose frames are fed in a loop.
+    #[arg(long, default_value = "bags/bimacs/test", num_args = 1..)]
+    pub bags: Vec<PathBuf>,
+    /// Length of the run, s.
+    #[arg(long, default_value_t = 3600.0)]
+    pub seconds: f64,
+    /// Steady input rate, frames/s.
+    #[arg(long, default_value_t = 15.0)]
+    pub fps: f64,
+    /// Length of a report block, s.
+    #[arg(long, default_value_t = 300.0)]
+    pub block: f64,
+    /// Blocks left out of the RSS trend.
+    #[arg(long, default_value_t = 1)]
+    pub warmup_blocks: usize,
+    /// No faults: steady input only.
+    #[arg(long)]
+    pub no_faults: bool,
+    /// DDS domain [default: $ROS_DOMAIN_ID, else 75].
+    #[arg(long)]
+    pub domain_id: Option<u16>,
+    /// Also write the Markdown report here.
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+}
+
+/// Runs `owas bench soak`: prints the Markdown report, and the figures as JSON with `--json`.
+fn soak_bench(sa: &SoakArgs, args: &Args) -> anyhow::Result<()> {
+    let env_domain = std::env::var("ROS_DOMAIN_ID")
+        .ok()
+        .and_then(|d| d.parse().ok());
+    let opts = crate::bench::soak::SoakOptions {
+        config: sa.config.clone(),
+        bags: sa.bags.clone(),
+        seconds: sa.seconds,
+        fps: sa.fps,
+        block_s: sa.block,
+        warmup_blocks: sa.warmup_blocks,
+        faults: !sa.no_faults,
+        domain_id: sa.domain_id.or(env_domain).unwrap_or(75),
+    };
+    if !(opts.seconds > 0.0 && opts.fps > 0.0 && opts.block_s > 0.0) {
+        anyhow::bail!("--seconds, --fps and --block must be > 0");
+    }
+    let r = crate::bench::soak::run(&opts)?;
+    let md = crate::bench::soak::markdown(&r);
+    println!("{md}");
+    if let Some(p) = &sa.markdown {
+        owas::fsutil::write_atomic(p, &md)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(p) = &args.json {
+        owas::fsutil::write_atomic(p, serde_json::to_string_pretty(&r)?)?;
+        println!("wrote {}", p.display());
+    }
+    if !r.passed() {
+        anyhow::bail!("the soak failed a check (FAIL lines above)");
+    }
+    Ok(())
 }
 
 /// Arguments of `owas bench forward`.
@@ -590,6 +661,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let (false, Some(What::Node(na))) = (args.all, &args.what) {
         return node_bench(na, &args);
     }
+    if let (false, Some(What::Soak(sa))) = (args.all, &args.what) {
+        return soak_bench(sa, &args);
+    }
     // Both candle and the fast path size their GEMM parallelism from this.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
@@ -685,7 +759,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         Some(What::Train(ta)) => train_bench(ta, &mut torch, &mut report)?,
         Some(What::Sgemm) => {}
-        Some(What::Node(_)) => unreachable!("run before the machine benchmarks"),
+        Some(What::Node(_) | What::Soak(_)) => unreachable!("run before the machine benchmarks"),
     }
     let (gb2, _) = sgemm_gflops(2048, args.threads, 3);
     println!();
