@@ -89,14 +89,7 @@ fn node_config(name: &str, ns: &str) -> NodeConfig {
             depth: 200,
         },
         // Relative names resolve in the node's namespace: /<ns>/owas/...
-        topics: owas::ros::TopicsConfig {
-            skeleton: "owas/skeleton".into(),
-            objects: "owas/objects".into(),
-            actions: "owas/actions".into(),
-            segments: "owas/segments".into(),
-            markers: "owas/markers".into(),
-            ..Default::default()
-        },
+        topics: owas::ros::TopicsConfig::relative(),
         frame_id: "camera".into(),
         stream_gap_s: 0.5,
         diagnostics_period_s: 0.2,

@@ -217,6 +217,21 @@ fn stop_node(node: &mut Kill, log: impl Fn() -> String) {
     assert!(st.success(), "node exit status {st:?}:\n{}", log());
 }
 
+/// The key-value pairs of the first status of a diagnostics message as rclpy echoed it.
+fn status_values(msg: &serde_json::Value) -> std::collections::BTreeMap<String, String> {
+    msg["status"][0]["values"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|kv| {
+            (
+                kv["key"].as_str().unwrap().to_string(),
+                kv["value"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
+}
+
 /// Every frame of the `/owas/actions` messages an echo wrote to `path`.
 fn echoed_frames(path: &Path) -> Vec<FrameAction> {
     jsonl(path)
@@ -346,17 +361,7 @@ fn rclpy_publisher_to_node_matches_replay() {
     // Diagnostics: decoded by rclpy, with the counters of the run.
     let diags = jsonl(&dir.join("diagnostics.jsonl"));
     let last = diags.last().expect("no diagnostics received");
-    let values: std::collections::BTreeMap<String, String> = last["status"][0]["values"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|kv| {
-            (
-                kv["key"].as_str().unwrap().to_string(),
-                kv["value"].as_str().unwrap().to_string(),
-            )
-        })
-        .collect();
+    let values = status_values(last);
     assert_eq!(values["frames_decided"], n);
     assert_eq!(values["frames_skipped_backpressure"], "0");
     assert!(values["input_rate_hz"].parse::<f64>().unwrap() > 0.0);
@@ -554,14 +559,8 @@ fn rclpy_parameter_client_lists_gets_and_sets() {
     );
     let diags = jsonl(&dir.join("diagnostics.jsonl"));
     let last = diags.last().expect("no diagnostics received");
-    let kv = |k: &str| {
-        last["status"][0]["values"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|x| x["key"] == k)
-            .map(|x| x["value"].as_str().unwrap().to_string())
-    };
+    let values = status_values(last);
+    let kv = |k: &str| values.get(k).cloned();
     assert_eq!(kv("parameter_sets_refused").as_deref(), Some("2"));
     assert_eq!(kv("parameter_sets_applied").as_deref(), Some("3"));
     assert_eq!(
@@ -849,17 +848,7 @@ fn tracker_sources_decide_as_the_same_frames_in_owas_msgs() {
         }
         let diags = jsonl(&sub.join("diagnostics.jsonl"));
         let last = diags.last().expect("no diagnostics received");
-        let values: std::collections::BTreeMap<String, String> = last["status"][0]["values"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|kv| {
-                (
-                    kv["key"].as_str().unwrap().to_string(),
-                    kv["value"].as_str().unwrap().to_string(),
-                )
-            })
-            .collect();
+        let values = status_values(last);
         if form == "named" {
             assert!(
                 !values.contains_key("body_rule"),

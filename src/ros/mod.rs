@@ -115,6 +115,21 @@ pub struct TopicsConfig {
     pub diagnostics: String,
 }
 
+impl TopicsConfig {
+    /// The owas topics relative to the node's namespace (`owas/skeleton`, …: `/NS/owas/...`),
+    /// `/diagnostics` as usual; for several nodes side by side in one domain.
+    pub fn relative() -> Self {
+        TopicsConfig {
+            skeleton: "owas/skeleton".into(),
+            objects: "owas/objects".into(),
+            actions: "owas/actions".into(),
+            segments: "owas/segments".into(),
+            markers: "owas/markers".into(),
+            ..Default::default()
+        }
+    }
+}
+
 impl Default for TopicsConfig {
     fn default() -> Self {
         TopicsConfig {

@@ -131,7 +131,8 @@ pub struct BenchReport {
     pub window: usize,
 }
 
-fn percentile(v: &mut [f64], p: f64) -> f64 {
+/// The `p`-th percentile (nearest rank) of `v`, sorting it; NaN when empty.
+pub(crate) fn percentile(v: &mut [f64], p: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
@@ -272,14 +273,7 @@ fn one_run(
         name: "owas_bench".into(),
         namespace: ns.clone(),
         domain_id: Some(opts.domain_id),
-        topics: owas::ros::TopicsConfig {
-            skeleton: "owas/skeleton".into(),
-            objects: "owas/objects".into(),
-            actions: "owas/actions".into(),
-            segments: "owas/segments".into(),
-            markers: "owas/markers".into(),
-            ..Default::default()
-        },
+        topics: owas::ros::TopicsConfig::relative(),
         input_qos: QosConfig {
             reliability: Reliability::Reliable,
             depth: 100,

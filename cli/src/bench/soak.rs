@@ -30,6 +30,8 @@ use owas::msg::{ActionSegmentation, Objects, RosMessage, Skeleton, Time};
 use owas::ros::{NodeHandle, NodeReport, QosConfig, Reliability};
 use owas::runtime::Runtime;
 
+use super::node::percentile;
+
 /// Soak settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -184,14 +186,6 @@ fn rss_mib() -> f64 {
                 .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
         })
         .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-fn percentile(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[(((p / 100.0) * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)]
 }
 
 fn reliable(depth: usize) -> QosConfig {
@@ -412,14 +406,7 @@ pub fn run(opts: &SoakOptions) -> Result<SoakReport> {
     let ns = "/soak".to_string();
     cfg.node.namespace = ns.clone();
     // The config's absolute topic names would ignore the namespace.
-    cfg.node.topics = owas::ros::TopicsConfig {
-        skeleton: "owas/skeleton".into(),
-        objects: "owas/objects".into(),
-        actions: "owas/actions".into(),
-        segments: "owas/segments".into(),
-        markers: "owas/markers".into(),
-        ..Default::default()
-    };
+    cfg.node.topics = owas::ros::TopicsConfig::relative();
     cfg.node.domain_id = Some(opts.domain_id);
     // Reliable input: a frame lost on the way would show as a missing decision.
     cfg.node.input_qos = reliable(100);
