@@ -751,6 +751,101 @@ pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -
     file.commit().map(drop)
 }
 
+/// Writes the feature vector of every labelled frame (what the ACC_OOD variants cluster) as
+/// safetensors, for analysis in numpy or PyTorch: `feat` `[n, feat_dim]` f32, and per row
+/// `sequence` (index into the `sequences` metadata list), `frame`, `truth` (layout class id),
+/// `novel` (0/1), `novelty` (score) and `pseudo_class` (−1 when known), all i64 except
+/// `novelty` (f32). The metadata also names the layout's classes (`classes`) and which of them
+/// the model knows (`known`) and treats as novel (`novel_classes`).
+pub fn write_features(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> Result<()> {
+    use candle_core::{Device, Tensor};
+    let labelled_frames: usize = results
+        .iter()
+        .map(|r| r.frames.iter().filter(|f| f.truth >= 0).count())
+        .sum();
+    let values: usize = results.iter().map(|r| r.features.len()).sum();
+    let dim = if labelled_frames > 0 {
+        values / labelled_frames
+    } else {
+        0
+    };
+    if dim == 0 {
+        return Err(Error::Other(
+            "no labelled frame with a feature vector to export".into(),
+        ));
+    }
+    let (mut feat, mut seq, mut frame, mut truth) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut novel, mut novelty, mut pseudo) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, r) in results.iter().enumerate() {
+        let labelled: Vec<&crate::replay::FrameRow> =
+            r.frames.iter().filter(|f| f.truth >= 0).collect();
+        if r.features.len() != labelled.len() * dim {
+            return Err(Error::Other(format!(
+                "sequence `{}`: {} feature values for {} labelled frames of {dim} channels (replay \
+                 without kept features?)",
+                r.name,
+                r.features.len(),
+                labelled.len()
+            )));
+        }
+        feat.extend_from_slice(&r.features);
+        for f in labelled {
+            seq.push(i as i64);
+            frame.push(f.frame as i64);
+            truth.push(f.truth);
+            novel.push(i64::from(f.novel));
+            novelty.push(f.score);
+            pseudo.push(i64::from(f.pseudo_class));
+        }
+    }
+    let n = seq.len();
+    let dev = &Device::Cpu;
+    let t = |v: Vec<i64>| Tensor::from_vec(v, n, dev);
+    let tensors = vec![
+        ("feat", Tensor::from_vec(feat, (n, dim), dev)?),
+        ("sequence", t(seq)?),
+        ("frame", t(frame)?),
+        ("truth", t(truth)?),
+        ("novel", t(novel)?),
+        ("novelty", Tensor::from_vec(novelty, n, dev)?),
+        ("pseudo_class", t(pseudo)?),
+    ];
+    let names: Vec<&str> = results.iter().map(|r| r.name.as_str()).collect();
+    let known: Vec<&str> = rt
+        .classes
+        .known
+        .iter()
+        .map(|&c| rt.layout.class_names[c].as_str())
+        .collect();
+    let novel_names: Vec<&str> = rt
+        .classes
+        .novel
+        .iter()
+        .map(|&c| rt.layout.class_names[c].as_str())
+        .collect();
+    let to_json = |v: &[&str]| serde_json::to_string(v).unwrap_or_default();
+    let md = std::collections::HashMap::from([
+        ("format".to_string(), "owas-features/1".to_string()),
+        ("sequences".to_string(), to_json(&names)),
+        (
+            "classes".to_string(),
+            to_json(
+                &rt.layout
+                    .class_names
+                    .iter()
+                    .map(String::as_str)
+                    .collect::<Vec<_>>(),
+            ),
+        ),
+        ("known".to_string(), to_json(&known)),
+        ("novel_classes".to_string(), to_json(&novel_names)),
+    ]);
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (*k, v)), Some(md))
+        .map_err(|e| Error::Other(format!("serialising {}: {e}", path.display())))?;
+    crate::fsutil::write_atomic(path, &bytes)
+}
+
 /// A file-name-safe version of a sequence name.
 fn file_stem(name: &str) -> String {
     let s: String = name

@@ -133,6 +133,93 @@ fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
 }
 
 #[test]
+fn replay_exports_the_features_of_labelled_frames() {
+    let f = fixture("features");
+    let st = f.dir.join("features.safetensors");
+    let o = owas()
+        .arg("replay")
+        .args(&f.bags)
+        .arg("--model")
+        .arg(&f.model)
+        .arg("--config")
+        .arg(&f.config)
+        .arg("--out")
+        .arg(f.dir.join("out"))
+        .arg("--no-plots")
+        .arg("--export-features")
+        .arg(&st)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "replay failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let t = candle_core::safetensors::load(&st, &Device::Cpu).unwrap();
+    let col = |n: &str| t[n].to_vec1::<i64>().unwrap();
+
+    // The same replay in-process: the file holds its labelled frames, row for row.
+    let cfg = RuntimeConfig::from_file(&f.config).unwrap();
+    let rt = Runtime::load(&cfg, Some(&f.model)).unwrap();
+    let opts = ReplayOptions {
+        keep_features: true,
+        ..Default::default()
+    };
+    let res = replay_bags(&rt, &f.bags, &opts).unwrap();
+    let labelled: Vec<(usize, &owas::replay::FrameRow)> = res
+        .iter()
+        .enumerate()
+        .flat_map(|(i, r)| {
+            r.frames
+                .iter()
+                .filter(|x| x.truth >= 0)
+                .map(move |x| (i, x))
+        })
+        .collect();
+    let n = labelled.len();
+    assert!(n > 0);
+    let dims = t["feat"].dims().to_vec();
+    assert_eq!(dims[0], n);
+    let want: Vec<f32> = res
+        .iter()
+        .flat_map(|r| r.features.iter().copied())
+        .collect();
+    let got: Vec<f32> = t["feat"].flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(got, want);
+    let seq: Vec<i64> = labelled.iter().map(|(i, _)| *i as i64).collect();
+    assert_eq!(col("sequence"), seq);
+    let frame: Vec<i64> = labelled.iter().map(|(_, x)| x.frame as i64).collect();
+    assert_eq!(col("frame"), frame);
+    assert_eq!(
+        col("truth"),
+        labelled.iter().map(|(_, x)| x.truth).collect::<Vec<_>>()
+    );
+    let novel: Vec<i64> = labelled.iter().map(|(_, x)| i64::from(x.novel)).collect();
+    assert_eq!(col("novel"), novel);
+    let pseudo: Vec<i64> = labelled
+        .iter()
+        .map(|(_, x)| i64::from(x.pseudo_class))
+        .collect();
+    assert_eq!(col("pseudo_class"), pseudo);
+    let score: Vec<f32> = labelled.iter().map(|(_, x)| x.score).collect();
+    assert_eq!(t["novelty"].to_vec1::<f32>().unwrap(), score);
+
+    // The metadata names the sequences and the classes.
+    // (The safetensors header: an 8-byte little-endian length, then JSON.)
+    let bytes = std::fs::read(&st).unwrap();
+    let len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + len]).unwrap();
+    let md = &header["__metadata__"];
+    let list = |k: &str| -> Vec<String> { serde_json::from_str(md[k].as_str().unwrap()).unwrap() };
+    let names = list("sequences");
+    assert_eq!(
+        names,
+        res.iter().map(|r| r.name.clone()).collect::<Vec<_>>()
+    );
+    assert_eq!(list("known"), rt.class_names);
+}
+
+#[test]
 fn replay_end_to_end() {
     let f = fixture("e2e");
     let (a, b) = (f.dir.join("out_a"), f.dir.join("out_b"));

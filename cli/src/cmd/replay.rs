@@ -34,6 +34,10 @@ pub struct Args {
     /// Also write one CSV row per frame to this file.
     #[arg(long, value_name = "frames.csv")]
     pub export_frames: Option<PathBuf>,
+    /// Also write the feature vector of every labelled frame, with its truth, novelty score,
+    /// flag and pseudo-class, to this safetensors file (for numpy or PyTorch).
+    #[arg(long, value_name = "features.safetensors")]
+    pub export_features: Option<PathBuf>,
     /// Novelty threshold, novel iff score > threshold (shorthand for
     /// `--set novelty.threshold=X`).
     #[arg(long)]
@@ -83,6 +87,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(csv) = &args.export_frames {
         report::write_frames_csv(csv, &rt, &results)
             .with_context(|| format!("exporting frames to {}", csv.display()))?;
+    }
+    if let Some(path) = &args.export_features {
+        report::write_features(path, &rt, &results)
+            .with_context(|| format!("exporting features to {}", path.display()))?;
     }
     let points = if args.no_plots { 0 } else { args.tsne_points };
     let rep = if args.no_plots {
