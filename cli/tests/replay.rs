@@ -111,16 +111,22 @@ fn fixture(tag: &str) -> Fixture {
     }
 }
 
-fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
-    let o = owas()
-        .arg("replay")
+/// `owas replay` of the fixture's bags with its model and config into `out`.
+fn replay_cmd(f: &Fixture, out: &Path) -> std::process::Command {
+    let mut c = owas();
+    c.arg("replay")
         .args(&f.bags)
         .arg("--model")
         .arg(&f.model)
         .arg("--config")
         .arg(&f.config)
         .arg("--out")
-        .arg(out)
+        .arg(out);
+    c
+}
+
+fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
+    let o = replay_cmd(f, out)
         .arg("--export-frames")
         .arg(csv)
         .arg("--tsne-points")
@@ -136,15 +142,7 @@ fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
 fn replay_exports_the_features_of_labelled_frames() {
     let f = fixture("features");
     let st = f.dir.join("features.safetensors");
-    let o = owas()
-        .arg("replay")
-        .args(&f.bags)
-        .arg("--model")
-        .arg(&f.model)
-        .arg("--config")
-        .arg(&f.config)
-        .arg("--out")
-        .arg(f.dir.join("out"))
+    let o = replay_cmd(&f, &f.dir.join("out"))
         .arg("--no-plots")
         .arg("--export-features")
         .arg(&st)
