@@ -511,3 +511,76 @@ fn late_objects_over_dds_are_decided_as_the_node_core_decides_them() {
     );
     assert_eq!(got, want, "the node over DDS decides as its core does");
 }
+
+#[test]
+fn qos_incompatible_peers_are_counted_on_inputs_and_outputs() {
+    if !dds_allowed() {
+        return;
+    }
+    let _serial = serial();
+    let layout = Layout::bimacs();
+    let node = NodeHandle::spawn(
+        node_config("owas_qos", "/qos"),
+        layout.clone(),
+        pipeline(&layout, 4, Duration::ZERO),
+    )
+    .unwrap();
+    // A compatible peer, for the diagnostics and to show that the node still works.
+    let peer = Peer::new("/qos", "ok");
+
+    // A best-effort skeleton publisher for the node's reliable subscription, and a
+    // transient-local actions subscription for its volatile publisher: neither can match.
+    let ctx = ros::context(domain()).unwrap();
+    let mut odd = ros::new_node(&ctx, "/", "peer_qos_odd").unwrap();
+    let _spin = ros::spawn_spinner(&mut odd).unwrap();
+    let best_effort = QosConfig {
+        reliability: Reliability::BestEffort,
+        depth: 10,
+    };
+    let odd_skel: ros2_client::Publisher<Skeleton> =
+        ros::publisher(&mut odd, "/qos/owas/skeleton", &best_effort).unwrap();
+    let late_joiner = QosConfig {
+        reliability: Reliability::Reliable,
+        depth: 10,
+    }
+    .profile()
+    .durability(ros2_client::qos::Durability::TransientLocal);
+    let topic = odd
+        .create_topic(
+            &ros2_client::Name::parse("/qos/owas/actions").unwrap(),
+            ros2_client::MessageTypeName::new("owas_msgs", "ActionSegmentation"),
+            &late_joiner,
+        )
+        .unwrap();
+    let odd_sub = odd
+        .create_subscription::<ActionSegmentation>(&topic, Some(late_joiner))
+        .unwrap();
+
+    let want = |d: &DiagnosticArray| {
+        value(d, "incompatible_qos_publishers") == "1"
+            && value(d, "incompatible_qos_subscriptions") == "1"
+    };
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let mut d = peer.last_diagnostics(Duration::from_secs(3)).unwrap();
+    while !want(&d) && Instant::now() < deadline {
+        // What the odd publisher sends must not reach the node (it would be decided).
+        let _ = odd_skel.publish(skeleton(&layout, 0));
+        if let Some(newer) = peer.last_diagnostics(Duration::from_millis(1500)) {
+            d = newer;
+        }
+    }
+    assert_eq!(value(&d, "incompatible_qos_publishers"), "1");
+    assert_eq!(value(&d, "incompatible_qos_subscriptions"), "1");
+
+    // The compatible peer is served as usual; the odd subscription gets nothing.
+    for i in 0..8 {
+        peer.send(skeleton(&layout, i), Some(objects(&layout, i)));
+    }
+    assert_eq!(peer.frames(8, Duration::from_secs(10)).len(), 8);
+    assert!(matches!(odd_sub.take(), Ok(None)));
+
+    let r: NodeReport = node.join().unwrap();
+    assert_eq!(r.incompatible_qos_publishers, 1);
+    assert_eq!(r.incompatible_qos_subscriptions, 1);
+    assert_eq!(r.node.frames_published, 8);
+}

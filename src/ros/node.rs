@@ -60,6 +60,10 @@ pub struct NodeReport {
     /// Publishers on the input topics whose QoS cannot serve the node's subscriptions.
     #[serde(default)]
     pub incompatible_qos_publishers: u64,
+    /// Subscriptions on the output topics that request what the node's publishers do not
+    /// offer (transient-local durability, say), so they get nothing.
+    #[serde(default)]
+    pub incompatible_qos_subscriptions: u64,
 }
 
 /// A node running on its own thread (for tests, the replay and the benchmark).
@@ -119,10 +123,11 @@ impl Drop for NodeHandle {
 
 /// Publishers of the node's outputs.
 struct Outs {
-    actions: Publisher<ActionSegmentation>,
-    segments: Publisher<ActionSegment>,
-    markers: Option<Publisher<MarkerArray>>,
-    diagnostics: Publisher<DiagnosticArray>,
+    // Shared with the main loop, which watches their matches (QosWatch).
+    actions: Arc<Publisher<ActionSegmentation>>,
+    segments: Arc<Publisher<ActionSegment>>,
+    markers: Option<Arc<Publisher<MarkerArray>>>,
+    diagnostics: Arc<Publisher<DiagnosticArray>>,
     errors: u64,
 }
 
@@ -393,19 +398,37 @@ pub fn run_node(
     let mut skel_sub = SkeletonSub::new(&mut node, cfg)?;
     let mut obj_sub = ObjectsSub::new(&mut node, cfg)?;
     let outs = Outs {
-        actions: publisher(&mut node, &cfg.resolve(&t.actions), &cfg.output_qos)?,
-        segments: publisher(&mut node, &cfg.resolve(&t.segments), &cfg.output_qos)?,
+        actions: Arc::new(publisher(
+            &mut node,
+            &cfg.resolve(&t.actions),
+            &cfg.output_qos,
+        )?),
+        segments: Arc::new(publisher(
+            &mut node,
+            &cfg.resolve(&t.segments),
+            &cfg.output_qos,
+        )?),
         markers: if cfg.markers.enabled {
-            Some(publisher(
+            Some(Arc::new(publisher(
                 &mut node,
                 &cfg.resolve(&t.markers),
                 &cfg.output_qos,
-            )?)
+            )?))
         } else {
             None
         },
-        diagnostics: publisher(&mut node, &cfg.resolve(&t.diagnostics), &cfg.output_qos)?,
+        diagnostics: Arc::new(publisher(
+            &mut node,
+            &cfg.resolve(&t.diagnostics),
+            &cfg.output_qos,
+        )?),
         errors: 0,
+    };
+    let watched_outputs = WatchedOutputs {
+        actions: outs.actions.clone(),
+        segments: outs.segments.clone(),
+        markers: outs.markers.clone(),
+        diagnostics: outs.diagnostics.clone(),
     };
 
     let mut poll = Poll::new().map_err(|e| Error::ros("mio poll", e))?;
@@ -431,13 +454,22 @@ pub fn run_node(
     let (live_tx, live_rx) = std::sync::mpsc::channel::<LiveSettings>();
     let param_stats = Arc::new(std::sync::Mutex::new(ParamStats::default()));
     let source_stats = Arc::new(std::sync::Mutex::new(sources.stats()));
-    let incompatible = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let incompatible = Arc::new(Incompatible::default());
+    let q = |topic: &String| cfg.qualify(&cfg.resolve(topic));
+    let mut watched = vec![
+        (q(&t.skeleton), Side::Input),
+        (q(&t.objects), Side::Input),
+        (q(&t.actions), Side::Output),
+        (q(&t.segments), Side::Output),
+        (q(&t.diagnostics), Side::Output),
+    ];
+    if cfg.markers.enabled {
+        watched.push((q(&t.markers), Side::Output));
+    }
     let mut qos_watch = QosWatch::new(
-        [
-            cfg.qualify(&cfg.resolve(&t.skeleton)),
-            cfg.qualify(&cfg.resolve(&t.objects)),
-        ],
+        watched,
         cfg.input_qos.reliability,
+        cfg.output_qos.reliability,
     );
     let worker = {
         let queue = queue.clone();
@@ -488,8 +520,14 @@ pub fn run_node(
         if let Ok(mut st) = source_stats.lock() {
             *st = sources.stats();
         }
-        if let Some(n) = qos_watch.check(&node, &skel_sub, &obj_sub) {
-            incompatible.store(n, Ordering::Relaxed);
+        let matched = |k: usize| match k {
+            0 => skel_sub.matched(&node),
+            1 => obj_sub.matched(&node),
+            k => watched_outputs.matched(k - 2, &node),
+        };
+        if let Some([p, s]) = qos_watch.check(&node, matched) {
+            incompatible.publishers.store(p, Ordering::Relaxed);
+            incompatible.subscriptions.store(s, Ordering::Relaxed);
         }
         if let Some(c) = &clock_sub {
             while let Ok(Some((m, _))) = c.take() {
@@ -538,7 +576,8 @@ pub fn run_node(
     report.queue = queue.stats();
     report.parameters = params.stats();
     report.sources = sources.stats();
-    report.incompatible_qos_publishers = incompatible.load(Ordering::Relaxed);
+    report.incompatible_qos_publishers = incompatible.publishers.load(Ordering::Relaxed);
+    report.incompatible_qos_subscriptions = incompatible.subscriptions.load(Ordering::Relaxed);
     tracing::info!(
         frames = report.pipeline.frames_decided,
         skipped = report.queue.frames_skipped_backpressure,
@@ -584,65 +623,132 @@ impl SkeletonSub {
     }
 }
 
-/// Publishers on the input topics that were discovered but do not match. rustdds refuses a
-/// writer whose QoS cannot serve a reader (a best-effort publisher for a reliable
-/// subscription) and ros2-client 0.12 does not pass the DDS incompatible-QoS status on, so
-/// the node compares discovery with its matches every second: a difference that lasts two
-/// checks is a QoS mismatch, logged and counted as rclcpp does with the status.
+/// Peers whose QoS cannot match the node's endpoints, counted by [`QosWatch`].
+#[derive(Debug, Default)]
+struct Incompatible {
+    /// Publishers on the input topics.
+    publishers: std::sync::atomic::AtomicU64,
+    /// Subscriptions on the output topics.
+    subscriptions: std::sync::atomic::AtomicU64,
+}
+
+/// Which of the node's endpoints a watched topic has: a subscription (its peers are
+/// publishers) or a publisher (its peers are subscriptions).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Side {
+    Input,
+    Output,
+}
+
+/// The output publishers, shared with the inference thread, for their match counts.
+struct WatchedOutputs {
+    actions: Arc<Publisher<ActionSegmentation>>,
+    segments: Arc<Publisher<ActionSegment>>,
+    markers: Option<Arc<Publisher<MarkerArray>>>,
+    diagnostics: Arc<Publisher<DiagnosticArray>>,
+}
+
+impl WatchedOutputs {
+    /// Subscriptions matched by output `k`, in [`QosWatch`]'s order: actions, segments,
+    /// diagnostics, markers.
+    fn matched(&self, k: usize, node: &Node) -> usize {
+        match k {
+            0 => self.actions.get_subscription_count(node),
+            1 => self.segments.get_subscription_count(node),
+            2 => self.diagnostics.get_subscription_count(node),
+            _ => self
+                .markers
+                .as_ref()
+                .map_or(0, |m| m.get_subscription_count(node)),
+        }
+    }
+}
+
+/// Peers that were discovered on the node's topics but do not match. rustdds refuses a
+/// pairing whose QoS cannot work (a best-effort publisher for a reliable subscription, a
+/// transient-local subscription for a volatile publisher) and ros2-client 0.12 does not pass
+/// the DDS incompatible-QoS statuses on, so the node compares discovery with its matches
+/// every second: a difference that lasts two checks is a QoS mismatch, logged and counted as
+/// rclcpp does with the statuses.
 struct QosWatch {
-    topics: [String; 2],
-    reliability: super::Reliability,
-    previous: [usize; 2],
-    reported: [usize; 2],
-    total: u64,
+    watched: Vec<Watched>,
+    input_reliability: super::Reliability,
+    output_reliability: super::Reliability,
+    /// Incompatible publishers (on inputs) and subscriptions (on outputs) so far.
+    totals: [u64; 2],
     next: Instant,
 }
 
+struct Watched {
+    topic: String,
+    side: Side,
+    previous: usize,
+    reported: usize,
+}
+
 impl QosWatch {
-    fn new(topics: [String; 2], reliability: super::Reliability) -> Self {
+    fn new(
+        topics: Vec<(String, Side)>,
+        input_reliability: super::Reliability,
+        output_reliability: super::Reliability,
+    ) -> Self {
         QosWatch {
-            topics,
-            reliability,
-            previous: [0; 2],
-            reported: [0; 2],
-            total: 0,
+            watched: topics
+                .into_iter()
+                .map(|(topic, side)| Watched {
+                    topic,
+                    side,
+                    previous: 0,
+                    reported: 0,
+                })
+                .collect(),
+            input_reliability,
+            output_reliability,
+            totals: [0; 2],
             next: Instant::now() + Duration::from_secs(1),
         }
     }
 
-    /// The count so far, when a check ran.
-    fn check(&mut self, node: &Node, skel: &SkeletonSub, objs: &ObjectsSub) -> Option<u64> {
+    /// The counts so far (publishers, subscriptions), when a check ran; `matched(k)` is the
+    /// match count of the `k`-th watched endpoint.
+    fn check(&mut self, node: &Node, matched: impl Fn(usize) -> usize) -> Option<[u64; 2]> {
         let now = Instant::now();
         if now < self.next {
             return None;
         }
         self.next = now + Duration::from_secs(1);
-        for k in 0..2 {
-            let discovered = node.publisher_count(&self.topics[k]);
-            // Asking for the matches before the first one logs an error in ros2-client.
-            let matched = if discovered == 0 {
-                0
-            } else if k == 0 {
-                skel.matched(node)
-            } else {
-                objs.matched(node)
+        for (k, w) in self.watched.iter_mut().enumerate() {
+            let discovered = match w.side {
+                Side::Input => node.publisher_count(&w.topic),
+                Side::Output => node.subscription_count(&w.topic),
             };
+            // Asking for the matches before the first one logs an error in ros2-client.
+            let matched = if discovered == 0 { 0 } else { matched(k) };
             let unmatched = discovered.saturating_sub(matched);
-            tracing::debug!(topic = %self.topics[k], discovered, matched, "qos watch");
-            let lasting = unmatched.min(self.previous[k]);
-            if lasting > self.reported[k] {
-                self.total += (lasting - self.reported[k]) as u64;
-                tracing::warn!(
-                    "New publisher discovered on topic '{}', offering incompatible QoS. No messages will be received from it (the subscription is {:?}); {} so far",
-                    self.topics[k],
-                    self.reliability,
-                    self.total
-                );
+            tracing::debug!(topic = %w.topic, discovered, matched, "qos watch");
+            let lasting = unmatched.min(w.previous);
+            if lasting > w.reported {
+                let i = usize::from(w.side == Side::Output);
+                self.totals[i] += (lasting - w.reported) as u64;
+                match w.side {
+                    Side::Input => tracing::warn!(
+                        "New publisher discovered on topic '{}', offering incompatible QoS. No messages will be received from it (the subscription is {:?}); {} so far",
+                        w.topic,
+                        self.input_reliability,
+                        self.totals[i]
+                    ),
+                    Side::Output => tracing::warn!(
+                        "New subscription discovered on topic '{}', requesting incompatible QoS. No messages will be sent to it (the publisher offers {:?}, volatile); {} so far",
+                        w.topic,
+                        self.output_reliability,
+                        self.totals[i]
+                    ),
+                }
             }
-            self.reported[k] = lasting;
-            self.previous[k] = unmatched;
+            w.reported = lasting;
+            w.previous = unmatched;
         }
-        Some(self.total)
+        Some(self.totals)
     }
 }
 
@@ -784,7 +890,7 @@ struct Control {
     sim_clock: Arc<SimClock>,
     param_stats: Arc<std::sync::Mutex<ParamStats>>,
     source_stats: Arc<std::sync::Mutex<SourceStats>>,
-    incompatible: Arc<std::sync::atomic::AtomicU64>,
+    incompatible: Arc<Incompatible>,
     /// Whether the inputs are not plain owas_msgs (then the source counters are reported).
     report_sources: bool,
     /// The multi-person rule, reported when the skeletons come from a tracker.
@@ -825,7 +931,11 @@ impl Control {
                 ("parameter_sets_refused", st.sets_refused),
                 (
                     "incompatible_qos_publishers",
-                    self.incompatible.load(Ordering::Relaxed),
+                    self.incompatible.publishers.load(Ordering::Relaxed),
+                ),
+                (
+                    "incompatible_qos_subscriptions",
+                    self.incompatible.subscriptions.load(Ordering::Relaxed),
                 ),
             ] {
                 status.values.push(KeyValue {
@@ -900,5 +1010,6 @@ fn inference_loop(
         parameters: ParamStats::default(),
         sources: SourceStats::default(),
         incompatible_qos_publishers: 0,
+        incompatible_qos_subscriptions: 0,
     }
 }

@@ -591,6 +591,14 @@ fn checks(r: &SoakReport, sent: u64) -> Vec<(String, bool)> {
                 ),
                 n("incompatible_qos_publishers") >= 1,
             ));
+            c.push((
+                format!(
+                    "{}: the incompatible subscription counted ({})",
+                    f.name,
+                    n("incompatible_qos_subscriptions")
+                ),
+                n("incompatible_qos_subscriptions") >= 1,
+            ));
         }
     }
     c
@@ -731,6 +739,7 @@ fn inject(s: &mut Soak, kind: FaultKind) -> Result<Fault> {
                     | "stamp_resets"
                     | "inference_errors"
                     | "incompatible_qos_publishers"
+                    | "incompatible_qos_subscriptions"
             );
         if interesting && now > then {
             counted.insert(k.clone(), now - then);
