@@ -638,6 +638,10 @@ fn inject(s: &mut Soak, kind: FaultKind) -> Result<Fault> {
             messages = s.sent - sent0;
         }
         FaultKind::PublisherRestart => {
+            // rustdds discards a departed reliable writer's samples that the reader has not
+            // taken yet: the publisher falls silent, then dies, so that no frame it sent is lost
+            // unaccounted.
+            s.idle(0.5);
             s.feeder = None;
             s.idle(4.0);
             s.feeder = Some(Feeder::new(s.opts.domain_id, &s.ns)?);
@@ -706,6 +710,8 @@ fn inject(s: &mut Soak, kind: FaultKind) -> Result<Fault> {
                 let _ = pubg.publish(Garbage(bytes));
                 messages += 1;
             }
+            // The garbage publisher stays until the node has taken all it sent (see above).
+            s.feed(s.opts.fps, s.now_s() + 0.5)?;
         }
     }
     // Five seconds of steady feed after the fault: the node must go on deciding.
