@@ -759,21 +759,7 @@ pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -
 /// the model knows (`known`) and treats as novel (`novel_classes`).
 pub fn write_features(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> Result<()> {
     use candle_core::{Device, Tensor};
-    let labelled_frames: usize = results
-        .iter()
-        .map(|r| r.frames.iter().filter(|f| f.truth >= 0).count())
-        .sum();
-    let values: usize = results.iter().map(|r| r.features.len()).sum();
-    let dim = if labelled_frames > 0 {
-        values / labelled_frames
-    } else {
-        0
-    };
-    if dim == 0 {
-        return Err(Error::Other(
-            "no labelled frame with a feature vector to export".into(),
-        ));
-    }
+    let dim = rt.meta.model.feat_dim();
     let (mut feat, mut seq, mut frame, mut truth) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut novel, mut novelty, mut pseudo) = (Vec::new(), Vec::new(), Vec::new());
@@ -811,35 +797,22 @@ pub fn write_features(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> 
         ("novelty", Tensor::from_vec(novelty, n, dev)?),
         ("pseudo_class", t(pseudo)?),
     ];
+    fn json<T: Serialize + ?Sized>(v: &T) -> String {
+        serde_json::to_string(v).unwrap_or_default()
+    }
     let names: Vec<&str> = results.iter().map(|r| r.name.as_str()).collect();
-    let known: Vec<&str> = rt
-        .classes
-        .known
-        .iter()
-        .map(|&c| rt.layout.class_names[c].as_str())
-        .collect();
-    let novel_names: Vec<&str> = rt
+    let novel: Vec<&str> = rt
         .classes
         .novel
         .iter()
         .map(|&c| rt.layout.class_names[c].as_str())
         .collect();
-    let to_json = |v: &[&str]| serde_json::to_string(v).unwrap_or_default();
     let md = std::collections::HashMap::from([
         ("format".to_string(), "owas-features/1".to_string()),
-        ("sequences".to_string(), to_json(&names)),
-        (
-            "classes".to_string(),
-            to_json(
-                &rt.layout
-                    .class_names
-                    .iter()
-                    .map(String::as_str)
-                    .collect::<Vec<_>>(),
-            ),
-        ),
-        ("known".to_string(), to_json(&known)),
-        ("novel_classes".to_string(), to_json(&novel_names)),
+        ("sequences".to_string(), json(&names)),
+        ("classes".to_string(), json(&rt.layout.class_names)),
+        ("known".to_string(), json(&rt.class_names)),
+        ("novel_classes".to_string(), json(&novel)),
     ]);
     let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (*k, v)), Some(md))
         .map_err(|e| Error::Other(format!("serialising {}: {e}", path.display())))?;

@@ -424,12 +424,6 @@ pub fn run_node(
         )?),
         errors: 0,
     };
-    let watched_outputs = WatchedOutputs {
-        actions: outs.actions.clone(),
-        segments: outs.segments.clone(),
-        markers: outs.markers.clone(),
-        diagnostics: outs.diagnostics.clone(),
-    };
 
     let mut poll = Poll::new().map_err(|e| Error::ros("mio poll", e))?;
     skel_sub
@@ -457,14 +451,14 @@ pub fn run_node(
     let incompatible = Arc::new(Incompatible::default());
     let q = |topic: &String| cfg.qualify(&cfg.resolve(topic));
     let mut watched = vec![
-        (q(&t.skeleton), Side::Input),
-        (q(&t.objects), Side::Input),
-        (q(&t.actions), Side::Output),
-        (q(&t.segments), Side::Output),
-        (q(&t.diagnostics), Side::Output),
+        (q(&t.skeleton), Endpoint::Skeleton),
+        (q(&t.objects), Endpoint::Objects),
+        (q(&t.actions), Endpoint::output(&outs.actions)),
+        (q(&t.segments), Endpoint::output(&outs.segments)),
+        (q(&t.diagnostics), Endpoint::output(&outs.diagnostics)),
     ];
-    if cfg.markers.enabled {
-        watched.push((q(&t.markers), Side::Output));
+    if let Some(m) = &outs.markers {
+        watched.push((q(&t.markers), Endpoint::output(m)));
     }
     let mut qos_watch = QosWatch::new(
         watched,
@@ -520,12 +514,7 @@ pub fn run_node(
         if let Ok(mut st) = source_stats.lock() {
             *st = sources.stats();
         }
-        let matched = |k: usize| match k {
-            0 => skel_sub.matched(&node),
-            1 => obj_sub.matched(&node),
-            k => watched_outputs.matched(k - 2, &node),
-        };
-        if let Some([p, s]) = qos_watch.check(&node, matched) {
+        if let Some([p, s]) = qos_watch.check(&node, &skel_sub, &obj_sub) {
             incompatible.publishers.store(p, Ordering::Relaxed);
             incompatible.subscriptions.store(s, Ordering::Relaxed);
         }
@@ -632,35 +621,24 @@ struct Incompatible {
     subscriptions: std::sync::atomic::AtomicU64,
 }
 
-/// Which of the node's endpoints a watched topic has: a subscription (its peers are
-/// publishers) or a publisher (its peers are subscriptions).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Side {
-    Input,
-    Output,
+/// The node's endpoint on a watched topic: one of its subscriptions (the peers are
+/// publishers) or one of its publishers (the peers are subscriptions), with its match count.
+enum Endpoint {
+    Skeleton,
+    Objects,
+    /// An output publisher's matched subscriptions (the publisher is shared with the
+    /// inference thread, which publishes on it).
+    Output(Box<dyn Fn(&Node) -> usize>),
 }
 
-/// The output publishers, shared with the inference thread, for their match counts.
-struct WatchedOutputs {
-    actions: Arc<Publisher<ActionSegmentation>>,
-    segments: Arc<Publisher<ActionSegment>>,
-    markers: Option<Arc<Publisher<MarkerArray>>>,
-    diagnostics: Arc<Publisher<DiagnosticArray>>,
-}
+impl Endpoint {
+    fn output<M: serde::Serialize + 'static>(p: &Arc<Publisher<M>>) -> Self {
+        let p = p.clone();
+        Endpoint::Output(Box::new(move |node| p.get_subscription_count(node)))
+    }
 
-impl WatchedOutputs {
-    /// Subscriptions matched by output `k`, in [`QosWatch`]'s order: actions, segments,
-    /// diagnostics, markers.
-    fn matched(&self, k: usize, node: &Node) -> usize {
-        match k {
-            0 => self.actions.get_subscription_count(node),
-            1 => self.segments.get_subscription_count(node),
-            2 => self.diagnostics.get_subscription_count(node),
-            _ => self
-                .markers
-                .as_ref()
-                .map_or(0, |m| m.get_subscription_count(node)),
-        }
+    fn is_output(&self) -> bool {
+        matches!(self, Endpoint::Output(_))
     }
 }
 
@@ -681,23 +659,23 @@ struct QosWatch {
 
 struct Watched {
     topic: String,
-    side: Side,
+    endpoint: Endpoint,
     previous: usize,
     reported: usize,
 }
 
 impl QosWatch {
     fn new(
-        topics: Vec<(String, Side)>,
+        topics: Vec<(String, Endpoint)>,
         input_reliability: super::Reliability,
         output_reliability: super::Reliability,
     ) -> Self {
         QosWatch {
             watched: topics
                 .into_iter()
-                .map(|(topic, side)| Watched {
+                .map(|(topic, endpoint)| Watched {
                     topic,
-                    side,
+                    endpoint,
                     previous: 0,
                     reported: 0,
                 })
@@ -709,40 +687,47 @@ impl QosWatch {
         }
     }
 
-    /// The counts so far (publishers, subscriptions), when a check ran; `matched(k)` is the
-    /// match count of the `k`-th watched endpoint.
-    fn check(&mut self, node: &Node, matched: impl Fn(usize) -> usize) -> Option<[u64; 2]> {
+    /// The counts so far (publishers, subscriptions), when a check ran.
+    fn check(&mut self, node: &Node, skel: &SkeletonSub, objs: &ObjectsSub) -> Option<[u64; 2]> {
         let now = Instant::now();
         if now < self.next {
             return None;
         }
         self.next = now + Duration::from_secs(1);
-        for (k, w) in self.watched.iter_mut().enumerate() {
-            let discovered = match w.side {
-                Side::Input => node.publisher_count(&w.topic),
-                Side::Output => node.subscription_count(&w.topic),
+        for w in &mut self.watched {
+            let output = w.endpoint.is_output();
+            let discovered = if output {
+                node.subscription_count(&w.topic)
+            } else {
+                node.publisher_count(&w.topic)
             };
             // Asking for the matches before the first one logs an error in ros2-client.
-            let matched = if discovered == 0 { 0 } else { matched(k) };
+            let matched = match &w.endpoint {
+                _ if discovered == 0 => 0,
+                Endpoint::Skeleton => skel.matched(node),
+                Endpoint::Objects => objs.matched(node),
+                Endpoint::Output(count) => count(node),
+            };
             let unmatched = discovered.saturating_sub(matched);
             tracing::debug!(topic = %w.topic, discovered, matched, "qos watch");
             let lasting = unmatched.min(w.previous);
             if lasting > w.reported {
-                let i = usize::from(w.side == Side::Output);
+                let i = usize::from(output);
                 self.totals[i] += (lasting - w.reported) as u64;
-                match w.side {
-                    Side::Input => tracing::warn!(
-                        "New publisher discovered on topic '{}', offering incompatible QoS. No messages will be received from it (the subscription is {:?}); {} so far",
-                        w.topic,
-                        self.input_reliability,
-                        self.totals[i]
-                    ),
-                    Side::Output => tracing::warn!(
+                if output {
+                    tracing::warn!(
                         "New subscription discovered on topic '{}', requesting incompatible QoS. No messages will be sent to it (the publisher offers {:?}, volatile); {} so far",
                         w.topic,
                         self.output_reliability,
                         self.totals[i]
-                    ),
+                    );
+                } else {
+                    tracing::warn!(
+                        "New publisher discovered on topic '{}', offering incompatible QoS. No messages will be received from it (the subscription is {:?}); {} so far",
+                        w.topic,
+                        self.input_reliability,
+                        self.totals[i]
+                    );
                 }
             }
             w.reported = lasting;
