@@ -98,11 +98,22 @@ impl Runtime {
         // Refuses a feature score for a model without statistics before anything runs.
         Novelty::new(detector.clone(), stats.clone())?;
         let cluster = config.cluster_for(&classes);
+        let mut config = config.clone();
         let fast = match config.engine {
-            Engine::Fast => Some(Arc::new(FastEpgcn::from_model(&model)?)),
+            Engine::Fast if FastEpgcn::covers(model.net.config()) => {
+                Some(Arc::new(FastEpgcn::from_model(&model)?))
+            }
+            Engine::Fast => {
+                // The model still runs, on the reference path; the report and the log say so.
+                tracing::warn!(
+                    encoder = model.net.config().encoder.name(),
+                    "the fast engine does not implement this encoder: running on candle"
+                );
+                config.engine = Engine::Candle;
+                None
+            }
             Engine::Candle => None,
         };
-        let mut config = config.clone();
         config.model = Some(origin.clone());
         if config.protocol == crate::config::Protocol::Offline {
             config.pipeline = config.pipeline.offline();

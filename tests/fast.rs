@@ -281,6 +281,7 @@ fn golden_eval_outputs() {
             jpu_width: side["jpu_width"].as_u64().unwrap() as usize,
             teu_width: side["teu_width"].as_u64().unwrap() as usize,
             in_channels: 3,
+            encoder: Default::default(),
         };
         let vars: HashMap<String, Tensor> = t
             .iter()

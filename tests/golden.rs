@@ -89,6 +89,7 @@ fn load(name: &'static str) -> Golden {
         jpu_width: side["jpu_width"].as_u64().unwrap() as usize,
         teu_width: side["teu_width"].as_u64().unwrap() as usize,
         in_channels: 3,
+        encoder: Default::default(),
     };
     Golden { name, t, cfg }
 }

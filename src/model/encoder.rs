@@ -1,23 +1,37 @@
-//! The PGCN encoder: input BatchNorm, then ten adaptive-graph-conv + temporal-conv blocks with
-//! taps G4, G7 and G10.
+//! The encoders: input BatchNorm, then ten graph-conv + temporal-conv blocks with taps G4, G7
+//! and G10. The graph conv is PGCN's attention conv, 2s-AGCN's (the same with a softmax in
+//! place of the scaled sigmoid) or ST-GCN's (fixed partition times a learned edge importance);
+//! see [`EncoderKind`].
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::names;
 use super::nn::{BatchNorm, ConvInit, Mode, TimeConv};
+use super::EncoderKind;
+
+/// How the data-dependent attention `θᵀφ / (C'·T)` becomes adjacency.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AttentionNorm {
+    /// `sigmoid(s_k · att)` with a learned scale per subset (PGCN).
+    ScaledSigmoid,
+    /// `softmax(att)` over the source node, so each target's column sums to one (2s-AGCN's
+    /// `Softmax(-2)`).
+    Softmax,
+}
 
 /// Adaptive graph convolution with `K = 3` partition subsets (the authors' `unit_gcn`).
 #[derive(Debug, Clone)]
 pub struct AdaptiveGraphConv {
+    norm: AttentionNorm,
     /// Fixed partition `[K, V, V]`.
     a: Tensor,
     /// Learned additive adjacency `[K, V, V]` (`PA`).
     pa: Tensor,
     theta: TimeConv,
     phi: TimeConv,
-    /// Per-subset attention scale `[K]`.
-    s: Tensor,
+    /// Per-subset attention scale `[K]` (PGCN only).
+    s: Option<Tensor>,
     /// `[Cout, K·Cin, 1, 1]`, one 1×1 conv over the stacked subsets.
     w: Tensor,
     /// `[K, Cout]`; summed into one bias because aggregation precedes the conv.
@@ -31,7 +45,13 @@ pub struct AdaptiveGraphConv {
 
 impl AdaptiveGraphConv {
     /// `a` is the layout's partition `[3, V, V]`.
-    pub fn new(c_in: usize, c_out: usize, a: &Tensor, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        c_in: usize,
+        c_out: usize,
+        a: &Tensor,
+        norm: AttentionNorm,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let (k, v, _) = a.dims3()?;
         let ce = c_out / 4;
         let pa = vb.get_with_hints((k, v, v), names::PA, Init::Const(1e-6))?;
@@ -53,7 +73,12 @@ impl AdaptiveGraphConv {
             ConvInit::KaimingFanOut,
             vb.pp(names::PHI),
         )?;
-        let s = vb.get_with_hints(k, names::ATT_SCALE, Init::Const(1.0))?;
+        let s = match norm {
+            AttentionNorm::ScaledSigmoid => {
+                Some(vb.get_with_hints(k, names::ATT_SCALE, Init::Const(1.0))?)
+            }
+            AttentionNorm::Softmax => None,
+        };
         let wstd = (2.0 / (c_out * c_in * k) as f64).sqrt();
         let w = vb.get_with_hints(
             (c_out, k * c_in, 1, 1),
@@ -80,6 +105,7 @@ impl AdaptiveGraphConv {
             None
         };
         Ok(Self {
+            norm,
             a: a.clone(),
             pa,
             theta,
@@ -112,7 +138,10 @@ impl AdaptiveGraphConv {
             let ph = ph.reshape((n, k, ce * t, v))?;
             (th.transpose(2, 3)?.matmul(&ph)? * scale)?
         };
-        let att = super::nn::sigmoid(&att.broadcast_mul(&self.s.reshape((1, k, 1, 1))?)?)?;
+        let att = match (&self.s, self.norm) {
+            (Some(s), _) => super::nn::sigmoid(&att.broadcast_mul(&s.reshape((1, k, 1, 1))?)?)?,
+            (None, _) => candle_nn::ops::softmax(&att, 2)?,
+        };
         let adj = att.broadcast_add(&(&self.a + &self.pa)?.unsqueeze(0)?)?; // [N, K, V, V]
         let w = self.w.reshape((self.c_out, k * self.c_in))?;
         let bias = self.b.sum(0)?;
@@ -134,6 +163,107 @@ impl AdaptiveGraphConv {
             None => x.clone(),
         };
         self.bn.forward_act(&y, Some(&res), true, mode)
+    }
+}
+
+/// ST-GCN's graph convolution (`ConvTemporalGraphical` with the model's edge importance),
+/// followed by the BatchNorm and ReLU that open ST-GCN's `tcn`:
+/// `relu(BN(Σ_k (W_k x + b_k)(A_k ⊙ M_k)))`.
+///
+/// The 1×1 conv commutes with the aggregation, so it runs as one graph conv over the stacked
+/// subsets (the same GEMM op as the other encoders); its bias does not commute, because
+/// ST-GCN adds it before the aggregation: it reaches node `w` as `Σ_k b_k Σ_u (A_k ⊙ M_k)[u, w]`.
+#[derive(Debug, Clone)]
+pub struct StGraphConv {
+    /// Fixed partition `[K, V, V]`.
+    a: Tensor,
+    /// Learned edge importance `[K, V, V]`, initialised to ones.
+    m: Tensor,
+    /// `[K·Cout, Cin, 1, 1]`, subset-major output channels.
+    w: Tensor,
+    /// `[K·Cout]`.
+    b: Tensor,
+    bn: BatchNorm,
+    c_in: usize,
+    c_out: usize,
+}
+
+impl StGraphConv {
+    /// `a` is the layout's partition `[3, V, V]`.
+    pub fn new(c_in: usize, c_out: usize, a: &Tensor, vb: VarBuilder) -> Result<Self> {
+        let (k, v, _) = a.dims3()?;
+        let m = vb.get_with_hints((k, v, v), names::EDGE_IMPORTANCE, Init::Const(1.0))?;
+        // PyTorch's default conv initialisation, as ST-GCN leaves it.
+        let bound = 1.0 / (c_in as f64).sqrt();
+        let init = Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        let cv = vb.pp(names::CONV);
+        let w = cv.get_with_hints((k * c_out, c_in, 1, 1), names::WEIGHT, init)?;
+        let b = cv.get_with_hints(k * c_out, names::BIAS, init)?;
+        let bn = BatchNorm::new(c_out, 1.0, vb.pp(names::BN))?;
+        Ok(Self {
+            a: a.clone(),
+            m,
+            w,
+            b,
+            bn,
+            c_in,
+            c_out,
+        })
+    }
+
+    /// `[N, Cin, T, V] → [N, Cout, T, V]`.
+    pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let (n, c, t, v) = x.dims4()?;
+        let k = self.a.dim(0)?;
+        let adj = (&self.a * &self.m)?; // [K, V, V]
+                                        // W'[o, k·Cin + c] = W[k·Cout + o, c]: the graph conv's subset-stacked weight.
+        let w = self
+            .w
+            .reshape((k, self.c_out, self.c_in))?
+            .transpose(0, 1)?
+            .reshape((self.c_out, k * self.c_in))?;
+        let zero = Tensor::zeros(self.c_out, x.dtype(), x.device())?;
+        let y = if super::ops::available(x) {
+            let adjn = adj.unsqueeze(0)?.broadcast_as((n, k, v, v))?;
+            super::ops::graph_conv(x, &adjn, &w, &zero)?
+        } else {
+            let adj2 = adj.permute((1, 0, 2))?.reshape((v, k * v))?;
+            let xa = x.reshape((n * c * t, v))?.matmul(&adj2)?; // [N·C·T, K·V]
+            let xa = xa
+                .reshape((n, c, t, k, v))?
+                .permute((0, 3, 1, 2, 4))?
+                .reshape((n, k * c, t * v))?;
+            w.broadcast_matmul(&xa)?.reshape((n, self.c_out, t, v))?
+        };
+        // Σ_k b_k[o] · colsum(A_k ⊙ M_k)[w], as a [Cout, V] map.
+        let colsum = adj.sum(1)?; // [K, V]
+        let bias = self
+            .b
+            .reshape((k, self.c_out))?
+            .t()?
+            .matmul(&colsum)?
+            .reshape((1, self.c_out, 1, v))?;
+        let y = y.broadcast_add(&bias)?;
+        self.bn.forward_act(&y, None, true, mode)
+    }
+}
+
+/// A block's graph convolution.
+#[derive(Debug, Clone)]
+enum GraphConv {
+    Adaptive(Box<AdaptiveGraphConv>),
+    St(StGraphConv),
+}
+
+impl GraphConv {
+    fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        match self {
+            GraphConv::Adaptive(g) => g.forward_t(x, mode),
+            GraphConv::St(g) => g.forward_t(x, mode),
+        }
     }
 }
 
@@ -189,14 +319,16 @@ enum Residual {
 /// One encoder block: graph conv, temporal conv, residual, ReLU.
 #[derive(Debug, Clone)]
 pub struct GcnBlock {
-    gcn: AdaptiveGraphConv,
+    gcn: GraphConv,
     tcn: TemporalConv,
     res: Residual,
 }
 
 impl GcnBlock {
     /// `residual = false` only for the first block.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
+        kind: EncoderKind,
         c_in: usize,
         c_out: usize,
         a: &Tensor,
@@ -204,7 +336,24 @@ impl GcnBlock {
         residual: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let gcn = AdaptiveGraphConv::new(c_in, c_out, a, vb.pp(names::GCN))?;
+        let vg = vb.pp(names::GCN);
+        let gcn = match kind {
+            EncoderKind::Pgcn => GraphConv::Adaptive(Box::new(AdaptiveGraphConv::new(
+                c_in,
+                c_out,
+                a,
+                AttentionNorm::ScaledSigmoid,
+                vg,
+            )?)),
+            EncoderKind::Agcn => GraphConv::Adaptive(Box::new(AdaptiveGraphConv::new(
+                c_in,
+                c_out,
+                a,
+                AttentionNorm::Softmax,
+                vg,
+            )?)),
+            EncoderKind::Stgcn => GraphConv::St(StGraphConv::new(c_in, c_out, a, vg)?),
+        };
         let tcn = TemporalConv::new(c_out, c_out, 9, stride, vb.pp(names::TCN))?;
         let res = if !residual {
             Residual::None
@@ -267,14 +416,22 @@ pub fn block_spec(in_channels: usize, w: [usize; 3]) -> Vec<(usize, usize, usize
 
 impl Encoder {
     /// `a` is the partition `[3, V, V]`; `widths` the three stage widths (64, 128, 256 at full size).
-    pub fn new(in_channels: usize, widths: [usize; 3], a: &Tensor, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        kind: EncoderKind,
+        in_channels: usize,
+        widths: [usize; 3],
+        a: &Tensor,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let v = a.dim(1)?;
         let data_bn =
             BatchNorm::new(in_channels * v, 1.0, vb.pp(names::DATA_BN))?.pinning_untrained();
         let blocks = block_spec(in_channels, widths)
             .into_iter()
             .enumerate()
-            .map(|(i, (ci, co, s))| GcnBlock::new(ci, co, a, s, i != 0, vb.pp(names::block(i))))
+            .map(|(i, (ci, co, s))| {
+                GcnBlock::new(kind, ci, co, a, s, i != 0, vb.pp(names::block(i)))
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { data_bn, blocks })
     }
@@ -302,6 +459,124 @@ impl Encoder {
         match (g4, g7, g10) {
             (Some(g4), Some(g7), Some(g10)) => Ok(Taps { g4, g7, g10 }),
             _ => candle_core::bail!("encoder produced fewer than three taps"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    /// Sets variable `name`.
+    fn set(vm: &VarMap, name: &str, values: &[f64]) {
+        let data = vm.data().lock().unwrap();
+        let var = data
+            .get(name)
+            .unwrap_or_else(|| panic!("{name}: {:?}", data.keys().collect::<Vec<_>>()));
+        let t = Tensor::from_vec(values.to_vec(), var.dims(), &Device::Cpu).unwrap();
+        var.set(&t).unwrap();
+    }
+
+    fn eval_bn_gain() -> f64 {
+        1.0 / (1.0 + super::super::nn::BN_EPS).sqrt()
+    }
+
+    /// ST-GCN's conv runs before the aggregation, so each subset's bias reaches a node
+    /// through that subset's column sum: worked by hand on two nodes.
+    #[test]
+    fn st_graph_conv_by_hand() {
+        let dev = Device::Cpu;
+        // A_0 = I, A_1 has the edge 0 → 1, A_2 is empty.
+        let a = Tensor::from_vec(
+            vec![1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            (3, 2, 2),
+            &dev,
+        )
+        .unwrap();
+        let vm = VarMap::new();
+        let g = StGraphConv::new(1, 1, &a, VarBuilder::from_varmap(&vm, DType::F64, &dev)).unwrap();
+        set(
+            &vm,
+            "edge_importance",
+            &[1., 1., 1., 1., 1., 2., 1., 1., 1., 1., 1., 1.],
+        );
+        set(&vm, "conv.weight", &[1.0, 3.0, 5.0]);
+        set(&vm, "conv.bias", &[0.5, 1.0, 2.0]);
+        // x = [1, 2] at one frame: z_0 = [1.5, 2.5], z_1 = [4, 7]; y = z_0 + 2·z_1[0] e_1.
+        let x = Tensor::from_vec(vec![1.0f64, 2.0], (1, 1, 1, 2), &dev).unwrap();
+        let y: Vec<f64> = g
+            .forward_t(&x, Mode::Eval)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let k = eval_bn_gain();
+        assert!((y[0] - 1.5 * k).abs() < 1e-12, "{y:?}");
+        assert!((y[1] - 10.5 * k).abs() < 1e-12, "{y:?}");
+    }
+
+    /// With θ = φ = 0 the attention is the constant 0: 2s-AGCN's softmax spreads it as 1/V
+    /// over each column, PGCN's sigmoid gives 1/2. Three nodes tell them apart.
+    #[test]
+    fn agcn_softmax_and_pgcn_sigmoid_by_hand() {
+        let dev = Device::Cpu;
+        let v = 3;
+        let mut av = vec![0.0; 3 * v * v];
+        for i in 0..v {
+            av[i * v + i] = 1.0; // A_0 = I
+        }
+        let a = Tensor::from_vec(av, (3, v, v), &dev).unwrap();
+        for (norm, c) in [
+            (AttentionNorm::Softmax, 1.0 / 3.0),
+            (AttentionNorm::ScaledSigmoid, 0.5),
+        ] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F64, &dev);
+            // Cout = 4 (the embeddings have Cout / 4 channels), so a down path exists.
+            let g = AdaptiveGraphConv::new(1, 4, &a, norm, vb).unwrap();
+            assert_eq!(
+                vm.data().lock().unwrap().contains_key("s"),
+                norm == AttentionNorm::ScaledSigmoid
+            );
+            for name in [
+                "theta.weight",
+                "theta.bias",
+                "phi.weight",
+                "phi.bias",
+                "PA",
+                "b",
+                "down.0.weight",
+                "down.0.bias",
+            ] {
+                let n = vm.data().lock().unwrap()[name].elem_count();
+                set(&vm, name, &vec![0.0; n]);
+            }
+            // One weight per subset (1, 10, 100) for every output channel, the BN at identity
+            // and the down path at zero.
+            set(&vm, "w", &[1.0, 10.0, 100.0].repeat(4));
+            set(&vm, "bn.weight", &[1.0; 4]);
+            // Σ_u x_u adj_k[u, w] = (A_k x)_w + c·Σx, so y_w = x_w + (1 + 10 + 100)·6c.
+            let x = Tensor::from_vec(vec![1.0f64, 2.0, 3.0], (1, 1, 1, 3), &dev).unwrap();
+            let y: Vec<f64> = g
+                .forward_t(&x, Mode::Eval)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            assert_eq!(y.len(), 4 * 3);
+            for (i, got) in y.iter().enumerate() {
+                let w = i % 3;
+                let xw = (w + 1) as f64;
+                let want = eval_bn_gain() * (xw + 666.0 * c);
+                assert!(
+                    (got - want).abs() < 1e-9,
+                    "{norm:?} node {w}: {got} vs {want}"
+                );
+            }
         }
     }
 }

@@ -34,6 +34,35 @@ pub enum DecoderKind {
     Teu,
 }
 
+/// Which graph convolution network the encoder is (`model.encoder`). All of them keep the
+/// ten-block layout of ST-GCN (widths `w0 ×4, w1 ×3` from a stride-2 block, `w2 ×3` from
+/// another, 9×1 temporal convs) and tap G4, G7 and G10 for the decoder, so any of them sits
+/// under either decoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderKind {
+    /// PGCN's attention graph conv: `A + PA + sigmoid(s · θᵀφ)` (EPGCN's encoder).
+    #[default]
+    Pgcn,
+    /// ST-GCN (Yan et al. 2018): a 1×1 conv per subset, then the fixed partition scaled by a
+    /// learned edge importance, `Σ_k (W_k x + b_k)(A_k ⊙ M_k)`.
+    Stgcn,
+    /// The joint stream of 2s-AGCN (Shi et al. 2019): `A + PA + softmax(θᵀφ)`, the softmax
+    /// over each column's source nodes.
+    Agcn,
+}
+
+impl EncoderKind {
+    /// The name used in configs.
+    pub fn name(self) -> &'static str {
+        match self {
+            EncoderKind::Pgcn => "pgcn",
+            EncoderKind::Stgcn => "stgcn",
+            EncoderKind::Agcn => "agcn",
+        }
+    }
+}
+
 /// The classifier on the TPP output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -52,6 +81,9 @@ pub struct Config {
     pub layout: String,
     /// Output class names, in logit order.
     pub classes: Vec<String>,
+    /// Encoder network; model files from before the choice existed hold PGCN's.
+    #[serde(default)]
+    pub encoder: EncoderKind,
     pub decoder: DecoderKind,
     /// Classifier; `None` picks the decoder's own (joint for PGCN, mean1x1 for TEU).
     #[serde(default)]
@@ -89,6 +121,7 @@ impl Config {
         Self {
             layout: layout.into(),
             classes,
+            encoder: EncoderKind::Pgcn,
             decoder: DecoderKind::Teu,
             classifier: None,
             encoder_widths: default_widths(),
@@ -103,6 +136,15 @@ impl Config {
         Self {
             decoder: DecoderKind::Pgcn,
             ..Self::epgcn(layout, classes)
+        }
+    }
+
+    /// A comparison system of the paper's Table I: `encoder` under PGCN's decoder (JPU + TPP
+    /// + joint classifier), "ST-GCN+TPP" and "AGCN+TPP".
+    pub fn with_tpp(encoder: EncoderKind, layout: &str, classes: Vec<String>) -> Self {
+        Self {
+            encoder,
+            ..Self::pgcn(layout, classes)
         }
     }
 
@@ -197,9 +239,10 @@ impl Epgcn {
         cfg.validate()?;
         let layout = Layout::by_name(&cfg.layout)?;
         let v = layout.num_nodes();
-        let a = Tensor::from_vec(layout.partition(), (3, v, v), vb.device())?;
+        let a =
+            Tensor::from_vec(layout.partition(), (3, v, v), vb.device())?.to_dtype(vb.dtype())?;
         let w = cfg.encoder_widths;
-        let encoder = Encoder::new(cfg.in_channels, w, &a, vb.pp(names::ENCODER))?;
+        let encoder = Encoder::new(cfg.encoder, cfg.in_channels, w, &a, vb.pp(names::ENCODER))?;
         let decoder = match cfg.decoder {
             DecoderKind::Pgcn => Dec::Jpu(Jpu::new(w, cfg.jpu_width, vb.pp(names::DECODER))?),
             DecoderKind::Teu => Dec::Teu(Teu::new(w, cfg.teu_width, vb.pp(names::DECODER))?),
@@ -471,6 +514,137 @@ mod tests {
         assert_eq!(p.num_params(), 5_421_600);
         let e = Model::init(&Config::epgcn("bimacs", names(&l)), &dev).unwrap();
         assert_eq!(e.num_params(), 5_631_412);
+    }
+
+    /// The paper prints 5.05 M for ST-GCN+TPP and 5.42 M for AGCN+TPP (Table I, K = 14,
+    /// V = 26). PGCN's count less its attention embeddings (θ, φ: 328,032), scales s (30) and
+    /// the graph convs' down paths (42,496) is ST-GCN+TPP's, whose edge importances have the
+    /// size of PA; AGCN+TPP is PGCN without the scales.
+    #[test]
+    fn param_counts_of_the_comparison_systems() {
+        let l = Layout::bimacs();
+        let dev = Device::Cpu;
+        let count = |e: EncoderKind| {
+            Model::init(&Config::with_tpp(e, "bimacs", names(&l)), &dev)
+                .unwrap()
+                .num_params()
+        };
+        assert_eq!(l.class_names.len(), 14);
+        assert_eq!(count(EncoderKind::Pgcn), 5_421_600);
+        assert_eq!(count(EncoderKind::Stgcn), 5_421_600 - 328_032 - 30 - 42_496);
+        assert_eq!(count(EncoderKind::Agcn), 5_421_600 - 30);
+        // Within 2 % of the printed figures.
+        for (e, paper) in [(EncoderKind::Stgcn, 5.05e6), (EncoderKind::Agcn, 5.42e6)] {
+            let ours = count(e) as f64;
+            assert!(
+                (ours - paper).abs() / paper < 0.02,
+                "{e:?}: {ours} vs {paper}"
+            );
+        }
+    }
+
+    /// Train-mode gradients of every encoder (under PGCN's decoder, and PGCN's under TEU)
+    /// against central finite differences, in f64 at tiny width: two entries of every
+    /// trained tensor.
+    #[test]
+    fn train_gradients_match_finite_differences() {
+        use candle_core::Var;
+        use rand::{Rng, SeedableRng};
+        let l = Layout::bimacs();
+        let dev = Device::Cpu;
+        let systems = [
+            (EncoderKind::Stgcn, DecoderKind::Pgcn),
+            (EncoderKind::Agcn, DecoderKind::Pgcn),
+            (EncoderKind::Pgcn, DecoderKind::Pgcn),
+            (EncoderKind::Pgcn, DecoderKind::Teu),
+        ];
+        for (enc, dec) in systems {
+            let mut cfg = Config::with_tpp(enc, "bimacs", names(&l));
+            cfg.decoder = dec;
+            cfg.encoder_widths = [4, 4, 8];
+            cfg.jpu_width = 4;
+            cfg.teu_width = 4;
+            let vm = VarMap::new();
+            let net = Epgcn::new(&cfg, VarBuilder::from_varmap(&vm, DType::F64, &dev)).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+            let mut vars: Vec<(String, Var)> = vm
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect();
+            vars.sort_by(|a, b| a.0.cmp(&b.0));
+            // Random values, BN scales and variances near 1, so that no gradient is trivially
+            // small (the graph convs' BN scales start at 1e-6).
+            for (k, v) in &vars {
+                let bn_scale =
+                    k.ends_with("running_var") || (k.ends_with("weight") && v.dims().len() == 1);
+                let vals: Vec<f64> = (0..v.elem_count())
+                    .map(|_| {
+                        let z: f64 = rng.random_range(-0.5..0.5);
+                        if bn_scale {
+                            1.0 + z
+                        } else {
+                            z
+                        }
+                    })
+                    .collect();
+                v.set(&Tensor::from_vec(vals, v.dims(), &dev).unwrap())
+                    .unwrap();
+            }
+            let rand_t = |shape: &[usize], rng: &mut rand_chacha::ChaCha8Rng| {
+                let n: usize = shape.iter().product();
+                let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+                Tensor::from_vec(v, shape, &dev).unwrap()
+            };
+            let x = rand_t(&[2, 3, 8, 26], &mut rng);
+            let r1 = rand_t(&[2, cfg.num_classes(), 8], &mut rng);
+            let r2 = rand_t(&[2, cfg.feat_dim(), 8], &mut rng);
+            let loss = |net: &Epgcn| -> Tensor {
+                let o = net.forward_t(&x, Mode::Train).unwrap();
+                ((&o.logits * &r1).unwrap().sum_all().unwrap()
+                    + (&o.feat * &r2).unwrap().sum_all().unwrap())
+                .unwrap()
+            };
+            let grads = loss(&net).backward().unwrap();
+            let mut checked = 0;
+            for (k, v) in vars.iter().filter(|(k, _)| !is_buffer(k)) {
+                let g: Vec<f64> = grads
+                    .get(v.as_tensor())
+                    .unwrap_or_else(|| panic!("{enc:?}/{dec:?}: no gradient for {k}"))
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap();
+                let base: Vec<f64> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                for _ in 0..2 {
+                    let i = rng.random_range(0..base.len());
+                    let eps = 1e-6;
+                    let at = |d: f64| -> f64 {
+                        let mut p = base.clone();
+                        p[i] += d;
+                        v.set(&Tensor::from_vec(p, v.dims(), &dev).unwrap())
+                            .unwrap();
+                        loss(&net).to_scalar::<f64>().unwrap()
+                    };
+                    let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+                    v.set(&Tensor::from_vec(base.clone(), v.dims(), &dev).unwrap())
+                        .unwrap();
+                    let err = (fd - g[i]).abs() / g[i].abs().max(1.0);
+                    assert!(
+                        err < 1e-5,
+                        "{enc:?}/{dec:?}: d loss / d {k}[{i}]: autograd {} vs finite difference {fd}",
+                        g[i]
+                    );
+                    checked += 1;
+                }
+            }
+            assert!(
+                checked > 40,
+                "{enc:?}/{dec:?}: only {checked} entries checked"
+            );
+        }
     }
 
     #[test]

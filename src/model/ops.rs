@@ -1174,6 +1174,7 @@ mod tests {
     use crate::model::encoder::GcnBlock;
     use crate::model::names::{RUNNING_VAR, WEIGHT};
     use crate::model::nn::{BatchNorm, ConvInit, Mode, TimeConv};
+    use crate::model::EncoderKind;
 
     fn rel(a: &Tensor, b: &Tensor) -> f64 {
         let a = a.to_dtype(DType::F64).unwrap();
@@ -1354,17 +1355,23 @@ mod tests {
 
     #[test]
     fn gcn_block_matches_candle() {
+        for kind in [EncoderKind::Pgcn, EncoderKind::Agcn, EncoderKind::Stgcn] {
+            gcn_block_case(kind);
+        }
+    }
+
+    fn gcn_block_case(kind: EncoderKind) {
         for (c_in, c_out, stride, residual, n) in
             [(3, 8, 1, false, 3), (8, 8, 1, true, 2), (8, 12, 2, true, 2)]
         {
             let v = Layout::bimacs().num_nodes();
             check(
-                &format!("gcn block {c_in}->{c_out} s{stride}"),
+                &format!("{kind:?} block {c_in}->{c_out} s{stride}"),
                 |vb| {
                     let a =
                         Tensor::from_vec(Layout::bimacs().partition(), (3, v, v), &Device::Cpu)?
                             .to_dtype(vb.dtype())?;
-                    GcnBlock::new(c_in, c_out, &a, stride, residual, vb)
+                    GcnBlock::new(kind, c_in, c_out, &a, stride, residual, vb)
                 },
                 &[n, c_in, 12, v],
                 &|l: &GcnBlock, x| l.forward_t(x, Mode::Train),

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::loss::TcConfig;
-use crate::model::{ClassifierKind, Config as ModelConfig, DecoderKind};
+use crate::model::{ClassifierKind, Config as ModelConfig, DecoderKind, EncoderKind};
 use crate::openworld::ScoreKind;
 use crate::stream::SyncConfig;
 
@@ -50,6 +50,9 @@ fn d_start_windows() -> usize {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ArchConfig {
+    /// Encoder network: pgcn (EPGCN's), stgcn or agcn (the paper's comparison systems).
+    #[serde(default)]
+    pub encoder: EncoderKind,
     pub decoder: DecoderKind,
     #[serde(default)]
     pub classifier: Option<ClassifierKind>,
@@ -294,6 +297,7 @@ impl TrainConfig {
         Ok(ModelConfig {
             layout: self.layout.clone(),
             classes,
+            encoder: self.model.encoder,
             decoder: self.model.decoder,
             classifier: self.model.classifier,
             encoder_widths: self.model.encoder_widths,

@@ -247,6 +247,7 @@ pub fn tiny_train_config(train: Vec<PathBuf>, val: Vec<PathBuf>, out: &Path) -> 
             sync: Default::default(),
         },
         model: ArchConfig {
+            encoder: Default::default(),
             decoder: DecoderKind::Teu,
             classifier: None,
             encoder_widths: [8, 8, 16],

@@ -26,6 +26,15 @@ fn summary(cfg: &Config) -> anyhow::Result<()> {
         m.net.num_nodes()
     );
     println!(
+        "encoder:       {} (engine: {})",
+        cfg.encoder.name(),
+        if owas::model::fast::FastEpgcn::covers(cfg) {
+            "fast"
+        } else {
+            "candle; the fast engine does not implement this encoder"
+        }
+    );
+    println!(
         "decoder:       {:?} (classifier {:?})",
         cfg.decoder,
         cfg.classifier_kind()

@@ -176,6 +176,12 @@ const BLOCK_NAMES: [&str; 10] = [
 ];
 
 impl FastEpgcn {
+    /// Whether the fast path implements this architecture: PGCN's encoder under either
+    /// decoder. The comparison encoders (ST-GCN, AGCN) run on candle.
+    pub fn covers(cfg: &Config) -> bool {
+        cfg.encoder == super::EncoderKind::Pgcn
+    }
+
     /// Builds the fast path from a model's current parameters.
     pub fn from_model(m: &Model) -> crate::Result<Self> {
         let vars: HashMap<String, Tensor> = m
@@ -194,6 +200,13 @@ impl FastEpgcn {
 
     fn from_params(cfg: &Config, p: &Params) -> crate::Result<Self> {
         cfg.validate()?;
+        if !Self::covers(cfg) {
+            return Err(crate::Error::Config(format!(
+                "the fast engine implements the pgcn encoder only; this model's is {} (use \
+                 `engine: candle`)",
+                cfg.encoder.name()
+            )));
+        }
         let layout = Layout::by_name(&cfg.layout)?;
         let v = layout.num_nodes();
         let a = layout.partition();
@@ -431,6 +444,28 @@ mod tests {
     use std::collections::BTreeSet;
 
     use super::*;
+
+    /// A model whose encoder the fast path does not implement is refused with the encoder
+    /// named (the runtime then runs it on candle).
+    #[test]
+    fn other_encoders_are_refused_by_name() {
+        let l = Layout::bimacs();
+        for enc in [
+            crate::model::EncoderKind::Stgcn,
+            crate::model::EncoderKind::Agcn,
+        ] {
+            let mut cfg = Config::with_tpp(enc, "bimacs", l.class_names.clone());
+            cfg.encoder_widths = [4, 4, 8];
+            cfg.jpu_width = 4;
+            let m = Model::init(&cfg, &candle_core::Device::Cpu).unwrap();
+            assert!(!FastEpgcn::covers(&cfg));
+            let e = FastEpgcn::from_model(&m).err().map(|e| e.to_string());
+            assert!(
+                e.as_deref().is_some_and(|e| e.contains(enc.name())),
+                "{e:?}"
+            );
+        }
+    }
 
     /// The loader and the candle constructors spell the same parameter set: every variable of
     /// the candle model is read, and nothing else is, for each decoder and classifier.
