@@ -56,7 +56,11 @@ fn comparison_systems_train_calibrate_and_replay() {
         synth::generate(&common::cooking_and_pouring(3)).unwrap(),
     );
     let set = |key: &str, path: &std::path::Path| format!("{key}={}", path.display());
-    for (system, encoder) in [("stgcn_tpp", "stgcn"), ("agcn_tpp", "agcn")] {
+    for (system, encoder) in [
+        ("stgcn_tpp", "stgcn"),
+        ("agcn_tpp", "agcn"),
+        ("ctrgcn_tpp", "ctrgcn"),
+    ] {
         let run = dir.join(system);
         let o = owas()
             .arg("train")

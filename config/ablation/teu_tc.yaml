@@ -30,9 +30,10 @@ data:
     max_objects_buffer: 256
 
 model:
-  # Encoder: pgcn (EPGCN's attention graph conv), stgcn (ST-GCN) or agcn (the joint stream
-  # of 2s-AGCN); stgcn and agcn under decoder pgcn are the paper's ST-GCN+TPP and AGCN+TPP
-  # (config/compare/). The fast engine implements pgcn; the others run on candle.
+  # Encoder: pgcn (EPGCN's attention graph conv), stgcn (ST-GCN), agcn (the joint stream of
+  # 2s-AGCN) or ctrgcn (CTR-GCN); under decoder pgcn the last three are the paper's
+  # ST-GCN+TPP, AGCN+TPP and CTR-GCN+TPP (config/compare/). The fast engine implements
+  # pgcn; the others run on candle.
   encoder: pgcn
   # teu = EPGCN's TEU decoder (+ TPP + node-mean 1x1 classifier); pgcn = JPU + (1,V) classifier.
   decoder: teu

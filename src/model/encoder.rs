@@ -353,6 +353,7 @@ impl GcnBlock {
                 vg,
             )?)),
             EncoderKind::Stgcn => GraphConv::St(StGraphConv::new(c_in, c_out, a, vg)?),
+            EncoderKind::Ctrgcn => candle_core::bail!("CTR-GCN's blocks are CtrBlocks"),
         };
         let tcn = TemporalConv::new(c_out, c_out, 9, stride, vb.pp(names::TCN))?;
         let res = if !residual {
@@ -383,6 +384,299 @@ impl GcnBlock {
     }
 }
 
+/// One conv + BN of CTR-GCN (`nn.Sequential(conv, bn)` inside its modules).
+#[derive(Debug, Clone)]
+struct ConvBnT {
+    conv: TimeConv,
+    bn: BatchNorm,
+}
+
+impl ConvBnT {
+    fn new(conv: TimeConv, c: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            conv,
+            bn: BatchNorm::new(c, 1.0, vb)?,
+        })
+    }
+
+    fn forward_act(&self, x: &Tensor, relu: bool, mode: Mode) -> Result<Tensor> {
+        self.bn
+            .forward_act(&self.conv.forward(x)?, None, relu, mode)
+    }
+}
+
+/// CTR-GCN's channel-wise topology refinement for one subset (`CTRGC`): a shared topology
+/// `PA_k` refined per channel by `α · conv4(tanh(x̄1_u − x̄2_v))`, where `x̄1`, `x̄2` are 1×1
+/// embeddings averaged over time, and applied channel by channel to `conv3(x)`.
+#[derive(Debug, Clone)]
+struct Ctrgc {
+    conv1: TimeConv,
+    conv2: TimeConv,
+    conv3: TimeConv,
+    conv4: TimeConv,
+}
+
+impl Ctrgc {
+    fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Self> {
+        // CTR-GCN's widths: 8 relation channels on the raw input, Cin / 8 elsewhere.
+        let rel = if c_in <= 9 { 8 } else { c_in / 8 };
+        let conv = |ci, co, name: &str| {
+            TimeConv::new(ci, co, 1, 1, true, ConvInit::KaimingFanOut, vb.pp(name))
+        };
+        Ok(Self {
+            conv1: conv(c_in, rel, "conv1")?,
+            conv2: conv(c_in, rel, "conv2")?,
+            conv3: conv(c_in, c_out, "conv3")?,
+            conv4: conv(rel, c_out, "conv4")?,
+        })
+    }
+
+    /// `x [N, Cin, T, V]`, `a` the subset's shared topology `[V, V]` indexed (target,
+    /// source) as in CTR-GCN → `[N, Cout, T, V]`.
+    fn forward(&self, x: &Tensor, a: &Tensor, alpha: &Tensor) -> Result<Tensor> {
+        let x1 = self.conv1.forward(x)?.mean(2)?; // [N, R, V]
+        let x2 = self.conv2.forward(x)?.mean(2)?;
+        let x3 = self.conv3.forward(x)?; // [N, Cout, T, V]
+        let v = x1.dim(2)?;
+        let rel = x1.unsqueeze(3)?.broadcast_sub(&x2.unsqueeze(2)?)?.tanh()?; // [N, R, V(target), V(source)]
+        let topo = self
+            .conv4
+            .forward(&rel)?
+            .broadcast_mul(alpha)?
+            .broadcast_add(&a.reshape((1, 1, v, v))?)?; // [N, Cout, V, V]
+                                                        // y[n, c, t, u] = Σ_v topo[n, c, u, v] x3[n, c, t, v]
+        x3.contiguous()?
+            .matmul(&topo.transpose(2, 3)?.contiguous()?)
+    }
+}
+
+/// CTR-GCN's graph conv (`unit_gcn`): the sum of one [`Ctrgc`] per subset, BN (scale starting
+/// at 1e-6), the down path and a ReLU.
+#[derive(Debug, Clone)]
+struct CtrGraphConv {
+    convs: Vec<Ctrgc>,
+    /// Learned shared topology `[K, V, V]`, (target, source), initialised to the partition.
+    pa: Tensor,
+    /// Refinement weight `[1]`, initialised to 0.
+    alpha: Tensor,
+    bn: BatchNorm,
+    down: Option<(TimeConv, BatchNorm)>,
+}
+
+impl CtrGraphConv {
+    /// `a` is the layout's partition `[3, V, V]`. CTR-GCN's `PA` starts as the partition,
+    /// indexed (target, source): [`Model::init_seeded`](super::Model::init_seeded) sets it
+    /// from [`ctr_topology`], as no candle initialiser expresses a given tensor.
+    fn new(c_in: usize, c_out: usize, a: &Tensor, vb: VarBuilder) -> Result<Self> {
+        let (k, v, _) = a.dims3()?;
+        let pa = vb.get_with_hints((k, v, v), names::PA, Init::Const(0.0))?;
+        let convs = (0..k)
+            .map(|i| Ctrgc::new(c_in, c_out, vb.pp(format!("convs.{i}"))))
+            .collect::<Result<Vec<_>>>()?;
+        let alpha = vb.get_with_hints(1, names::CTR_ALPHA, Init::Const(0.0))?;
+        let bn = BatchNorm::new(c_out, 1e-6, vb.pp(names::BN))?;
+        let down = if c_in != c_out {
+            let conv = TimeConv::new(
+                c_in,
+                c_out,
+                1,
+                1,
+                true,
+                ConvInit::KaimingFanOut,
+                vb.pp(names::DOWN_CONV),
+            )?;
+            Some((conv, BatchNorm::new(c_out, 1.0, vb.pp(names::DOWN_BN))?))
+        } else {
+            None
+        };
+        Ok(Self {
+            convs,
+            pa,
+            alpha,
+            bn,
+            down,
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let mut y: Option<Tensor> = None;
+        for (i, c) in self.convs.iter().enumerate() {
+            let z = c.forward(x, &self.pa.get(i)?, &self.alpha)?;
+            y = Some(match y {
+                None => z,
+                Some(y) => (y + z)?,
+            });
+        }
+        let Some(y) = y else {
+            candle_core::bail!("CTR-GCN graph conv without subsets")
+        };
+        let res = match &self.down {
+            Some((conv, bn)) => bn.forward_t(&conv.forward(x)?, mode)?,
+            None => x.clone(),
+        };
+        self.bn.forward_act(&y, Some(&res), true, mode)
+    }
+}
+
+/// CTR-GCN's multi-scale temporal conv (`MultiScale_TemporalConv`, kernel 5, dilations 1 and
+/// 2, no inner residual): four branches of `Cout / 4` channels, each opened by a 1×1 conv +
+/// BN (+ ReLU): two dilated 5×1 convs + BN, a 3×1 max pool + BN, and the 1×1 conv alone
+/// (strided), concatenated.
+#[derive(Debug, Clone)]
+struct MultiScaleTcn {
+    /// The dilated branches: (1×1 conv + BN, 5×1 conv + BN).
+    dilated: Vec<(ConvBnT, ConvBnT)>,
+    pool: (ConvBnT, BatchNorm),
+    point: ConvBnT,
+    stride: usize,
+}
+
+impl MultiScaleTcn {
+    fn new(c: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
+        let bc = c / 4;
+        let open = |vb: VarBuilder, stride| {
+            ConvBnT::new(
+                TimeConv::new(c, bc, 1, stride, true, ConvInit::KaimingFanOut, vb.pp("0"))?,
+                bc,
+                vb.pp("1"),
+            )
+        };
+        let dilated = [1usize, 2]
+            .iter()
+            .enumerate()
+            .map(|(b, &d)| {
+                let vb = vb.pp(format!("branches.{b}"));
+                let tc = vb.pp("3");
+                let conv = TimeConv::dilated(
+                    bc,
+                    bc,
+                    5,
+                    stride,
+                    d,
+                    ConvInit::KaimingFanOut,
+                    tc.pp(names::CONV),
+                )?;
+                Ok((
+                    open(vb.clone(), 1)?,
+                    ConvBnT::new(conv, bc, tc.pp(names::BN))?,
+                ))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let vp = vb.pp("branches.2");
+        let pool = (open(vp.clone(), 1)?, BatchNorm::new(bc, 1.0, vp.pp("4"))?);
+        let point = open(vb.pp("branches.3"), stride)?;
+        Ok(Self {
+            dilated,
+            pool,
+            point,
+            stride,
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let mut outs = Vec::with_capacity(4);
+        for (open, conv) in &self.dilated {
+            let h = open.forward_act(x, true, mode)?;
+            outs.push(conv.forward_act(&h, false, mode)?);
+        }
+        let h = self.pool.0.forward_act(x, true, mode)?;
+        outs.push(self.pool.1.forward_t(&max_pool3(&h, self.stride)?, mode)?);
+        outs.push(self.point.forward_act(x, false, mode)?);
+        Tensor::cat(&outs, 1)
+    }
+}
+
+/// `MaxPool2d((3, 1), (stride, 1), padding (1, 0))` over time, for inputs `≥ 0` (it follows a
+/// ReLU), where zero padding equals PyTorch's `−∞` padding. Written as elementwise maxima of
+/// shifted views because candle's max-pool has no backward for a kernel wider than its stride.
+fn max_pool3(x: &Tensor, stride: usize) -> Result<Tensor> {
+    let (n, c, t, v) = x.dims4()?;
+    let xp = x.pad_with_zeros(2, 1, 1)?;
+    let m = xp
+        .narrow(2, 0, t)?
+        .maximum(&xp.narrow(2, 1, t)?)?
+        .maximum(&xp.narrow(2, 2, t)?)?;
+    if stride == 1 {
+        return Ok(m);
+    }
+    let t_out = t.div_ceil(stride);
+    m.pad_with_zeros(2, 0, t_out * stride - t)?
+        .reshape((n, c, t_out, stride, v))?
+        .narrow(3, 0, 1)?
+        .reshape((n, c, t_out, v))
+}
+
+/// CTR-GCN's initial shared topology: the layout's partition `[K, V, V]` (source, target)
+/// transposed to CTR-GCN's (target, source).
+pub fn ctr_topology(a: &Tensor) -> Result<Tensor> {
+    a.transpose(1, 2)?.contiguous()
+}
+
+/// One CTR-GCN block (`TCN_GCN_unit`): `relu(tcn(gcn(x)) + residual(x))`.
+#[derive(Debug, Clone)]
+pub struct CtrBlock {
+    gcn: CtrGraphConv,
+    tcn: MultiScaleTcn,
+    res: Residual,
+}
+
+impl CtrBlock {
+    /// `residual = false` only for the first block.
+    pub fn new(
+        c_in: usize,
+        c_out: usize,
+        a: &Tensor,
+        stride: usize,
+        residual: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let gcn = CtrGraphConv::new(c_in, c_out, a, vb.pp(names::GCN))?;
+        let tcn = MultiScaleTcn::new(c_out, stride, vb.pp(names::TCN))?;
+        let res = if !residual {
+            Residual::None
+        } else if c_in == c_out && stride == 1 {
+            Residual::Identity
+        } else {
+            Residual::Conv(TemporalConv::new(
+                c_in,
+                c_out,
+                1,
+                stride,
+                vb.pp(names::RES),
+            )?)
+        };
+        Ok(Self { gcn, tcn, res })
+    }
+
+    /// Forward in the given mode.
+    pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let g = self.gcn.forward_t(x, mode)?;
+        let y = self.tcn.forward_t(&g, mode)?;
+        let y = match &self.res {
+            Residual::None => y,
+            Residual::Identity => (y + x)?,
+            Residual::Conv(r) => (y + r.forward_t(x, mode)?)?,
+        };
+        y.relu()
+    }
+}
+
+/// An encoder block of any of the encoders.
+#[derive(Debug, Clone)]
+enum EncoderBlock {
+    Gcn(GcnBlock),
+    Ctr(CtrBlock),
+}
+
+impl EncoderBlock {
+    fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        match self {
+            EncoderBlock::Gcn(b) => b.forward_t(x, mode),
+            EncoderBlock::Ctr(b) => b.forward_t(x, mode),
+        }
+    }
+}
+
 /// Encoder outputs after blocks 4, 7 and 10.
 #[derive(Debug, Clone)]
 pub struct Taps {
@@ -395,7 +689,7 @@ pub struct Taps {
 #[derive(Debug, Clone)]
 pub struct Encoder {
     data_bn: BatchNorm,
-    blocks: Vec<GcnBlock>,
+    blocks: Vec<EncoderBlock>,
 }
 
 /// `(c_in, c_out, stride)` of the ten blocks for stage widths `w`.
@@ -430,7 +724,13 @@ impl Encoder {
             .into_iter()
             .enumerate()
             .map(|(i, (ci, co, s))| {
-                GcnBlock::new(kind, ci, co, a, s, i != 0, vb.pp(names::block(i)))
+                let vb = vb.pp(names::block(i));
+                Ok(match kind {
+                    EncoderKind::Ctrgcn => {
+                        EncoderBlock::Ctr(CtrBlock::new(ci, co, a, s, i != 0, vb)?)
+                    }
+                    _ => EncoderBlock::Gcn(GcnBlock::new(kind, ci, co, a, s, i != 0, vb)?),
+                })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { data_bn, blocks })

@@ -76,6 +76,8 @@ pub const DOWN_BN: &str = "down.1";
 /// The conv of a `unit_tcn`, and ST-GCN's graph conv (`[K·Cout, Cin, 1, 1]`, subset-major
 /// output channels, as ST-GCN's `ConvTemporalGraphical.conv`).
 pub const CONV: &str = "conv";
+/// CTR-GCN's refinement weight `α` `[1]` (its `unit_gcn.alpha`).
+pub const CTR_ALPHA: &str = "alpha";
 /// ST-GCN's learned edge importance `[K, V, V]` that scales the partition (ST-GCN keeps it
 /// in a model-level list, `edge_importance.{i}`; here it sits in block `i`'s graph conv).
 pub const EDGE_IMPORTANCE: &str = "edge_importance";

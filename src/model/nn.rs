@@ -198,6 +198,8 @@ pub struct TimeConv {
     c_out: usize,
     k: usize,
     stride: usize,
+    /// Spacing of the taps in time (CTR-GCN's multi-scale branches); 1 elsewhere.
+    dilation: usize,
     depthwise: bool,
 }
 
@@ -238,8 +240,29 @@ impl TimeConv {
             c_out,
             k,
             stride,
+            dilation: 1,
             depthwise: false,
         })
+    }
+
+    /// A dense `k × 1` conv whose taps are `dilation` frames apart, zero padding
+    /// `(k−1)·dilation/2` (PyTorch's `dilation=(d, 1)`; `k` odd).
+    #[allow(clippy::too_many_arguments)]
+    pub fn dilated(
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        dilation: usize,
+        init: ConvInit,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if dilation == 0 || k.is_multiple_of(2) {
+            candle_core::bail!("dilated conv needs an odd kernel and dilation ≥ 1")
+        }
+        let mut c = Self::new(c_in, c_out, k, stride, true, init, vb)?;
+        c.dilation = dilation;
+        Ok(c)
     }
 
     /// A depthwise `k × 1` conv (groups = channels), no bias.
@@ -252,6 +275,7 @@ impl TimeConv {
             c_out: c,
             k,
             stride: 1,
+            dilation: 1,
             depthwise: true,
         })
     }
@@ -289,6 +313,7 @@ impl TimeConv {
             c_out: self.c_out,
             k: self.k,
             stride: self.stride,
+            dilation: self.dilation,
             depthwise: false,
         };
         part.forward(x)
@@ -307,8 +332,46 @@ fn time_slice(x: &Tensor, start: usize, len: usize, stride: usize) -> Result<Ten
         .reshape((n, c, len, v))
 }
 
+impl TimeConv {
+    /// The dilated conv: with taps `d` apart, frames `τ·d + p` only meet frames of the same
+    /// phase `p`, so each phase goes through the undilated stride-1 conv (the GEMM op), the
+    /// phases are interleaved back, and the stride keeps every `stride`-th frame, as PyTorch's
+    /// output `⌈T / stride⌉` does.
+    fn forward_dilated(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, t, v) = x.dims4()?;
+        let d = self.dilation;
+        let tp = t.div_ceil(d) * d;
+        let xp = x.pad_with_zeros(2, 0, tp - t)?;
+        let phases = xp
+            .reshape((n, c, tp / d, d, v))?
+            .permute((0, 3, 1, 2, 4))?
+            .reshape((n * d, c, tp / d, v))?;
+        let undilated = Self {
+            dilation: 1,
+            stride: 1,
+            ..self.clone()
+        };
+        let y = undilated.forward(&phases)?;
+        let co = self.c_out;
+        let y = y
+            .reshape((n, d, co, tp / d, v))?
+            .permute((0, 2, 3, 1, 4))?
+            .reshape((n, co, tp, v))?
+            .narrow(2, 0, t)?;
+        if self.stride == 1 {
+            return Ok(y);
+        }
+        let t_out = t.div_ceil(self.stride);
+        let y = y.pad_with_zeros(2, 0, t_out * self.stride - t)?;
+        time_slice(&y, 0, t_out, self.stride)
+    }
+}
+
 impl Module for TimeConv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.dilation > 1 {
+            return self.forward_dilated(x);
+        }
         let (n, c, t, v) = x.dims4()?;
         if c != self.c_in {
             candle_core::bail!("conv expects {} input channels, got {c}", self.c_in)

@@ -1171,7 +1171,7 @@ mod tests {
     use candle_nn::{VarBuilder, VarMap};
 
     use crate::layout::Layout;
-    use crate::model::encoder::GcnBlock;
+    use crate::model::encoder::{CtrBlock, GcnBlock};
     use crate::model::names::{RUNNING_VAR, WEIGHT};
     use crate::model::nn::{BatchNorm, ConvInit, Mode, TimeConv};
     use crate::model::EncoderKind;
@@ -1357,6 +1357,59 @@ mod tests {
     fn gcn_block_matches_candle() {
         for kind in [EncoderKind::Pgcn, EncoderKind::Agcn, EncoderKind::Stgcn] {
             gcn_block_case(kind);
+        }
+    }
+
+    #[test]
+    fn ctr_block_matches_candle() {
+        for (c_in, c_out, stride, residual, n) in
+            [(3, 8, 1, false, 2), (8, 8, 1, true, 2), (8, 12, 2, true, 2)]
+        {
+            let v = Layout::bimacs().num_nodes();
+            check(
+                &format!("ctr-gcn block {c_in}->{c_out} s{stride}"),
+                |vb| {
+                    let a =
+                        Tensor::from_vec(Layout::bimacs().partition(), (3, v, v), &Device::Cpu)?
+                            .to_dtype(vb.dtype())?;
+                    CtrBlock::new(c_in, c_out, &a, stride, residual, vb)
+                },
+                &[n, c_in, 13, v],
+                &|l: &CtrBlock, x| l.forward_t(x, Mode::Train),
+            );
+        }
+    }
+
+    /// The dilated conv (phases through the GEMM op) against candle's own dilated conv2d.
+    #[test]
+    fn dilated_time_conv_matches_candle_conv2d() {
+        let dev = Device::Cpu;
+        for (t, stride, dil) in [(13, 1, 2), (13, 2, 2), (12, 2, 2), (9, 1, 3), (7, 3, 2)] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let conv =
+                TimeConv::dilated(3, 4, 5, stride, dil, ConvInit::Default, vb.clone()).unwrap();
+            let x = randn(&[2, 3, t, 6], 5, 1.0).to_dtype(DType::F32).unwrap();
+            let got = candle_core::Module::forward(&conv, &x).unwrap();
+            let data = vm.data().lock().unwrap();
+            let w = data["weight"].as_tensor().clone();
+            let b = data["bias"].as_tensor().clone();
+            let pad = 2 * dil;
+            // conv2d pads and strides both axes: run it at stride 1, cut the padded node
+            // columns (the kernel is 1 wide) and keep every stride-th frame.
+            let full = x
+                .conv2d(&w, pad, 1, dil, 1)
+                .unwrap()
+                .narrow(3, pad, 6)
+                .unwrap()
+                .broadcast_add(&b.reshape((1, 4, 1, 1)).unwrap())
+                .unwrap();
+            let frames: Vec<u32> = (0..t as u32).step_by(stride).collect();
+            let idx = Tensor::new(frames.as_slice(), &dev).unwrap();
+            let want = full.index_select(&idx, 2).unwrap();
+            assert_eq!(got.dims(), want.dims(), "T{t} s{stride} d{dil}");
+            let e = rel(&got, &want);
+            assert!(e < 1e-5, "T{t} s{stride} d{dil}: rel err {e}");
         }
     }
 
