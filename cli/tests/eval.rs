@@ -348,3 +348,87 @@ fn eval_reports_the_online_and_the_offline_protocol() {
     assert_eq!(alone.protocol, owas::config::Protocol::Offline);
     assert_eq!(alone.metrics, off.metrics);
 }
+
+/// `owas eval --table` trains the systems that have no model, evaluates each under both
+/// protocols and writes Table I as markdown and JSON, the paper's rows beside it.
+#[test]
+fn table_trains_evaluates_and_writes_table_one() {
+    let dir = common::tempdir("cli-table");
+    let data = dir.join("data");
+    common::write_split_bags(
+        &data,
+        owas::data::synth::generate(&common::cooking_and_pouring(3)).unwrap(),
+    );
+    let out = dir.join("table");
+    let table = |extra: &[&str]| {
+        common::owas()
+            .arg("eval")
+            .arg("--data")
+            .arg(&data)
+            .arg("--table")
+            .arg(common::root().join("config/compare/stgcn_tpp.yaml"))
+            .arg(common::root().join("config/train_bimacs_small.yaml"))
+            .arg("--runs")
+            .arg(dir.join("runs"))
+            .args(["--train-set", "model.encoder_widths=[4,4,8]"])
+            .args([
+                "--train-set",
+                "model.jpu_width=4",
+                "--train-set",
+                "model.teu_width=8",
+            ])
+            .args([
+                "--train-set",
+                "optim.epochs=1",
+                "--train-set",
+                "data.window=32",
+            ])
+            .args(["--train-set", "data.stride=32"])
+            .args(["--set", "pipeline.window=32", "--set", "pipeline.hop=8"])
+            .args(["--set", "pipeline.lookahead=0"])
+            .arg("--out")
+            .arg(&out)
+            .args(extra)
+            // Training configs name their calibration runtime relative to the checkout.
+            .current_dir(common::root())
+            .env("OWAS_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let o = table(&[]);
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("stgcn_tpp: training"), "{stdout}");
+    let md = std::fs::read_to_string(out.join("table.md")).unwrap();
+    for row in [
+        "| stgcn_tpp | stgcn | pgcn |",
+        "| train_bimacs_small | pgcn | teu |",
+    ] {
+        assert_eq!(md.matches(row).count(), 2, "{row} once per protocol:\n{md}");
+    }
+    assert!(
+        md.contains("| ST-GCN+TPP (paper) | 5.05 M | 74.16 |"),
+        "{md}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("table.json")).unwrap()).unwrap();
+    let rows = json["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        assert_eq!(r["trained"], true);
+        assert!(r["params"].as_u64().unwrap() > 0);
+        let system = r["system"].as_str().unwrap();
+        assert!(out.join(system).join("report.json").is_file(), "{system}");
+        for p in r["protocols"].as_array().unwrap() {
+            let m = &p[1];
+            assert!(m["frames"].as_u64().unwrap() > 0, "{p}");
+            assert!(m["f1_50"].as_f64().is_some(), "{p}");
+        }
+    }
+    // A second run loads what the first trained.
+    let o = table(&[]);
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("stgcn_tpp: using"), "{stdout}");
+    assert!(!stdout.contains("training"), "{stdout}");
+}

@@ -62,6 +62,23 @@ pub struct Args {
     /// or unreadable bag makes the command fail after all outputs are written.
     #[arg(long)]
     pub allow_damaged: bool,
+    /// Table I: evaluate the system of each of these training configs (its
+    /// `<output>/best.safetensors`, trained first when missing) on `--data` (whose `train/`
+    /// and `val/` folders, when present, are the training data) and write `table.md` and
+    /// `table.json` to `--out`, with each system's report in `<out>/<system>/`.
+    #[arg(long, num_args = 1.., value_name = "TRAIN_CONFIG", conflicts_with = "model")]
+    pub table: Vec<PathBuf>,
+    /// With --table: an override for every training config (e.g.
+    /// `--train-set optim.epochs=5`), after the data set's splits.
+    #[arg(long = "train-set", value_name = "KEY=VALUE", value_parser = super::parse_override)]
+    pub train_set: Vec<owas::config::Override>,
+    /// With --table: train every system again, even where its model exists.
+    #[arg(long)]
+    pub retrain: bool,
+    /// With --table: each system's training output goes to `RUNS/<system>/` instead of its
+    /// config's `output`.
+    #[arg(long, value_name = "RUNS")]
+    pub runs: Option<PathBuf>,
 }
 
 /// `--protocol`.
@@ -92,10 +109,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .flag("pipeline.window", args.window)?
         .flag("pipeline.hop", args.hop)?
         .flag("novelty.threshold", args.threshold)?;
+    // A table's systems take the same runtime overrides, each after its own model.
+    let mut runtime_sets = flags.0.clone();
+    runtime_sets.extend(args.sets.set.iter().cloned());
     let mut cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
     let protocols = args.protocol.protocols();
     cfg.protocol = protocols[0];
-    let rt = Runtime::load(&cfg, None)?;
     let all = find_bags(std::slice::from_ref(&args.data))?;
     let bags = if args.all {
         all.clone()
@@ -109,51 +128,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             all.len()
         );
     }
-    tracing::info!(bags = bags.len(), "evaluating");
-    let opts = ReplayOptions {
-        out_dir: None,
-        keep_features: true,
-        keep_logits: false,
-        progress: crate::progress::Bars::shared(),
-        rosbag2: false,
-    };
-    let results = replay_bags(&rt, &bags, &opts)?;
+    if !args.table.is_empty() {
+        super::table::run(&super::table::TableRequest {
+            configs: &args.table,
+            data: &args.data,
+            bags: &bags,
+            runtime_config: args.config.as_deref(),
+            runtime_sets: &runtime_sets,
+            train_sets: &args.train_set,
+            retrain: args.retrain,
+            runs: args.runs.as_deref(),
+            protocols,
+            out: &args.out,
+        })?;
+        return Ok(());
+    }
     let points = if args.no_plots {
         0
     } else {
         report::DEFAULT_TSNE_POINTS
     };
-    // The other protocols over the same bags: their Table I rows join the report.
-    let mut others = Vec::new();
-    for &p in &protocols[1..] {
-        let mut c = cfg.clone();
-        c.protocol = p;
-        if p == Protocol::Offline
-            && c.novelty.threshold.is_none()
-            && rt.meta.offline_thresholds.is_empty()
-        {
-            tracing::warn!(
-                "{} has no offline-protocol threshold (calibrated before there was one): only \
-                 the online protocol is evaluated; `owas calibrate` adds it",
-                rt.model_path.display()
-            );
-            continue;
-        }
-        let rt_p = Runtime::load(&c, None)?;
-        tracing::info!(protocol = p.name(), "evaluating");
-        let res = replay_bags(&rt_p, &bags, &opts)?;
-        others.push(report::build(&rt_p, &res)?.protocol_metrics());
-    }
-    let rep = if args.no_plots {
-        let r = report::build(&rt, &results)?.with_protocols(&others);
-        report::write_json(&args.out.join("report.json"), &r)?;
-        write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
-        r
-    } else {
-        let (r, figures) = report::write_all(&args.out, &rt, &results, points, &others)?;
-        crate::plot::draw_all(&args.out, &figures)?;
-        r
-    };
+    let rep = evaluate(&cfg, protocols, &bags, &args.out, points)?;
     let verdict = report::damage_verdict(&rep, args.allow_damaged);
     let Some(m) = &rep.metrics else {
         if let Some(msg) = verdict {
@@ -161,8 +156,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         anyhow::bail!("the test bags carry no ground truth (/owas/labels): nothing to evaluate");
     };
-    let name = rt
-        .model_path
+    let name = std::path::Path::new(&rep.model.path)
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
@@ -199,4 +193,58 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         anyhow::bail!(msg);
     }
     Ok(())
+}
+
+/// Evaluates `bags` under `protocols` (the first one's report, plots when `points > 0`, the
+/// others' Table I rows beside it) and writes report.json and report.md to `out`.
+pub fn evaluate(
+    cfg: &RuntimeConfig,
+    protocols: &[Protocol],
+    bags: &[PathBuf],
+    out: &std::path::Path,
+    points: usize,
+) -> anyhow::Result<report::EvalReport> {
+    let mut cfg = cfg.clone();
+    cfg.protocol = protocols.first().copied().unwrap_or(Protocol::Online);
+    let rt = Runtime::load(&cfg, None)?;
+    tracing::info!(bags = bags.len(), "evaluating");
+    let opts = ReplayOptions {
+        out_dir: None,
+        keep_features: true,
+        keep_logits: false,
+        progress: crate::progress::Bars::shared(),
+        rosbag2: false,
+    };
+    let results = replay_bags(&rt, bags, &opts)?;
+    // The other protocols over the same bags: their Table I rows join the report.
+    let mut others = Vec::new();
+    for &p in protocols.iter().skip(1) {
+        let mut c = cfg.clone();
+        c.protocol = p;
+        if p == Protocol::Offline
+            && c.novelty.threshold.is_none()
+            && rt.meta.offline_thresholds.is_empty()
+        {
+            tracing::warn!(
+                "{} has no offline-protocol threshold (calibrated before there was one): only \
+                 the online protocol is evaluated; `owas calibrate` adds it",
+                rt.model_path.display()
+            );
+            continue;
+        }
+        let rt_p = Runtime::load(&c, None)?;
+        tracing::info!(protocol = p.name(), "evaluating");
+        let res = replay_bags(&rt_p, bags, &opts)?;
+        others.push(report::build(&rt_p, &res)?.protocol_metrics());
+    }
+    Ok(if points == 0 {
+        let r = report::build(&rt, &results)?.with_protocols(&others);
+        report::write_json(&out.join("report.json"), &r)?;
+        write_atomic(&out.join("report.md"), report::markdown(&r, &[]))?;
+        r
+    } else {
+        let (r, figures) = report::write_all(out, &rt, &results, points, &others)?;
+        crate::plot::draw_all(out, &figures)?;
+        r
+    })
 }

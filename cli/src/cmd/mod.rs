@@ -9,6 +9,7 @@ pub mod info;
 pub mod node;
 pub mod replay;
 pub mod synth;
+pub mod table;
 pub mod train;
 
 use std::path::Path;
@@ -76,7 +77,7 @@ pub struct SetArgs {
     pub set: Vec<Override>,
 }
 
-fn parse_override(s: &str) -> Result<Override, String> {
+pub(crate) fn parse_override(s: &str) -> Result<Override, String> {
     s.parse().map_err(|e| match e {
         owas::Error::Config(m) => m,
         other => other.to_string(),
