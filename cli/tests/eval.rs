@@ -420,7 +420,7 @@ fn table_trains_evaluates_and_writes_table_one() {
         let system = r["system"].as_str().unwrap();
         assert!(out.join(system).join("report.json").is_file(), "{system}");
         for p in r["protocols"].as_array().unwrap() {
-            let m = &p[1];
+            let m = &p["metrics"];
             assert!(m["frames"].as_u64().unwrap() > 0, "{p}");
             assert!(m["f1_50"].as_f64().is_some(), "{p}");
         }

@@ -102,8 +102,23 @@ pub struct TableRow {
     pub decoder: String,
     /// Trainable parameters.
     pub params: usize,
+    /// Encoder stage widths.
+    pub widths: [usize; 3],
+    /// The training run's epochs and the epoch kept, from the model file (absent for a model
+    /// trained elsewhere).
+    pub epochs: Option<u64>,
+    pub best_epoch: Option<u64>,
+    /// The loss terms it was trained with: `ce`, `+mixup`, `+tc`.
+    pub loss: String,
     /// Per protocol: every metric of the report.
-    pub protocols: Vec<(Protocol, Metrics)>,
+    pub protocols: Vec<ProtocolRow>,
+}
+
+/// One protocol's metrics of a system.
+#[derive(Debug, Serialize)]
+pub struct ProtocolRow {
+    pub protocol: Protocol,
+    pub metrics: Metrics,
 }
 
 /// The whole table, as `table.json` holds it.
@@ -200,6 +215,18 @@ pub fn run(req: &TableRequest<'_>) -> anyhow::Result<Table> {
         let loaded = owas::checkpoint::load(&model, &candle_core::Device::Cpu)?;
         let mc = loaded.model.net.config().clone();
         layout = mc.layout.clone();
+        let training = loaded.meta.training.clone().unwrap_or_default();
+        let tconf = &training["config"];
+        let flag = |k: &str| tconf["loss"][k].as_bool().unwrap_or(false);
+        let loss = format!(
+            "ce{}{}",
+            if flag("mixup") { "+mixup" } else { "" },
+            if flag("temporal_clustering") {
+                "+tc"
+            } else {
+                ""
+            }
+        );
         let own = [rep.protocol_metrics()];
         let pms = if rep.protocols.is_empty() {
             &own[..]
@@ -214,9 +241,18 @@ pub fn run(req: &TableRequest<'_>) -> anyhow::Result<Table> {
             encoder: mc.encoder.name().into(),
             decoder: format!("{:?}", mc.decoder).to_lowercase(),
             params: loaded.model.num_params(),
+            widths: mc.encoder_widths,
+            epochs: tconf["optim"]["epochs"].as_u64(),
+            best_epoch: training["epoch"].as_u64(),
+            loss,
             protocols: pms
                 .iter()
-                .filter_map(|p| p.metrics.clone().map(|m| (p.protocol, m)))
+                .filter_map(|p| {
+                    p.metrics.clone().map(|metrics| ProtocolRow {
+                        protocol: p.protocol,
+                        metrics,
+                    })
+                })
                 .collect(),
         });
     }
@@ -256,20 +292,27 @@ pub fn markdown(t: &Table) -> String {
     );
     let _ = writeln!(
         s,
-        "| system | encoder | decoder | params | protocol | {cols} | ACC_OOD e2e | h e2e |"
+        "| system | encoder | decoder | widths | epochs (kept) | loss | params | protocol | {cols} | \
+         ACC_OOD e2e | h e2e |"
     );
-    let _ = writeln!(s, "|{}", "---|".repeat(15));
+    let _ = writeln!(s, "|{}", "---|".repeat(18));
     let opt = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2}"));
+    let num = |v: Option<u64>| v.map_or("-".into(), |v| v.to_string());
     for r in &t.rows {
-        for (p, m) in &r.protocols {
+        for pr in &r.protocols {
+            let m = &pr.metrics;
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {:?} | {} ({}) | {} | {} | {} | {} | {} | {} |",
                 r.system,
                 r.encoder,
                 r.decoder,
+                r.widths,
+                num(r.epochs),
+                num(r.best_epoch),
+                r.loss,
                 params(r.params),
-                p.name(),
+                pr.protocol.name(),
                 m.table_row(),
                 opt(m.acc_ood_e2e),
                 opt(m.h_score_e2e)
