@@ -40,7 +40,7 @@ model:
   # Encoder: pgcn (EPGCN's attention graph conv), stgcn (ST-GCN), agcn (the joint stream of
   # 2s-AGCN) or ctrgcn (CTR-GCN); under decoder pgcn the last three are the paper's
   # ST-GCN+TPP, AGCN+TPP and CTR-GCN+TPP (config/compare/). The fast engine implements
-  # pgcn; the others run on candle.
+  # all but ctrgcn, which runs on candle.
   encoder: pgcn
   # teu = EPGCN (TEU decoder + TPP + node-mean 1x1 classifier); pgcn = the JPU baseline.
   decoder: teu

@@ -122,6 +122,32 @@ fn small_width_matches_candle_all_variants() {
     }
 }
 
+/// The comparison encoders the fast path implements (2s-AGCN's softmax attention, ST-GCN's
+/// fixed graph with its per-node bias) against candle, under both decoders.
+#[test]
+fn comparison_encoders_match_candle() {
+    use owas::model::EncoderKind;
+    for (i, enc) in [EncoderKind::Agcn, EncoderKind::Stgcn]
+        .into_iter()
+        .enumerate()
+    {
+        for (j, dec) in [DecoderKind::Pgcn, DecoderKind::Teu]
+            .into_iter()
+            .enumerate()
+        {
+            let mut c = cfg("bimacs", dec, true);
+            c.encoder = enc;
+            let m = Model::init(&c, &Device::Cpu).unwrap();
+            perturb(&m, 40 + (2 * i + j) as u64);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+            for t in [22, 8] {
+                let x = randn(&mut rng, &[2, 3, t, 26], 1.0);
+                compare(&m, &x, 1e-5, &format!("{enc:?} {dec:?} T={t}"));
+            }
+        }
+    }
+}
+
 #[test]
 fn full_width_matches_candle() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);

@@ -46,7 +46,7 @@ fn train_writes_the_model_log_and_curves() {
 
 /// The paper's comparison systems (config/compare/) go through the same trainer, calibration,
 /// model file, `owas info` and replay as EPGCN, on candle where the fast engine does not
-/// implement their encoder.
+/// implement their encoder (CTR-GCN).
 #[test]
 fn comparison_systems_train_calibrate_and_replay() {
     let dir = tempdir("cli-compare");
@@ -56,10 +56,10 @@ fn comparison_systems_train_calibrate_and_replay() {
         synth::generate(&common::cooking_and_pouring(3)).unwrap(),
     );
     let set = |key: &str, path: &std::path::Path| format!("{key}={}", path.display());
-    for (system, encoder) in [
-        ("stgcn_tpp", "stgcn"),
-        ("agcn_tpp", "agcn"),
-        ("ctrgcn_tpp", "ctrgcn"),
+    for (system, encoder, engine) in [
+        ("stgcn_tpp", "stgcn", "fast"),
+        ("agcn_tpp", "agcn", "fast"),
+        ("ctrgcn_tpp", "ctrgcn", "candle"),
     ] {
         let run = dir.join(system);
         let o = owas()
@@ -90,7 +90,7 @@ fn comparison_systems_train_calibrate_and_replay() {
         let info = owas().arg("info").arg(&model).output().unwrap();
         let info = String::from_utf8_lossy(&info.stdout).into_owned();
         assert!(
-            info.contains(&format!("encoder:       {encoder} (engine: candle")),
+            info.contains(&format!("encoder:       {encoder} (engine: {engine}")),
             "{system}: {info}"
         );
         assert!(info.contains("feature stats:"), "{system}: {info}");

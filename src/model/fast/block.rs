@@ -1,6 +1,9 @@
-//! The encoder blocks: adaptive graph conv, temporal conv and residual on folded weights.
+//! The encoder blocks: graph conv (PGCN's and 2s-AGCN's attention conv, ST-GCN's fixed one),
+//! temporal conv and residual on folded weights.
 
 use gemm::Parallelism;
+
+use crate::model::EncoderKind;
 
 use super::fold::{Lin, Params, TConv};
 use super::kernels::{fill_rows, relu};
@@ -18,6 +21,22 @@ enum Res {
     Conv(Lin),
 }
 
+/// Where a block's adjacency comes from.
+#[derive(Debug, Clone)]
+enum Graph {
+    /// `apa + sigmoid(s_k · θᵀφ / (ce·T))` (PGCN); the scale is applied per call as T varies.
+    Sigmoid {
+        /// theta rows (`K·ce`) then phi rows, `[2·K·ce, cin]`.
+        thph: Lin,
+        s: [f32; K_SUB],
+    },
+    /// `apa + softmax_u(θᵀφ / (ce·T))` (2s-AGCN), the softmax over each column's sources.
+    Softmax { thph: Lin },
+    /// `apa` alone (ST-GCN's `A ⊙ M`); the conv's bias reaches node `w` as
+    /// `Σ_k b_k colsum_k[w]`, folded with the BN into `node_bias [cout, V]`.
+    Fixed { node_bias: Vec<f32> },
+}
+
 /// One encoder block with its BatchNorms folded.
 #[derive(Debug, Clone)]
 pub(super) struct Block {
@@ -25,12 +44,11 @@ pub(super) struct Block {
     cout: usize,
     ce: usize,
     stride: usize,
-    /// theta rows (`K·ce`) then phi rows, `[2·K·ce, cin]`.
-    thph: Lin,
-    /// Attention scale `s_k / (ce·T)` is applied per call (T varies); this is `s_k`.
-    s: [f32; K_SUB],
-    /// `A + PA`, `[K, V, V]`.
+    graph: Graph,
+    /// `A + PA` (attention convs) or `A ⊙ M` (ST-GCN), `[K, V, V]`.
     apa: Vec<f32>,
+    /// Whether the graph conv adds its input back when there is no down path (not ST-GCN).
+    gcn_identity: bool,
     /// Graph conv `[cout, K·cin]` with BN folded (bias = scale·Σ_k b_k + shift, plus the down
     /// path's folded bias when there is one).
     gw: Lin,
@@ -61,8 +79,69 @@ impl Block {
         first: bool,
         a: &[f32],
         v: usize,
+        kind: EncoderKind,
     ) -> crate::Result<Self> {
         let gcn = at.pp(names::GCN);
+        let ce = cout / 4;
+        let (graph, apa, gw, down) = match kind {
+            EncoderKind::Stgcn => {
+                let (graph, apa, gw) = Self::load_fixed(p, &gcn, cin, cout, a, v)?;
+                (graph, apa, gw, None)
+            }
+            _ => Self::load_attention(p, &gcn, cin, cout, a, v, kind)?,
+        };
+        let tcn_at = at.pp(names::TCN);
+        let mut tcn = p.conv_bn(
+            &tcn_at.pp(names::CONV),
+            true,
+            Some(&tcn_at.pp(names::BN)),
+            (cout, cout, 9),
+        )?;
+        let res = if first {
+            Res::None
+        } else if cin == cout && stride == 1 {
+            Res::Identity
+        } else {
+            let res = at.pp(names::RES);
+            let r = p.lin_bn(
+                &res.pp(names::CONV),
+                true,
+                Some(&res.pp(names::BN)),
+                cout,
+                cin,
+            )?;
+            for o in 0..cout {
+                tcn.b[o] += r.b[o];
+            }
+            Res::Conv(r)
+        };
+        Ok(Self {
+            cin,
+            cout,
+            ce,
+            stride,
+            gcn_identity: kind != EncoderKind::Stgcn,
+            graph,
+            apa,
+            gw,
+            down,
+            tcn,
+            res,
+        })
+    }
+
+    /// PGCN's or 2s-AGCN's graph conv: θ, φ, `A + PA`, the subset-stacked weight and bias with
+    /// the BN folded, and the down path.
+    #[allow(clippy::type_complexity)]
+    fn load_attention(
+        p: &Params,
+        gcn: &Path,
+        cin: usize,
+        cout: usize,
+        a: &[f32],
+        v: usize,
+        kind: EncoderKind,
+    ) -> crate::Result<(Graph, Vec<f32>, Lin, Option<Lin>)> {
         let ce = cout / 4;
         let kc = K_SUB * ce;
         let th = p.lin_bn(&gcn.pp(names::THETA), true, None, kc, cin)?;
@@ -72,7 +151,15 @@ impl Block {
             b: [th.b, ph.b].concat(),
             cin,
         };
-        let sv = p.get(&gcn.leaf(names::ATT_SCALE), &[K_SUB])?;
+        let graph = if kind == EncoderKind::Agcn {
+            Graph::Softmax { thph }
+        } else {
+            let sv = p.get(&gcn.leaf(names::ATT_SCALE), &[K_SUB])?;
+            Graph::Sigmoid {
+                thph,
+                s: [sv[0], sv[1], sv[2]],
+            }
+        };
         let pa = p.get(&gcn.leaf(names::PA), &[K_SUB, v, v])?;
         let apa = a.iter().zip(&pa).map(|(x, y)| x + y).collect();
         let w = p.get(&gcn.leaf(names::GCN_WEIGHT), &[cout, K_SUB * cin, 1, 1])?;
@@ -107,44 +194,51 @@ impl Block {
             b: gb,
             cin: K_SUB * cin,
         };
-        let tcn_at = at.pp(names::TCN);
-        let mut tcn = p.conv_bn(
-            &tcn_at.pp(names::CONV),
-            true,
-            Some(&tcn_at.pp(names::BN)),
-            (cout, cout, 9),
-        )?;
-        let res = if first {
-            Res::None
-        } else if cin == cout && stride == 1 {
-            Res::Identity
-        } else {
-            let res = at.pp(names::RES);
-            let r = p.lin_bn(
-                &res.pp(names::CONV),
-                true,
-                Some(&res.pp(names::BN)),
-                cout,
-                cin,
-            )?;
-            for o in 0..cout {
-                tcn.b[o] += r.b[o];
+        Ok((graph, apa, gw, down))
+    }
+
+    /// ST-GCN's graph conv: `A ⊙ M`, the conv `[K·Cout, Cin]` restacked as `[Cout, K·Cin]`
+    /// with the BN folded, and the per-node bias.
+    fn load_fixed(
+        p: &Params,
+        gcn: &Path,
+        cin: usize,
+        cout: usize,
+        a: &[f32],
+        v: usize,
+    ) -> crate::Result<(Graph, Vec<f32>, Lin)> {
+        let m = p.get(&gcn.leaf(names::EDGE_IMPORTANCE), &[K_SUB, v, v])?;
+        let adj: Vec<f32> = a.iter().zip(&m).map(|(x, y)| x * y).collect();
+        let conv = gcn.pp(names::CONV);
+        let w = p.get(&conv.leaf(names::WEIGHT), &[K_SUB * cout, cin, 1, 1])?;
+        let b = p.get(&conv.leaf(names::BIAS), &[K_SUB * cout])?;
+        let (scale, shift) = p.bn(&gcn.pp(names::BN), cout)?;
+        let mut gwv = vec![0f32; cout * K_SUB * cin];
+        for o in 0..cout {
+            for k in 0..K_SUB {
+                for c in 0..cin {
+                    gwv[o * K_SUB * cin + k * cin + c] =
+                        (w[(k * cout + o) * cin + c] as f64 * scale[o]) as f32;
+                }
             }
-            Res::Conv(r)
+        }
+        let mut node_bias = vec![0f32; cout * v];
+        for o in 0..cout {
+            for wn in 0..v {
+                let mut acc = 0f64;
+                for k in 0..K_SUB {
+                    let colsum: f64 = (0..v).map(|u| adj[(k * v + u) * v + wn] as f64).sum();
+                    acc += b[k * cout + o] as f64 * colsum;
+                }
+                node_bias[o * v + wn] = (acc * scale[o]) as f32;
+            }
+        }
+        let gw = Lin {
+            w: gwv,
+            b: shift.iter().map(|&x| x as f32).collect(),
+            cin: K_SUB * cin,
         };
-        Ok(Self {
-            cin,
-            cout,
-            ce,
-            stride,
-            thph,
-            s: [sv[0], sv[1], sv[2]],
-            apa,
-            gw,
-            down,
-            tcn,
-            res,
-        })
+        Ok((Graph::Fixed { node_bias }, adj, gw))
     }
 
     /// `x [cin, t, v]` → `out [cout, t_out, v]`; returns `t_out`.
@@ -161,47 +255,78 @@ impl Block {
         let (cin, cout, ce) = (self.cin, self.cout, self.ce);
         let tv = t * v;
         let kc = K_SUB * ce;
-        // theta and phi in one GEMM.
-        let thph = take(&mut ws.thph, 2 * kc * tv);
-        fill_rows(thph, tv, tv, &self.thph.b);
-        mm(
-            par,
-            (2 * kc, tv, cin),
-            thph,
-            rm(0, tv),
-            true,
-            &self.thph.w,
-            rm(0, cin),
-            x,
-            rm(0, tv),
-        );
-        // att_k[u, w] = Σ_{e,t} theta_k[e, t, u] phi_k[e, t, w]: Theta_k is [ce·T, V] as stored.
-        let att = take(&mut ws.att, K_SUB * v * v);
-        for k in 0..K_SUB {
+        let thph_w = match &self.graph {
+            Graph::Sigmoid { thph, .. } | Graph::Softmax { thph } => Some(thph),
+            Graph::Fixed { .. } => None,
+        };
+        if let Some(tp) = thph_w {
+            // theta and phi in one GEMM.
+            let thph = take(&mut ws.thph, 2 * kc * tv);
+            fill_rows(thph, tv, tv, &tp.b);
             mm(
                 par,
-                (v, v, ce * t),
-                att,
-                rm(k * v * v, v),
-                false,
+                (2 * kc, tv, cin),
                 thph,
-                View {
-                    off: k * ce * tv,
-                    rs: 1,
-                    cs: v,
-                },
-                thph,
-                rm((kc + k * ce) * tv, v),
+                rm(0, tv),
+                true,
+                &tp.w,
+                rm(0, cin),
+                x,
+                rm(0, tv),
             );
-        }
-        let norm = 1.0 / (ce * t) as f32;
-        for k in 0..K_SUB {
-            let sc = self.s[k] * norm;
-            let r = k * v * v..(k + 1) * v * v;
-            for (a, p) in att[r.clone()].iter_mut().zip(&self.apa[r]) {
-                *a = 1.0 / (1.0 + (-(*a * sc)).exp()) + p;
+            // att_k[u, w] = Σ_{e,t} theta_k[e, t, u] phi_k[e, t, w]: Theta_k is [ce·T, V] as
+            // stored.
+            let att = take(&mut ws.att, K_SUB * v * v);
+            for k in 0..K_SUB {
+                mm(
+                    par,
+                    (v, v, ce * t),
+                    att,
+                    rm(k * v * v, v),
+                    false,
+                    thph,
+                    View {
+                        off: k * ce * tv,
+                        rs: 1,
+                        cs: v,
+                    },
+                    thph,
+                    rm((kc + k * ce) * tv, v),
+                );
+            }
+            let norm = 1.0 / (ce * t) as f32;
+            match &self.graph {
+                Graph::Sigmoid { s, .. } => {
+                    for k in 0..K_SUB {
+                        let sc = s[k] * norm;
+                        let r = k * v * v..(k + 1) * v * v;
+                        for (a, p) in att[r.clone()].iter_mut().zip(&self.apa[r]) {
+                            *a = 1.0 / (1.0 + (-(*a * sc)).exp()) + p;
+                        }
+                    }
+                }
+                _ => {
+                    // Softmax over the source u of each column w.
+                    for k in 0..K_SUB {
+                        let base = k * v * v;
+                        for w in 0..v {
+                            let col = |u: usize| base + u * v + w;
+                            let mx = (0..v).map(|u| att[col(u)] * norm).fold(f32::MIN, f32::max);
+                            let mut sum = 0f32;
+                            for u in 0..v {
+                                let e = (att[col(u)] * norm - mx).exp();
+                                att[col(u)] = e;
+                                sum += e;
+                            }
+                            for u in 0..v {
+                                att[col(u)] = att[col(u)] / sum + self.apa[col(u)];
+                            }
+                        }
+                    }
+                }
             }
         }
+        let adj: &[f32] = if thph_w.is_some() { &ws.att } else { &self.apa };
         // xa[k] = x [cin·T, V] · adj_k, subset-major: [K, cin, T, V].
         let xa = take(&mut ws.xa, K_SUB * cin * tv);
         for k in 0..K_SUB {
@@ -213,7 +338,7 @@ impl Block {
                 false,
                 x,
                 rm(0, v),
-                att,
+                adj,
                 rm(k * v * v, v),
             );
         }
@@ -242,9 +367,20 @@ impl Block {
                 x,
                 rm(0, tv),
             ),
-            None => {
+            None if self.gcn_identity => {
                 for (a, b) in g.iter_mut().zip(&x[..cout * tv]) {
                     *a += b;
+                }
+            }
+            None => {}
+        }
+        if let Graph::Fixed { node_bias } = &self.graph {
+            for (o, rows) in g.chunks_exact_mut(tv).enumerate() {
+                let nb = &node_bias[o * v..(o + 1) * v];
+                for row in rows.chunks_exact_mut(v) {
+                    for (a, b) in row.iter_mut().zip(nb) {
+                        *a += b;
+                    }
                 }
             }
         }

@@ -176,10 +176,10 @@ const BLOCK_NAMES: [&str; 10] = [
 ];
 
 impl FastEpgcn {
-    /// Whether the fast path implements this architecture: PGCN's encoder under either
-    /// decoder. The comparison encoders (ST-GCN, AGCN) run on candle.
+    /// Whether the fast path implements this architecture: PGCN's, 2s-AGCN's and ST-GCN's
+    /// encoders under either decoder. CTR-GCN runs on candle.
     pub fn covers(cfg: &Config) -> bool {
-        cfg.encoder == super::EncoderKind::Pgcn
+        cfg.encoder != super::EncoderKind::Ctrgcn
     }
 
     /// Builds the fast path from a model's current parameters.
@@ -202,8 +202,7 @@ impl FastEpgcn {
         cfg.validate()?;
         if !Self::covers(cfg) {
             return Err(crate::Error::Config(format!(
-                "the fast engine implements the pgcn encoder only; this model's is {} (use \
-                 `engine: candle`)",
+                "the fast engine does not implement the {} encoder (use `engine: candle`)",
                 cfg.encoder.name()
             )));
         }
@@ -226,7 +225,17 @@ impl FastEpgcn {
         let blocks = super::encoder::block_spec(cin, cfg.encoder_widths)
             .into_iter()
             .enumerate()
-            .map(|(i, spec)| Block::load(p, &names::encoder_block(i), spec, i == 0, &a, v))
+            .map(|(i, spec)| {
+                Block::load(
+                    p,
+                    &names::encoder_block(i),
+                    spec,
+                    i == 0,
+                    &a,
+                    v,
+                    cfg.encoder,
+                )
+            })
             .collect::<crate::Result<Vec<_>>>()?;
         let w = cfg.encoder_widths;
         let dec_at = names::decoder();
@@ -445,15 +454,13 @@ mod tests {
 
     use super::*;
 
-    /// A model whose encoder the fast path does not implement is refused with the encoder
-    /// named (the runtime then runs it on candle).
+    /// A model whose encoder the fast path does not implement (CTR-GCN) is refused with the
+    /// encoder named (the runtime then runs it on candle).
     #[test]
     fn other_encoders_are_refused_by_name() {
         let l = Layout::bimacs();
-        for enc in [
-            crate::model::EncoderKind::Stgcn,
-            crate::model::EncoderKind::Agcn,
-        ] {
+        {
+            let enc = crate::model::EncoderKind::Ctrgcn;
             let mut cfg = Config::with_tpp(enc, "bimacs", l.class_names.clone());
             cfg.encoder_widths = [4, 4, 8];
             cfg.jpu_width = 4;
@@ -472,9 +479,17 @@ mod tests {
     #[test]
     fn loader_reads_exactly_the_model_variables() {
         let layout = Layout::bimacs();
-        for decoder in [DecoderKind::Teu, DecoderKind::Pgcn] {
+        use crate::model::EncoderKind;
+        let systems = [
+            (EncoderKind::Pgcn, DecoderKind::Teu),
+            (EncoderKind::Pgcn, DecoderKind::Pgcn),
+            (EncoderKind::Agcn, DecoderKind::Pgcn),
+            (EncoderKind::Stgcn, DecoderKind::Pgcn),
+        ];
+        for (encoder, decoder) in systems {
             for kind in [ClassifierKind::Joint, ClassifierKind::Mean1x1] {
                 let mut cfg = Config::epgcn("bimacs", layout.class_names[..5].to_vec());
+                cfg.encoder = encoder;
                 cfg.decoder = decoder;
                 cfg.classifier = Some(kind);
                 cfg.encoder_widths = [8, 8, 16];
@@ -489,7 +504,7 @@ mod tests {
                 let p = Params::new(&vars);
                 FastEpgcn::from_params(&cfg, &p).unwrap();
                 let want: BTreeSet<String> = vars.keys().cloned().collect();
-                assert_eq!(p.read_names(), want, "{decoder:?} {kind:?}");
+                assert_eq!(p.read_names(), want, "{encoder:?} {decoder:?} {kind:?}");
             }
         }
     }
