@@ -665,7 +665,7 @@ impl CtrBlock {
 #[derive(Debug, Clone)]
 enum EncoderBlock {
     Gcn(GcnBlock),
-    Ctr(CtrBlock),
+    Ctr(Box<CtrBlock>),
 }
 
 impl EncoderBlock {
@@ -727,7 +727,7 @@ impl Encoder {
                 let vb = vb.pp(names::block(i));
                 Ok(match kind {
                     EncoderKind::Ctrgcn => {
-                        EncoderBlock::Ctr(CtrBlock::new(ci, co, a, s, i != 0, vb)?)
+                        EncoderBlock::Ctr(Box::new(CtrBlock::new(ci, co, a, s, i != 0, vb)?))
                     }
                     _ => EncoderBlock::Gcn(GcnBlock::new(kind, ci, co, a, s, i != 0, vb)?),
                 })

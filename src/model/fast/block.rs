@@ -297,8 +297,8 @@ impl Block {
             let norm = 1.0 / (ce * t) as f32;
             match &self.graph {
                 Graph::Sigmoid { s, .. } => {
-                    for k in 0..K_SUB {
-                        let sc = s[k] * norm;
+                    for (k, sk) in s.iter().enumerate() {
+                        let sc = sk * norm;
                         let r = k * v * v..(k + 1) * v * v;
                         for (a, p) in att[r.clone()].iter_mut().zip(&self.apa[r]) {
                             *a = 1.0 / (1.0 + (-(*a * sc)).exp()) + p;
