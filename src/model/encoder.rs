@@ -664,7 +664,7 @@ impl CtrBlock {
 /// An encoder block of any of the encoders.
 #[derive(Debug, Clone)]
 enum EncoderBlock {
-    Gcn(GcnBlock),
+    Gcn(Box<GcnBlock>),
     Ctr(Box<CtrBlock>),
 }
 
@@ -729,7 +729,9 @@ impl Encoder {
                     EncoderKind::Ctrgcn => {
                         EncoderBlock::Ctr(Box::new(CtrBlock::new(ci, co, a, s, i != 0, vb)?))
                     }
-                    _ => EncoderBlock::Gcn(GcnBlock::new(kind, ci, co, a, s, i != 0, vb)?),
+                    _ => {
+                        EncoderBlock::Gcn(Box::new(GcnBlock::new(kind, ci, co, a, s, i != 0, vb)?))
+                    }
                 })
             })
             .collect::<Result<Vec<_>>>()?;
