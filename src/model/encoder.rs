@@ -90,20 +90,7 @@ impl AdaptiveGraphConv {
         )?;
         let b = vb.get_with_hints((k, c_out), names::GCN_BIAS, Init::Const(0.0))?;
         let bn = BatchNorm::new(c_out, 1e-6, vb.pp(names::BN))?;
-        let down = if c_in != c_out {
-            let conv = TimeConv::new(
-                c_in,
-                c_out,
-                1,
-                1,
-                true,
-                ConvInit::KaimingFanOut,
-                vb.pp(names::DOWN_CONV),
-            )?;
-            Some((conv, BatchNorm::new(c_out, 1.0, vb.pp(names::DOWN_BN))?))
-        } else {
-            None
-        };
+        let down = down_path(c_in, c_out, &vb)?;
         Ok(Self {
             norm,
             a: a.clone(),
@@ -316,6 +303,52 @@ enum Residual {
     Conv(TemporalConv),
 }
 
+impl Residual {
+    /// None for the first block (`residual = false`), the identity where shape and stride
+    /// stay, else a strided 1×1 `unit_tcn` named `res`.
+    fn new(
+        c_in: usize,
+        c_out: usize,
+        stride: usize,
+        residual: bool,
+        vb: &VarBuilder,
+    ) -> Result<Self> {
+        Ok(if !residual {
+            Residual::None
+        } else if c_in == c_out && stride == 1 {
+            Residual::Identity
+        } else {
+            Residual::Conv(TemporalConv::new(
+                c_in,
+                c_out,
+                1,
+                stride,
+                vb.pp(names::RES),
+            )?)
+        })
+    }
+}
+
+/// A graph conv's down path where the width changes: a 1×1 conv and its BatchNorm.
+fn down_path(c_in: usize, c_out: usize, vb: &VarBuilder) -> Result<Option<(TimeConv, BatchNorm)>> {
+    if c_in == c_out {
+        return Ok(None);
+    }
+    let conv = TimeConv::new(
+        c_in,
+        c_out,
+        1,
+        1,
+        true,
+        ConvInit::KaimingFanOut,
+        vb.pp(names::DOWN_CONV),
+    )?;
+    Ok(Some((
+        conv,
+        BatchNorm::new(c_out, 1.0, vb.pp(names::DOWN_BN))?,
+    )))
+}
+
 /// One encoder block: graph conv, temporal conv, residual, ReLU.
 #[derive(Debug, Clone)]
 pub struct GcnBlock {
@@ -356,19 +389,7 @@ impl GcnBlock {
             EncoderKind::Ctrgcn => candle_core::bail!("CTR-GCN's blocks are CtrBlocks"),
         };
         let tcn = TemporalConv::new(c_out, c_out, 9, stride, vb.pp(names::TCN))?;
-        let res = if !residual {
-            Residual::None
-        } else if c_in == c_out && stride == 1 {
-            Residual::Identity
-        } else {
-            Residual::Conv(TemporalConv::new(
-                c_in,
-                c_out,
-                1,
-                stride,
-                vb.pp(names::RES),
-            )?)
-        };
+        let res = Residual::new(c_in, c_out, stride, residual, &vb)?;
         Ok(Self { gcn, tcn, res })
     }
 
@@ -475,20 +496,7 @@ impl CtrGraphConv {
             .collect::<Result<Vec<_>>>()?;
         let alpha = vb.get_with_hints(1, names::CTR_ALPHA, Init::Const(0.0))?;
         let bn = BatchNorm::new(c_out, 1e-6, vb.pp(names::BN))?;
-        let down = if c_in != c_out {
-            let conv = TimeConv::new(
-                c_in,
-                c_out,
-                1,
-                1,
-                true,
-                ConvInit::KaimingFanOut,
-                vb.pp(names::DOWN_CONV),
-            )?;
-            Some((conv, BatchNorm::new(c_out, 1.0, vb.pp(names::DOWN_BN))?))
-        } else {
-            None
-        };
+        let down = down_path(c_in, c_out, &vb)?;
         Ok(Self {
             convs,
             pa,
@@ -632,19 +640,7 @@ impl CtrBlock {
     ) -> Result<Self> {
         let gcn = CtrGraphConv::new(c_in, c_out, a, vb.pp(names::GCN))?;
         let tcn = MultiScaleTcn::new(c_out, stride, vb.pp(names::TCN))?;
-        let res = if !residual {
-            Residual::None
-        } else if c_in == c_out && stride == 1 {
-            Residual::Identity
-        } else {
-            Residual::Conv(TemporalConv::new(
-                c_in,
-                c_out,
-                1,
-                stride,
-                vb.pp(names::RES),
-            )?)
-        };
+        let res = Residual::new(c_in, c_out, stride, residual, &vb)?;
         Ok(Self { gcn, tcn, res })
     }
 
