@@ -110,7 +110,7 @@ impl AdaptiveGraphConv {
 
     /// `[N, Cin, T, V] → [N, Cout, T, V]`.
     pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let (n, c, t, v) = x.dims4()?;
+        let (n, _, t, v) = x.dims4()?;
         let k = self.a.dim(0)?;
         let ce = self.ce;
         // att_k = θ_kᵀ φ_k contracting channels and time: a matmul with a transposed view of
@@ -132,19 +132,7 @@ impl AdaptiveGraphConv {
         let adj = att.broadcast_add(&(&self.a + &self.pa)?.unsqueeze(0)?)?; // [N, K, V, V]
         let w = self.w.reshape((self.c_out, k * self.c_in))?;
         let bias = self.b.sum(0)?;
-        let y = if super::ops::available(x) {
-            super::ops::graph_conv(x, &adj, &w, &bias)?
-        } else {
-            let adj2 = adj.permute((0, 2, 1, 3))?.reshape((n, v, k * v))?;
-            let xa = x.reshape((n, c * t, v))?.matmul(&adj2)?; // [N, C·T, K·V]
-            let xa = xa
-                .reshape((n, c, t, k, v))?
-                .permute((0, 3, 1, 2, 4))?
-                .reshape((n, k * c, t * v))?;
-            w.broadcast_matmul(&xa)?
-                .reshape((n, self.c_out, t, v))?
-                .broadcast_add(&bias.reshape((1, self.c_out, 1, 1))?)?
-        };
+        let y = graph_conv(x, &adj, &w, &bias)?;
         let res = match &self.down {
             Some((conv, bn)) => bn.forward_t(&conv.forward(x)?, mode)?,
             None => x.clone(),
@@ -203,28 +191,18 @@ impl StGraphConv {
 
     /// `[N, Cin, T, V] → [N, Cout, T, V]`.
     pub fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let (n, c, t, v) = x.dims4()?;
+        let (n, _, _, v) = x.dims4()?;
         let k = self.a.dim(0)?;
-        let adj = (&self.a * &self.m)?; // [K, V, V]
-                                        // W'[o, k·Cin + c] = W[k·Cout + o, c]: the graph conv's subset-stacked weight.
+        // [K, V, V]; W'[o, k·Cin + c] = W[k·Cout + o, c] is the subset-stacked weight.
+        let adj = (&self.a * &self.m)?;
         let w = self
             .w
             .reshape((k, self.c_out, self.c_in))?
             .transpose(0, 1)?
             .reshape((self.c_out, k * self.c_in))?;
         let zero = Tensor::zeros(self.c_out, x.dtype(), x.device())?;
-        let y = if super::ops::available(x) {
-            let adjn = adj.unsqueeze(0)?.broadcast_as((n, k, v, v))?;
-            super::ops::graph_conv(x, &adjn, &w, &zero)?
-        } else {
-            let adj2 = adj.permute((1, 0, 2))?.reshape((v, k * v))?;
-            let xa = x.reshape((n * c * t, v))?.matmul(&adj2)?; // [N·C·T, K·V]
-            let xa = xa
-                .reshape((n, c, t, k, v))?
-                .permute((0, 3, 1, 2, 4))?
-                .reshape((n, k * c, t * v))?;
-            w.broadcast_matmul(&xa)?.reshape((n, self.c_out, t, v))?
-        };
+        let adjn = adj.unsqueeze(0)?.broadcast_as((n, k, v, v))?;
+        let y = graph_conv(x, &adjn, &w, &zero)?;
         // Σ_k b_k[o] · colsum(A_k ⊙ M_k)[w], as a [Cout, V] map.
         let colsum = adj.sum(1)?; // [K, V]
         let bias = self
@@ -236,6 +214,26 @@ impl StGraphConv {
         let y = y.broadcast_add(&bias)?;
         self.bn.forward_act(&y, None, true, mode)
     }
+}
+
+/// `y[o, t, w] = b[o] + Σ_k Σ_c W[o, k·Cin + c] Σ_u x[c, t, u] adj_k[u, w]` for
+/// `adj [N, K, V, V]`: the GEMM op where it applies, else the same in candle ops (f64 tests).
+fn graph_conv(x: &Tensor, adj: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if super::ops::available(x) {
+        return super::ops::graph_conv(x, adj, w, bias);
+    }
+    let (n, c, t, v) = x.dims4()?;
+    let k = adj.dim(1)?;
+    let c_out = w.dim(0)?;
+    let adj2 = adj.permute((0, 2, 1, 3))?.reshape((n, v, k * v))?;
+    let xa = x.reshape((n, c * t, v))?.matmul(&adj2)?; // [N, C·T, K·V]
+    let xa = xa
+        .reshape((n, c, t, k, v))?
+        .permute((0, 3, 1, 2, 4))?
+        .reshape((n, k * c, t * v))?;
+    w.broadcast_matmul(&xa)?
+        .reshape((n, c_out, t, v))?
+        .broadcast_add(&bias.reshape((1, c_out, 1, 1))?)
 }
 
 /// A block's graph convolution.
