@@ -84,9 +84,13 @@ novelty:
 # Online clustering of novel frames into pseudo-classes (published label id =
 # number of known classes + pseudo-class).
 cluster:
-  # Number of pseudo-classes M; 0 = the number of novel classes the model was trained
-  # without (8 for H2O: the put in, apply, read, spray and squeeze variants held out).
-  m: 0
+  # Number of pseudo-classes M. auto = found as the stream goes: a pseudo-class opens when
+  # novel frames form a persistent group far from every open one and from the known
+  # classes (settings under `open`; needs a model with feature statistics, else it falls
+  # back to the number below for 0). A number fixes M (the paper's protocol, online
+  # K-means with the settings below); 0 = the number of novel classes the model was
+  # trained without.
+  m: auto
   # Seed of every random choice of the clusterer.
   seed: 0
   # Features kept for re-fits as a uniform sample over the whole stream ...
@@ -102,6 +106,27 @@ cluster:
   n_init: 3
   # Cap on a centroid's sample count in the online update (keeps following slow drift).
   max_weight: 1000
+  # m: auto. Distances are measured in the space whitened by the known classes' shared
+  # covariance, in units of their spread (the 90th percentile of the validation frames'
+  # distance to their class mean, stored in the model file by calibration).
+  open:
+    # A novel frame joins the nearest pseudo-class within radius x spread of its centroid.
+    radius: 1.0
+    # Novel frames that must gather within that radius before a pseudo-class opens (so a
+    # single odd frame, or a burst shorter than this, opens nothing).
+    min_support: 30
+    # Novel frames a frame of no pseudo-class waits for its group before it is forgotten.
+    horizon: 300
+    # A group opens only if its mean lies farther than known_margin x radius x spread from
+    # every known class mean (runs of false alarms of a known action gather near it).
+    known_margin: 1.2
+    # Pseudo-classes whose centroids come closer than merge x radius x spread become one;
+    # the older id survives, the younger is never published again.
+    merge: 0.5
+    # Most pseudo-classes open at once (one more first merges the closest pair).
+    max_classes: 16
+    # A pseudo-class no frame joined for this many novel frames closes; 0 = never.
+    ttl: 0
 
 # The ROS 2 node (`owas node --config ...`). Command-line flags override these.
 node:

@@ -71,3 +71,10 @@ both_hands: true
 
 # H2O only (head-mounted camera motion); ignored for Bimacs.
 camera_motion: 0.0
+
+# Every subject runs the novel variants and the test-only tasks, not only the test
+# subject, so the novel classes occur in train/ and val/ too and a training config's
+# data.novel_classes decides what is held out (hold-out studies, e.g. one model per number
+# of held-out classes in README, "How many new actions?"). The test split is the same
+# either way. false = the paper's protocol.
+novel_in_train: false

@@ -85,7 +85,8 @@ def main():
                 novel_flagged += flagged
                 is_ood.append(1)
                 scores.append(float(r["score"]))
-                if flagged:
+                # A flagged frame of no pseudo-class (cluster.m: auto) is a miss.
+                if flagged and int(r["pseudo_class"]) >= 0:
                     online_ids.append(int(r["pseudo_class"]))
                     online_gt.append(tn)
             elif tn in classes:

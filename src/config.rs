@@ -25,7 +25,7 @@ use crate::checkpoint::ModelMeta;
 use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::metrics::ClassSets;
-use crate::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
+use crate::openworld::{ClusterConfig, ClusterM, NoveltyDetector, ScoreKind};
 use crate::stream::PipelineConfig;
 
 /// A config type that [`load`] can read.
@@ -263,8 +263,9 @@ pub struct RuntimeConfig {
     pub pipeline: PipelineConfig,
     /// Novelty score and threshold.
     pub novelty: NoveltyConfig,
-    /// Online pseudo-class clustering of novel frames. `m = 0` (the default) means the number
-    /// of novel classes the model was trained without.
+    /// Online pseudo-class clustering of novel frames. `m: auto` (the default) finds the
+    /// number of pseudo-classes as the stream goes; `m = 0` means the number of novel classes
+    /// the model was trained without.
     pub cluster: ClusterConfig,
     /// The ROS 2 node (`owas node`): names, topics, QoS, back-pressure.
     #[serde(default)]
@@ -282,7 +283,7 @@ impl Default for RuntimeConfig {
             pipeline: PipelineConfig::default(),
             novelty: NoveltyConfig::default(),
             cluster: ClusterConfig {
-                m: 0,
+                m: ClusterM::Auto,
                 ..ClusterConfig::default()
             },
             node: crate::ros::NodeConfig::default(),
@@ -317,6 +318,7 @@ impl RuntimeConfig {
         if self.frame_id.is_empty() {
             return Err(Error::Config("frame_id must not be empty".into()));
         }
+        self.cluster.open.validate().map_err(Error::Config)?;
         Ok(())
     }
 
@@ -373,11 +375,23 @@ impl RuntimeConfig {
     }
 
     /// The clusterer settings for a model whose novel classes are `classes.novel`
-    /// (`m = 0` becomes their number, at least 1).
-    pub fn cluster_for(&self, classes: &ClassSets) -> ClusterConfig {
+    /// (`m = 0` becomes their number, at least 1). `m: auto` stays unless the model has no
+    /// feature statistics (`has_stats`), which it needs: then it falls back to the novel
+    /// classes' number, with a warning.
+    pub fn cluster_for(&self, classes: &ClassSets, has_stats: bool) -> ClusterConfig {
         let mut c = self.cluster.clone();
-        if c.m == 0 {
-            c.m = classes.novel.len().max(1);
+        let novel = classes.novel.len().max(1);
+        match c.m {
+            ClusterM::Fixed(0) => c.m = ClusterM::Fixed(novel),
+            ClusterM::Auto if !has_stats => {
+                tracing::warn!(
+                    m = novel,
+                    "cluster.m: auto needs the model's feature statistics, which it lacks \
+                     (`owas calibrate` adds them): clustering into the novel classes' number"
+                );
+                c.m = ClusterM::Fixed(novel);
+            }
+            _ => {}
         }
         c
     }
@@ -451,15 +465,15 @@ impl Loadable for RuntimeConfig {
     }
 }
 
-/// A missing `cluster.m` means "the model's novel classes" (0), not `ClusterConfig`'s own
-/// default, which serves callers that state the clusterer in code.
+/// A missing `cluster.m` means `auto`, not `ClusterConfig`'s own default, which serves
+/// callers that state the clusterer in code.
 fn prepare_cluster(v: &mut Value) {
     if v.is_null() {
         *v = Value::Mapping(Default::default());
     }
     if let Value::Mapping(map) = v {
         if !map.contains_key("m") {
-            map.insert("m".into(), 0u64.into());
+            map.insert("m".into(), "auto".into());
         }
     }
 }
@@ -620,7 +634,7 @@ mod tests {
     fn empty_text_gives_defaults() {
         let c = RuntimeConfig::from_yaml("", "t").unwrap();
         assert_eq!(c, RuntimeConfig::default());
-        assert_eq!(c.cluster.m, 0);
+        assert_eq!(c.cluster.m, ClusterM::Auto);
     }
 
     #[test]
@@ -640,17 +654,31 @@ mod tests {
     }
 
     #[test]
-    fn cluster_m_defaults_to_novel_count_unless_given() {
+    fn cluster_m_defaults_to_auto_and_a_number_fixes_it() {
         let c = RuntimeConfig::from_yaml("cluster:\n  seed: 4\n", "t").unwrap();
-        assert_eq!(c.cluster.m, 0);
+        assert_eq!(c.cluster.m, ClusterM::Auto);
         assert_eq!(c.cluster.seed, 4);
         let sets = ClassSets {
             known: vec![0, 1],
             novel: vec![2, 3, 4],
         };
-        assert_eq!(c.cluster_for(&sets).m, 3);
+        assert_eq!(c.cluster_for(&sets, true).m, ClusterM::Auto);
+        // Without feature statistics auto cannot run: the novel classes' number.
+        assert_eq!(c.cluster_for(&sets, false).m, ClusterM::Fixed(3));
         let c = RuntimeConfig::from_yaml("cluster:\n  m: 7\n", "t").unwrap();
-        assert_eq!(c.cluster_for(&sets).m, 7);
+        assert_eq!(c.cluster_for(&sets, true).m, ClusterM::Fixed(7));
+        let c = RuntimeConfig::from_yaml("cluster:\n  m: 0\n", "t").unwrap();
+        assert_eq!(c.cluster_for(&sets, true).m, ClusterM::Fixed(3));
+        let c = RuntimeConfig::from_yaml("cluster:\n  m: auto\n", "t").unwrap();
+        assert_eq!(c.cluster.m, ClusterM::Auto);
+        let e = RuntimeConfig::from_yaml("cluster:\n  m: many\n", "t")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("auto") && e.contains("many"), "{e}");
+        let e = RuntimeConfig::from_yaml("cluster:\n  open:\n    radius: -1\n", "t")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cluster.open.radius"), "{e}");
     }
 
     #[test]

@@ -19,7 +19,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::layout::Layout;
-use crate::openworld::{hungarian_accuracy, kmeans};
+use std::sync::Arc;
+
+use crate::novelty::FeatureStats;
+use crate::openworld::{
+    estimate_m, hungarian_accuracy, kmeans, segment_means, EstimateConfig, MEstimate,
+};
 
 /// Ground-truth label of frames that no metric sees.
 pub const IGNORE: i64 = -1;
@@ -400,7 +405,7 @@ impl ClassSets {
 }
 
 /// Knobs of [`evaluate`].
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default)]
 pub struct EvalConfig {
     /// Number of K-means clusters; `None` = the number of novel classes present in the truth
@@ -412,6 +417,26 @@ pub struct EvalConfig {
     pub n_init: usize,
     /// Segmentation options of F1 and edit.
     pub segments: SegmentOptions,
+    /// Estimate M from the features too (`None` = do not).
+    pub estimate: Option<EstimateConfig>,
+    /// The model's feature statistics: the estimate of M runs in their whitened space (and
+    /// only with them).
+    #[serde(skip)]
+    pub stats: Option<Arc<FeatureStats>>,
+}
+
+/// Equal settings; the statistics handle is the model's, not a setting, and is not compared
+/// (it is not serialised either).
+impl PartialEq for EvalConfig {
+    fn eq(&self, o: &Self) -> bool {
+        (
+            self.m,
+            self.seed,
+            self.n_init,
+            &self.segments,
+            &self.estimate,
+        ) == (o.m, o.seed, o.n_init, &o.segments, &o.estimate)
+    }
 }
 
 impl Default for EvalConfig {
@@ -421,6 +446,8 @@ impl Default for EvalConfig {
             seed: 0,
             n_init: 10,
             segments: SegmentOptions::default(),
+            estimate: Some(EstimateConfig::default()),
+            stats: None,
         }
     }
 }
@@ -475,6 +502,101 @@ pub struct Report {
     pub h_score: Option<f64>,
     /// h-score of AUROC and end-to-end ACC_OOD.
     pub h_score_e2e: Option<f64>,
+    /// M estimated from the novel frames' features (oracle: frames whose truth is novel),
+    /// with ACC_OOD at that M; `None` when not estimated.
+    #[serde(default)]
+    pub m_oracle: Option<MReport>,
+    /// M estimated from the flagged frames' features, with end-to-end ACC_OOD at that M.
+    #[serde(default)]
+    pub m_e2e: Option<MReport>,
+    /// What the online pseudo-classes made of M (when the records carry pseudo-classes).
+    #[serde(default)]
+    pub m_online: Option<OnlineM>,
+}
+
+/// The online clusterer's M over the evaluated stream (sequences in order, as replayed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OnlineM {
+    /// Novel classes present in the truth.
+    pub m_true: usize,
+    /// Distinct pseudo-class ids published.
+    pub published: usize,
+    /// Novel classes that got a pseudo-class of their own: an id most of whose frames are
+    /// that class.
+    pub found: usize,
+    /// Ids that stand for no new novel class: a second id for a class, or an id whose frames
+    /// are mostly known actions (`published − found`).
+    pub spurious: usize,
+    /// Ids whose frames are mostly known actions (part of `spurious`).
+    pub on_known: usize,
+    /// Per novel class: labelled frames of the stream from its first frame to the first frame
+    /// of it published with its own id; `None` when that never happened.
+    pub frames_to_open: Vec<(usize, Option<usize>)>,
+}
+
+/// An estimate of M beside the true one.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MReport {
+    /// The true M (novel classes present in the truth).
+    pub m_true: usize,
+    /// M̂.
+    pub m_hat: usize,
+    /// Share of the thresholds within a factor 2 of the calibrated one that give M̂ (0..1).
+    pub confidence: f64,
+    /// ACC_OOD (oracle or end-to-end, as the field says) with M̂ clusters.
+    pub acc_ood_at_m_hat: Option<f64>,
+    /// Segment means behind M̂, and known ones behind its threshold (see
+    /// [`crate::openworld::estimate_m`]).
+    pub segments: usize,
+    pub known_segments: usize,
+}
+
+impl MReport {
+    fn new(e: MEstimate, m_true: usize, acc: Option<f64>) -> Self {
+        MReport {
+            m_true,
+            m_hat: e.m,
+            confidence: e.confidence,
+            acc_ood_at_m_hat: acc,
+            segments: e.segments,
+            known_segments: e.known_segments,
+        }
+    }
+}
+
+/// Whitened segment means of the records of `seqs` that `keep` selects, runs split where
+/// `run_key` changes (or a sequence ends, or an unselected frame intervenes).
+fn segments_of(
+    seqs: &[SequenceRecords],
+    stats: &FeatureStats,
+    chunk: usize,
+    keep: impl Fn(&FrameRecord) -> bool,
+    run_key: impl Fn(&FrameRecord) -> i64,
+) -> Vec<f32> {
+    let dim = stats.dim();
+    let mut data = Vec::new();
+    let mut runs = Vec::new();
+    let mut run = 0u64;
+    let mut last: Option<i64> = None;
+    for s in seqs {
+        last = None;
+        run += 1;
+        for f in &s.frames {
+            if f.truth == IGNORE || !keep(f) || f.feat.len() != dim {
+                last = None;
+                continue;
+            }
+            let key = run_key(f);
+            if last != Some(key) {
+                run += 1;
+                last = Some(key);
+            }
+            data.extend(stats.whiten(&f.feat));
+            runs.push(run);
+        }
+    }
+    let _ = last;
+    segment_means(&data, dim, &runs, chunk)
 }
 
 /// Header matching [`Report::table_row`] (the paper's Table I columns).
@@ -522,6 +644,57 @@ fn gather_features<'a>(
         data.extend_from_slice(&f.feat);
     }
     Ok(dim.map(|d| (data, d)))
+}
+
+/// The online pseudo-classes' account of M over `frames` (labelled, in stream order).
+fn online_m<'a>(
+    frames: impl Iterator<Item = &'a FrameRecord>,
+    classes: &ClassSets,
+    present: &[usize],
+) -> OnlineM {
+    use std::collections::BTreeMap;
+    let frames: Vec<&FrameRecord> = frames.collect();
+    // id → truth class → frames.
+    let mut by_id: BTreeMap<usize, BTreeMap<i64, usize>> = BTreeMap::new();
+    for f in &frames {
+        if let (true, Some(p)) = (f.novel, f.pseudo) {
+            *by_id.entry(p).or_default().entry(f.truth).or_default() += 1;
+        }
+    }
+    // The class each id stands for: the plurality of its frames.
+    let mut own: BTreeMap<usize, usize> = BTreeMap::new();
+    let mut on_known = 0usize;
+    for (&id, counts) in &by_id {
+        let (&top, _) = counts
+            .iter()
+            .max_by_key(|(_, &n)| n)
+            .unwrap_or((&IGNORE, &0));
+        if classes.is_novel(top) {
+            own.entry(top as usize).or_insert(id);
+        } else {
+            on_known += 1;
+        }
+    }
+    let frames_to_open = present
+        .iter()
+        .map(|&c| {
+            let first = frames.iter().position(|f| f.truth == c as i64);
+            let opened = own.get(&c).and_then(|&id| {
+                frames
+                    .iter()
+                    .position(|f| f.truth == c as i64 && f.novel && f.pseudo == Some(id))
+            });
+            (c, first.zip(opened).map(|(a, b)| b.saturating_sub(a)))
+        })
+        .collect();
+    OnlineM {
+        m_true: present.len(),
+        published: by_id.len(),
+        found: own.len(),
+        spurious: by_id.len() - own.len(),
+        on_known,
+        frames_to_open,
+    }
 }
 
 /// Runs the paper's evaluation protocol over per-frame records (EPGCN-SPEC §6).
@@ -639,6 +812,65 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
     }
 
     // End-to-end: cluster every flagged frame, score the flagged novel ones.
+    let e2e_hits = |data: &[f32], dim: usize, flagged: &[&FrameRecord], k: usize| -> Result<f64> {
+        let km = kmeans(data, dim, k, cfg.seed, cfg.n_init)?;
+        let (cl, tr): (Vec<usize>, Vec<usize>) = flagged
+            .iter()
+            .zip(&km.labels)
+            .filter(|(f, _)| classes.is_novel(f.truth))
+            .map(|(f, &c)| (c, f.truth as usize))
+            .unzip();
+        Ok(hungarian_accuracy(&cl, &tr).0 * cl.len() as f64)
+    };
+
+    // M estimated, when the features and the statistics are there. The threshold comes from
+    // the frames the model kept known, by the class it published (no truth needed).
+    let (mut m_oracle, mut m_e2e) = (None, None);
+    if let (Some(e), Some(st), true) = (&cfg.estimate, &cfg.stats, novel_frames > 0) {
+        let published = |f: &FrameRecord| f.label.unwrap_or(f.pred) as i64;
+        let known = segments_of(seqs, st, e.chunk, |f| !f.novel, published);
+        let k_known = {
+            let mut p: Vec<i64> = labelled().filter(|f| !f.novel).map(published).collect();
+            p.sort_unstable();
+            p.dedup();
+            p.len()
+        };
+        let oracle = segments_of(
+            seqs,
+            st,
+            e.chunk,
+            |f| classes.is_novel(f.truth),
+            |f| f.truth,
+        );
+        let flagged_segs = segments_of(seqs, st, e.chunk, |f| f.novel, |_| 0);
+        let dim = st.dim();
+        match estimate_m(&oracle, &known, k_known, dim, e) {
+            Ok(est) => {
+                let acc = match gather_features(labelled().filter(|f| classes.is_novel(f.truth)))? {
+                    Some((data, d)) if novel_frames >= est.m => Some(
+                        kmeans_accuracy(&data, d, &novel_truth, est.m, cfg.seed, cfg.n_init)?.0,
+                    ),
+                    _ => None,
+                };
+                m_oracle = Some(MReport::new(est, present.len(), acc));
+            }
+            Err(err) => tracing::warn!("no oracle estimate of M: {err}"),
+        }
+        match estimate_m(&flagged_segs, &known, k_known, dim, e) {
+            Ok(est) => {
+                let flagged_frames: Vec<&FrameRecord> = labelled().filter(|f| f.novel).collect();
+                let acc = match gather_features(flagged_frames.iter().copied())? {
+                    Some((data, d)) if flagged_frames.len() >= est.m => Some(
+                        100.0 * e2e_hits(&data, d, &flagged_frames, est.m)? / novel_frames as f64,
+                    ),
+                    _ => None,
+                };
+                m_e2e = Some(MReport::new(est, present.len(), acc));
+            }
+            Err(err) => tracing::warn!("no end-to-end estimate of M: {err}"),
+        }
+    }
+
     let mut acc_ood_e2e = None;
     if novel_frames > 0 {
         let flagged_frames: Vec<&FrameRecord> = labelled().filter(|f| f.novel).collect();
@@ -646,15 +878,7 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
             let hits = if flagged_frames.is_empty() {
                 0.0
             } else {
-                let k = m.min(flagged_frames.len());
-                let km = kmeans(&data, dim, k, cfg.seed, cfg.n_init)?;
-                let (cl, tr): (Vec<usize>, Vec<usize>) = flagged_frames
-                    .iter()
-                    .zip(&km.labels)
-                    .filter(|(f, _)| classes.is_novel(f.truth))
-                    .map(|(f, &c)| (c, f.truth as usize))
-                    .unzip();
-                hungarian_accuracy(&cl, &tr).0 * cl.len() as f64
+                e2e_hits(&data, dim, &flagged_frames, m.min(flagged_frames.len()))?
             };
             acc_ood_e2e = Some(100.0 * hits / novel_frames as f64);
         } else if flagged_frames.is_empty() {
@@ -662,9 +886,10 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         }
     }
 
-    // Online pseudo-classes: only when every flagged frame carries one.
+    // Online pseudo-classes, when the run had a clusterer (some flagged frame carries one).
+    // With `m: auto` a flagged frame may belong to no pseudo-class yet: it counts as a miss.
     let mut acc_ood_online = None;
-    if novel_frames > 0 && labelled().filter(|f| f.novel).all(|f| f.pseudo.is_some()) {
+    if novel_frames > 0 && labelled().any(|f| f.novel && f.pseudo.is_some()) {
         let (cl, tr): (Vec<usize>, Vec<usize>) = labelled()
             .filter(|f| f.novel && classes.is_novel(f.truth))
             .filter_map(|f| f.pseudo.map(|p| (p, f.truth as usize)))
@@ -672,6 +897,12 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         let hits = hungarian_accuracy(&cl, &tr).0 * cl.len() as f64;
         acc_ood_online = Some(100.0 * hits / novel_frames as f64);
     }
+
+    let m_online = if labelled().any(|f| f.novel && f.pseudo.is_some()) {
+        Some(online_m(labelled(), classes, &present))
+    } else {
+        None
+    };
 
     let h = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| h_score(a, b));
     Ok(Report {
@@ -697,5 +928,8 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         acc_ood_online,
         h_score: h(auroc_v, acc_ood),
         h_score_e2e: h(auroc_v, acc_ood_e2e),
+        m_oracle,
+        m_e2e,
+        m_online,
     })
 }

@@ -45,6 +45,10 @@ pub const SELECTION_MAX_FRAMES: usize = 8000;
 const MEANS: &str = "novelty.means";
 const WHITEN: &str = "novelty.whiten";
 const BANK: &str = "novelty.bank";
+const SPREAD: &str = "novelty.spread";
+/// Quantile of the known frames' whitened distance to their class mean that
+/// [`FeatureStats::spread`] measures.
+pub const SPREAD_QUANTILE: f64 = 0.9;
 
 /// Whether a tensor name belongs to the feature statistics.
 pub fn is_stats_tensor(name: &str) -> bool {
@@ -64,6 +68,8 @@ pub struct FeatureStats {
     /// Unit-norm training features `[M, D]`.
     bank: Vec<f32>,
     knn_k: usize,
+    /// Measured [`FeatureStats::spread`]; `None` in model files calibrated before it existed.
+    spread: Option<f32>,
 }
 
 impl FeatureStats {
@@ -90,6 +96,36 @@ impl FeatureStats {
     /// Class means `[K, D]`, row-major.
     pub fn means(&self) -> &[f32] {
         &self.means
+    }
+
+    /// How far the known classes' own frames lie from their class means in the whitened
+    /// space: the [`SPREAD_QUANTILE`] quantile of the validation frames' distances, as
+    /// measured at calibration. Files without the measurement give the same quantile of a
+    /// Gaussian class (`√χ²_D`), which is what whitening makes of one.
+    pub fn spread(&self) -> f64 {
+        match self.spread {
+            Some(s) => s as f64,
+            None => chi_quantile(self.dim, SPREAD_QUANTILE),
+        }
+    }
+
+    /// Whether [`FeatureStats::spread`] was measured (rather than assumed Gaussian).
+    pub fn spread_measured(&self) -> bool {
+        self.spread.is_some()
+    }
+
+    /// The feature in the space where the shared covariance is the identity (`L⁻¹ x`), where
+    /// one unit is one standard deviation of a known class; zeros for the wrong length.
+    pub fn whiten(&self, feat: &[f32]) -> Vec<f32> {
+        if feat.len() != self.dim {
+            return vec![0.0; self.dim];
+        }
+        self.whitened(feat).into_iter().map(|v| v as f32).collect()
+    }
+
+    /// Whitened class means `[K, D]`.
+    pub fn whitened_means(&self) -> &[f32] {
+        &self.wmeans
     }
 
     fn whitened(&self, feat: &[f32]) -> Vec<f64> {
@@ -145,20 +181,27 @@ impl FeatureStats {
     pub fn tensors(&self) -> Result<Vec<(String, Tensor)>> {
         let (k, d, m) = (self.num_classes(), self.dim, self.bank_len());
         let dev = Device::Cpu;
-        Ok(vec![
-            (
-                MEANS.into(),
-                Tensor::from_vec(self.means.clone(), (k, d), &dev)?,
-            ),
-            (
-                WHITEN.into(),
-                Tensor::from_vec(self.whiten.clone(), (d, d), &dev)?,
-            ),
-            (
-                BANK.into(),
-                Tensor::from_vec(self.bank.clone(), (m, d), &dev)?,
-            ),
-        ])
+        let spread = self
+            .spread
+            .map(|s| Tensor::from_vec(vec![s], 1, &dev).map(|t| (SPREAD.to_string(), t)))
+            .transpose()?;
+        Ok(spread
+            .into_iter()
+            .chain([
+                (
+                    MEANS.into(),
+                    Tensor::from_vec(self.means.clone(), (k, d), &dev)?,
+                ),
+                (
+                    WHITEN.into(),
+                    Tensor::from_vec(self.whiten.clone(), (d, d), &dev)?,
+                ),
+                (
+                    BANK.into(),
+                    Tensor::from_vec(self.bank.clone(), (m, d), &dev)?,
+                ),
+            ])
+            .collect())
     }
 
     /// Reads the statistics back from a model file's tensors.
@@ -194,7 +237,19 @@ impl FeatureStats {
         {
             return Err(Error::Input("non-finite feature statistics".into()));
         }
-        Ok(Self::assemble(d, means, whiten, bank, knn_k))
+        let mut s = Self::assemble(d, means, whiten, bank, knn_k);
+        if let Some(t) = tensors.get(SPREAD) {
+            let v = flat(t.clone())?;
+            match v.as_slice() {
+                [x] if x.is_finite() && *x > 0.0 => s.spread = Some(*x),
+                _ => {
+                    return Err(Error::Input(format!(
+                        "feature statistics: `{SPREAD}` must be one positive number, got {v:?}"
+                    )))
+                }
+            }
+        }
+        Ok(s)
     }
 
     fn assemble(
@@ -211,6 +266,7 @@ impl FeatureStats {
             wmeans: Vec::new(),
             bank,
             knn_k: knn_k.max(1),
+            spread: None,
         };
         s.wmeans = s
             .means
@@ -219,6 +275,94 @@ impl FeatureStats {
             .collect();
         s
     }
+}
+
+/// The `q` quantile of a χ distribution with `d` degrees of freedom (the norm of a standard
+/// Gaussian vector), by the Wilson–Hilferty cube-root approximation of χ².
+pub fn chi_quantile(d: usize, q: f64) -> f64 {
+    let d = d.max(1) as f64;
+    let z = std_normal_quantile(q.clamp(1e-9, 1.0 - 1e-9));
+    let a = 2.0 / (9.0 * d);
+    (d * (1.0 - a + z * a.sqrt()).powi(3)).max(0.0).sqrt()
+}
+
+/// Standard normal quantile (Acklam's rational approximation, relative error below 1.2e-9).
+fn std_normal_quantile(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-3,
+        3.224671290700398e-1,
+        2.445134137142996,
+        3.754408661907416,
+    ];
+    let lo = 0.02425;
+    if p < lo {
+        let q = (-2.0 * p.ln()).sqrt();
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    } else if p <= 1.0 - lo {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    } else {
+        -std_normal_quantile(1.0 - p)
+    }
+}
+
+/// The measured spread: the [`SPREAD_QUANTILE`] quantile of the frames' whitened distance
+/// to their own class mean.
+/// `present[j]` is the class of mean `j`.
+fn measure_spread(
+    stats: &FeatureStats,
+    frames: &Frames,
+    dim: usize,
+    present: &[usize],
+) -> Option<f32> {
+    let wm = stats.whitened_means();
+    let mut d: Vec<f64> = frames
+        .labels
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &y)| Some((i, present.iter().position(|&c| c == y)?)))
+        .map(|(i, y)| {
+            let z = stats.whitened(&frames.feats[i * dim..(i + 1) * dim]);
+            z.iter()
+                .zip(&wm[y * dim..(y + 1) * dim])
+                .map(|(a, &b)| (a - b as f64).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect();
+    if d.is_empty() {
+        return None;
+    }
+    d.sort_by(f64::total_cmp);
+    let i = ((d.len() - 1) as f64 * SPREAD_QUANTILE).round() as usize;
+    let s = d[i] as f32;
+    (s.is_finite() && s > 0.0).then_some(s)
 }
 
 fn unit(x: &[f32]) -> Vec<f32> {
@@ -311,6 +455,11 @@ impl Novelty {
     /// The feature statistics, when the model has them.
     pub fn stats(&self) -> Option<&FeatureStats> {
         self.stats.as_deref()
+    }
+
+    /// The feature statistics as a shared handle (the clusterer whitens with them too).
+    pub fn shared_stats(&self) -> Option<Arc<FeatureStats>> {
+        self.stats.clone()
     }
 
     /// Scores one frame: class and confidence from the logits, novelty by the detector's kind.
@@ -540,7 +689,10 @@ pub fn calibrate(
     }
     let (means, whiten) = moments.fit(&present, opts.ridge)?;
     let (bank, bank_labels) = bank_of(train, dim, opts.bank);
-    let stats = FeatureStats::assemble(dim, means, whiten, bank.clone(), opts.knn_k);
+    let mut stats = FeatureStats::assemble(dim, means, whiten, bank.clone(), opts.knn_k);
+    // Measured on validation, not on the frames the means came from, as the novel frames the
+    // clusterer will see were not fitted either.
+    stats.spread = measure_spread(&stats, val, dim, &present);
 
     // Thresholds on every validation ID frame, full statistics.
     let thresholds = thresholds_on(&stats, val, k, opts.target_id_recall)?;

@@ -18,7 +18,16 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+use std::sync::Arc;
+
 use crate::error::{Error, Result};
+use crate::novelty::FeatureStats;
+
+mod estimate;
+mod open_set;
+
+pub use estimate::{estimate_m, segment_means, EstimateConfig, MEstimate, WardTree};
+pub use open_set::{OpenConfig, OpenSetClusterer, OpenStats};
 
 /// The ID recall the threshold is calibrated for when nothing else is configured.
 pub const DEFAULT_TARGET_ID_RECALL: f64 = 0.95;
@@ -466,12 +475,82 @@ pub fn hungarian_accuracy(clusters: &[usize], truth: &[usize]) -> (f64, Vec<(usi
 // ---------------------------------------------------------------------------------------------
 // Streaming clustering
 
+/// How many pseudo-classes: found online (`auto`) or given.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ClusterM {
+    /// Found as the stream goes ([`OpenSetClusterer`]); needs a model with feature statistics.
+    #[default]
+    Auto,
+    /// Exactly this many ([`StreamingClusterer`]); 0 = the number of novel classes the model
+    /// was trained without.
+    Fixed(usize),
+}
+
+impl ClusterM {
+    /// The given count, `None` for `auto`.
+    pub fn fixed(self) -> Option<usize> {
+        match self {
+            ClusterM::Auto => None,
+            ClusterM::Fixed(m) => Some(m),
+        }
+    }
+}
+
+impl std::fmt::Display for ClusterM {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ClusterM::Auto => f.write_str("auto"),
+            ClusterM::Fixed(m) => write!(f, "{m}"),
+        }
+    }
+}
+
+impl Serialize for ClusterM {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            ClusterM::Auto => s.serialize_str("auto"),
+            ClusterM::Fixed(m) => s.serialize_u64(*m as u64),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for ClusterM {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = ClusterM;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("`auto` or a number of pseudo-classes")
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<ClusterM, E> {
+                Ok(ClusterM::Fixed(v as usize))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<ClusterM, E> {
+                usize::try_from(v)
+                    .map(ClusterM::Fixed)
+                    .map_err(|_| E::custom(format!("cluster.m must be >= 0, got {v}")))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> std::result::Result<ClusterM, E> {
+                match v.trim() {
+                    "auto" => Ok(ClusterM::Auto),
+                    other => other.parse().map(ClusterM::Fixed).map_err(|_| {
+                        E::custom(format!(
+                            "cluster.m: expected `auto` or a number, got `{other}`"
+                        ))
+                    }),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
 /// Settings of the pseudo-class clustering.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ClusterConfig {
-    /// Number of pseudo-classes M (the number of novel classes in the paper's protocol).
-    pub m: usize,
+    /// Number of pseudo-classes M: `auto` (found online) or a count (the paper's protocol).
+    pub m: ClusterM,
     /// Seed of every random choice (k-means++ seeding, reservoir replacement).
     pub seed: u64,
     /// Features kept for re-fitting as a uniform reservoir sample over the whole stream.
@@ -489,12 +568,14 @@ pub struct ClusterConfig {
     /// Cap on a centroid's sample count in the online update, so that the learning rate never
     /// drops below `1 / max_weight` and centroids keep following slow drift.
     pub max_weight: usize,
+    /// The automatic-M clusterer's settings (`m: auto`).
+    pub open: OpenConfig,
 }
 
 impl Default for ClusterConfig {
     fn default() -> Self {
         ClusterConfig {
-            m: 3,
+            m: ClusterM::Fixed(3),
             seed: 0,
             memory: 768,
             recent: 256,
@@ -502,6 +583,7 @@ impl Default for ClusterConfig {
             refit_every: 256,
             n_init: 3,
             max_weight: 1000,
+            open: OpenConfig::default(),
         }
     }
 }
@@ -548,9 +630,10 @@ impl StreamingClusterer {
     /// least `m` (a fit needs `m` points).
     pub fn new(cfg: &ClusterConfig, dim: usize) -> Self {
         let mut cfg = cfg.clone();
-        cfg.m = cfg.m.max(1);
-        cfg.memory = cfg.memory.max(cfg.m);
-        cfg.warmup = cfg.warmup.clamp(cfg.m, cfg.memory);
+        let m = cfg.m.fixed().unwrap_or(1).max(1);
+        cfg.m = ClusterM::Fixed(m);
+        cfg.memory = cfg.memory.max(m);
+        cfg.warmup = cfg.warmup.clamp(m, cfg.memory);
         cfg.refit_every = cfg.refit_every.max(1);
         cfg.max_weight = cfg.max_weight.max(1);
         let rng = StdRng::seed_from_u64(cfg.seed);
@@ -576,7 +659,7 @@ impl StreamingClusterer {
 
     /// Number of pseudo-classes.
     pub fn m(&self) -> usize {
-        self.cfg.m
+        self.cfg.m.fixed().unwrap_or(1)
     }
 
     /// Features assigned so far.
@@ -681,7 +764,7 @@ impl StreamingClusterer {
 
     fn refit(&mut self) {
         self.since_fit = 0;
-        let m = self.cfg.m;
+        let m = self.m();
         let dim = self.dim;
         // Recent features sit in both buffers until the reservoir fills up; counting them twice
         // only weights the present more, which is what the ring is for.
@@ -748,6 +831,124 @@ impl StreamingClusterer {
         );
         self.centroids = centroids;
         self.counts = counts;
+    }
+}
+
+/// The pipeline's pseudo-class clusterer: M given ([`StreamingClusterer`]) or found as the
+/// stream goes ([`OpenSetClusterer`], in the space whitened by the model's feature statistics).
+#[derive(Clone, Debug)]
+pub struct Clusterer {
+    cfg: ClusterConfig,
+    inner: Inner,
+}
+
+#[derive(Clone, Debug)]
+enum Inner {
+    Fixed(StreamingClusterer),
+    Auto(OpenSetClusterer, Arc<FeatureStats>),
+}
+
+impl Clusterer {
+    /// The clusterer `cfg` asks for, on `dim`-dimensional features. `m: auto` needs the
+    /// model's feature statistics (their whitening and the known classes' spread).
+    pub fn new(cfg: &ClusterConfig, dim: usize, stats: Option<Arc<FeatureStats>>) -> Result<Self> {
+        cfg.open.validate().map_err(Error::Config)?;
+        let inner = match (cfg.m, stats) {
+            (ClusterM::Fixed(_), _) => Inner::Fixed(StreamingClusterer::new(cfg, dim)),
+            (ClusterM::Auto, Some(st)) => {
+                if st.dim() != dim {
+                    return Err(Error::Config(format!(
+                        "feature statistics of dimension {} for {dim}-dimensional features",
+                        st.dim()
+                    )));
+                }
+                let open = OpenSetClusterer::new(
+                    &cfg.open,
+                    dim,
+                    st.whitened_means(),
+                    st.spread(),
+                    cfg.max_weight,
+                );
+                Inner::Auto(open, st)
+            }
+            (ClusterM::Auto, None) => {
+                return Err(Error::Config(
+                    "cluster.m: auto needs a model with feature statistics (`owas calibrate` \
+                     adds them); give cluster.m a number instead"
+                        .into(),
+                ))
+            }
+        };
+        Ok(Clusterer {
+            cfg: cfg.clone(),
+            inner,
+        })
+    }
+
+    /// The settings it runs with.
+    pub fn config(&self) -> &ClusterConfig {
+        &self.cfg
+    }
+
+    /// Whether M is found online.
+    pub fn is_auto(&self) -> bool {
+        matches!(self.inner, Inner::Auto(..))
+    }
+
+    /// Pseudo-class of one novel frame's feature, `None` while it joins no group (only with
+    /// `m: auto`). A feature of the wrong length or with non-finite values is cleaned as
+    /// [`StreamingClusterer::assign`] does.
+    pub fn assign(&mut self, feat: &[f32]) -> Option<usize> {
+        match &mut self.inner {
+            Inner::Fixed(c) => Some(c.assign(feat)),
+            Inner::Auto(c, st) => {
+                let mut x: Vec<f32> = feat
+                    .iter()
+                    .map(|v| if v.is_finite() { *v } else { 0.0 })
+                    .collect();
+                if x.len() != st.dim() {
+                    tracing::warn!(
+                        got = x.len(),
+                        want = st.dim(),
+                        "feature of the wrong length"
+                    );
+                    x.resize(st.dim(), 0.0);
+                }
+                c.assign(&st.whiten(&x))
+            }
+        }
+    }
+
+    /// Pseudo-classes open now (M for a fixed M).
+    pub fn open_classes(&self) -> usize {
+        match &self.inner {
+            Inner::Fixed(c) => c.m(),
+            Inner::Auto(c, _) => c.open(),
+        }
+    }
+
+    /// One more than the largest id it can have published.
+    pub fn id_bound(&self) -> usize {
+        match &self.inner {
+            Inner::Fixed(c) => c.m(),
+            Inner::Auto(c, _) => c.stats().opened,
+        }
+    }
+
+    /// The automatic clusterer's counters (`None` for a fixed M).
+    pub fn open_stats(&self) -> Option<&OpenStats> {
+        match &self.inner {
+            Inner::Fixed(_) => None,
+            Inner::Auto(c, _) => Some(c.stats()),
+        }
+    }
+
+    /// The automatic clusterer's joining radius in whitened units (`None` for a fixed M).
+    pub fn radius(&self) -> Option<f64> {
+        match &self.inner {
+            Inner::Fixed(_) => None,
+            Inner::Auto(c, _) => Some(c.radius()),
+        }
     }
 }
 

@@ -18,6 +18,7 @@ use crate::bag::{BagHealth, BagStatus};
 use crate::config::Protocol;
 use crate::error::{Error, Result};
 use crate::figure::{Figure, Lane, Plot, ScatterGroup, Swatch};
+use crate::layout::Layout;
 use crate::metrics::{self, EvalConfig, Report, SequenceRecords, TABLE_HEADER, UNKNOWN};
 use crate::openworld::{ClusterConfig, NoveltyDetector};
 use crate::replay::SequenceResult;
@@ -206,6 +207,7 @@ impl EvalReport {
 pub fn eval_config(rt: &Runtime) -> EvalConfig {
     EvalConfig {
         m: (!rt.classes.novel.is_empty()).then_some(rt.classes.novel.len()),
+        stats: rt.stats.clone(),
         ..EvalConfig::default()
     }
 }
@@ -292,16 +294,25 @@ pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
         let records: Vec<SequenceRecords> =
             with_truth.iter().map(|r| r.records(feat_dim)).collect();
         let report = metrics::evaluate(&records, &rt.classes, &eval)?;
-        // Confusion: truth classes that occur × model classes and pseudo-classes.
-        let m = rt.cluster.m;
+        // Confusion: truth classes that occur × model classes, pseudo-classes and, with
+        // `m: auto`, the novel frames of no pseudo-class.
+        let m = pseudo_columns(&with_truth);
+        let ungrouped = with_truth
+            .iter()
+            .any(|r| r.frames.iter().any(|f| f.novel && f.pseudo_class < 0));
         let k = rt.class_names.len();
         let mut cols = rt.class_names.clone();
         cols.extend((0..m).map(|j| format!("novel-{j}")));
-        let mut counts = vec![vec![0u64; k + m]; layout.num_classes()];
+        if ungrouped {
+            cols.push("novel".into());
+        }
+        let mut counts = vec![vec![0u64; cols.len()]; layout.num_classes()];
         for r in &with_truth {
             for f in r.frames.iter().filter(|f| f.truth >= 0) {
-                let col = if f.novel {
-                    k + (f.pseudo_class.max(0) as usize).min(m.saturating_sub(1))
+                let col = if f.novel && f.pseudo_class < 0 {
+                    k + m
+                } else if f.novel {
+                    k + (f.pseudo_class as usize).min(m.saturating_sub(1))
                 } else {
                     f.closed_set.min(k.saturating_sub(1))
                 };
@@ -517,6 +528,7 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
                 let _ = writeln!(s, "| {k} | {v} |");
             }
             s.push('\n');
+            m_section(&mut s, r, &report.model.layout);
         }
         None => {
             let _ = writeln!(
@@ -588,6 +600,77 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
         }
     }
     s
+}
+
+/// "How many novel classes": the estimates of M beside the true one, and the online account.
+fn m_section(s: &mut String, r: &Report, layout: &str) {
+    if r.m_oracle.is_none() && r.m_e2e.is_none() && r.m_online.is_none() {
+        return;
+    }
+    let layout = Layout::by_name(layout).ok();
+    let fps = layout.as_ref().map_or(15.0, |l| l.fps);
+    let name_of = |c: usize| {
+        layout
+            .as_ref()
+            .and_then(|l| l.class_names.get(c).cloned())
+            .unwrap_or_else(|| c.to_string())
+    };
+    let _ = writeln!(
+        s,
+        "## How many novel classes
+"
+    );
+    let _ = writeln!(
+        s,
+        "| estimate | true M | M̂ | confidence | ACC_OOD at true M | ACC_OOD at M̂ |\n| --- | --- | --- | --- | --- | --- |"
+    );
+    for (name, m, at_true) in [
+        ("oracle (novel truth)", &r.m_oracle, r.acc_ood),
+        ("end-to-end (flagged)", &r.m_e2e, r.acc_ood_e2e),
+    ] {
+        if let Some(m) = m {
+            let _ = writeln!(
+                s,
+                "| {name} | {} | {} | {} | {} | {} |",
+                m.m_true,
+                m.m_hat,
+                format!("{:.0} %", 100.0 * m.confidence),
+                fmt_opt(at_true),
+                fmt_opt(m.acc_ood_at_m_hat)
+            );
+        }
+    }
+    s.push('\n');
+    let _ = writeln!(
+        s,
+        "M̂: Ward clustering of whitened segment means, cut where the frames the model kept \
+         known come out as the classes it published; confidence = share of cut heights within \
+         a factor 2 that give the same M̂.\n"
+    );
+    if let Some(o) = &r.m_online {
+        let _ = writeln!(
+            s,
+            "Online pseudo-classes: {} published for {} novel classes; {} found their own, {} \
+             spurious ({} on known actions). Online ACC_OOD {}.\n",
+            o.published,
+            o.m_true,
+            o.found,
+            o.spurious,
+            o.on_known,
+            fmt_opt(r.acc_ood_online)
+        );
+        let _ = writeln!(
+            s,
+            "| novel class | time to its own pseudo-class |\n| --- | --- |"
+        );
+        for (c, t) in &o.frames_to_open {
+            let t = t.map_or("never".to_string(), |f| {
+                format!("{:.1} s ({f} frames)", f as f64 / fps.max(1e-9))
+            });
+            let _ = writeln!(s, "| {} | {t} |", name_of(*c));
+        }
+        s.push('\n');
+    }
 }
 
 /// The short stdout summary: frames, segments, rejects and the headline metrics.
@@ -820,6 +903,17 @@ pub fn write_features(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> 
 }
 
 /// A file-name-safe version of a sequence name.
+/// Pseudo-class ids in use: one more than the largest published.
+fn pseudo_columns(results: &[&SequenceResult]) -> usize {
+    results
+        .iter()
+        .flat_map(|r| r.frames.iter())
+        .filter(|f| f.novel && f.pseudo_class >= 0)
+        .map(|f| f.pseudo_class as usize + 1)
+        .max()
+        .unwrap_or(0)
+}
+
 fn file_stem(name: &str) -> String {
     let s: String = name
         .chars()
@@ -1024,10 +1118,14 @@ pub fn figures(
     let nc = layout.num_classes();
     let mut names = layout.class_names.clone();
     let mut colours: Vec<Swatch> = (0..nc).map(Swatch::Class).collect();
-    for j in 0..rt.cluster.m {
+    let m = pseudo_columns(&with_truth).max(1);
+    for j in 0..m {
         names.push(format!("novel-{j}"));
-        colours.push(Swatch::Grey((40 + (j * 160) / rt.cluster.m.max(1)) as u8));
+        colours.push(Swatch::Grey((40 + (j * 160) / m) as u8));
     }
+    // Novel frames of no pseudo-class (`m: auto`).
+    names.push("novel".into());
+    colours.push(Swatch::Grey(220));
     let mut used_stems = std::collections::BTreeSet::new();
     for r in &with_truth {
         let truth = Lane {
@@ -1044,11 +1142,10 @@ pub fn figures(
                 .frames
                 .iter()
                 .map(|f| {
-                    if f.novel {
-                        Some(
-                            nc + (f.pseudo_class.max(0) as usize)
-                                .min(rt.cluster.m.saturating_sub(1)),
-                        )
+                    if f.novel && f.pseudo_class < 0 {
+                        Some(nc + m)
+                    } else if f.novel {
+                        Some(nc + (f.pseudo_class as usize).min(m - 1))
                     } else {
                         rt.classes.known.get(f.closed_set).copied()
                     }

@@ -97,7 +97,7 @@ impl Runtime {
         let stats = stats.map(Arc::new);
         // Refuses a feature score for a model without statistics before anything runs.
         Novelty::new(detector.clone(), stats.clone())?;
-        let cluster = config.cluster_for(&classes);
+        let cluster = config.cluster_for(&classes, stats.is_some());
         let mut config = config.clone();
         let fast = match config.engine {
             Engine::Fast if FastEpgcn::covers(model.net.config()) => {

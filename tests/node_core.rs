@@ -7,7 +7,7 @@ mod common;
 use common::MeanX;
 use owas::layout::Layout;
 use owas::msg::{ActionSegmentation, FrameAction, Header, Object, Objects, Point, Skeleton, Time};
-use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
+use owas::openworld::{ClusterConfig, ClusterM, NoveltyDetector, ScoreKind};
 use owas::ros::core::{objects_input, skeleton_input};
 use owas::ros::queue::{Input, QueueStats};
 use owas::ros::std_msgs::{DiagnosticArray, Marker};
@@ -21,7 +21,7 @@ fn pipeline(layout: &Layout) -> Pipeline {
         ..Default::default()
     };
     let cluster = ClusterConfig {
-        m: 2,
+        m: ClusterM::Fixed(2),
         warmup: 4,
         ..Default::default()
     };

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use common::MeanX;
 use owas::layout::Layout;
 use owas::msg::{ActionSegmentation, FrameAction, Header, Object, Objects, Point, Skeleton, Time};
-use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
+use owas::openworld::{ClusterConfig, ClusterM, NoveltyDetector, ScoreKind};
 use owas::ros::std_msgs::DiagnosticArray;
 use owas::ros::{self, NodeConfig, NodeHandle, NodeReport, Overload, QosConfig, Reliability};
 use owas::stream::{Pipeline, PipelineConfig, SyncConfig};
@@ -44,7 +44,7 @@ fn pipeline_with_sync(layout: &Layout, hop: usize, delay: Duration, sync: SyncCo
             threshold: 0.4,
         },
         &ClusterConfig {
-            m: 2,
+            m: ClusterM::Fixed(2),
             warmup: 4,
             ..Default::default()
         },

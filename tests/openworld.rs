@@ -2,7 +2,7 @@
 //! the streaming clusterer.
 
 use owas::openworld::{
-    hungarian_accuracy, kmeans, score_frame, ClusterConfig, NoveltyDetector, ScoreKind,
+    hungarian_accuracy, kmeans, score_frame, ClusterConfig, ClusterM, NoveltyDetector, ScoreKind,
     StreamingClusterer, DEFAULT_TARGET_ID_RECALL,
 };
 use rand::rngs::StdRng;
@@ -228,7 +228,7 @@ fn streaming_ids_become_consistent_and_stay_stable() {
         .map(|c| (0..dim).map(|d| if d == c { 10.0 } else { 0.0 }).collect())
         .collect();
     let cfg = ClusterConfig {
-        m: 3,
+        m: ClusterM::Fixed(3),
         seed: 5,
         memory: 128,
         recent: 64,
@@ -271,7 +271,7 @@ fn streaming_ids_become_consistent_and_stay_stable() {
 #[test]
 fn streaming_tolerates_bad_features() {
     let cfg = ClusterConfig {
-        m: 2,
+        m: ClusterM::Fixed(2),
         warmup: 2,
         refit_every: 3,
         ..Default::default()
@@ -293,7 +293,7 @@ fn streaming_tolerates_bad_features() {
 #[test]
 fn streaming_memory_is_bounded_on_long_streams() {
     let cfg = ClusterConfig {
-        m: 3,
+        m: ClusterM::Fixed(3),
         memory: 50,
         recent: 20,
         warmup: 10,
@@ -315,7 +315,7 @@ fn streaming_is_deterministic_for_a_seed() {
     let centres: Vec<Vec<f32>> = vec![vec![0.0, 0.0], vec![6.0, 0.0], vec![0.0, 6.0]];
     let s = stream(&centres, &[(0, 40), (1, 40), (2, 40), (1, 20)], 4);
     let cfg = ClusterConfig {
-        m: 3,
+        m: ClusterM::Fixed(3),
         warmup: 8,
         refit_every: 16,
         ..Default::default()
@@ -337,8 +337,13 @@ fn detector_and_cluster_config_round_trip_through_serde() {
     assert_eq!(serde_json::from_str::<NoveltyDetector>(&json).unwrap(), d);
     // missing knobs take their defaults
     let c: ClusterConfig = serde_json::from_str(r#"{"m": 8}"#).unwrap();
-    assert_eq!(c.m, 8);
+    assert_eq!(c.m, ClusterM::Fixed(8));
     assert_eq!(c.memory, ClusterConfig::default().memory);
+    let c: ClusterConfig = serde_json::from_str(r#"{"m": "auto"}"#).unwrap();
+    assert_eq!(c.m, ClusterM::Auto);
+    let back: ClusterConfig = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+    assert_eq!(back, c);
+    assert!(serde_json::from_str::<ClusterConfig>(r#"{"m": -2}"#).is_err());
 }
 
 #[test]
@@ -348,7 +353,7 @@ fn streaming_gives_a_late_class_its_own_id() {
         .map(|c| (0..dim).map(|d| if d == c { 10.0 } else { 0.0 }).collect())
         .collect();
     let cfg = ClusterConfig {
-        m: 3,
+        m: ClusterM::Fixed(3),
         memory: 64,
         recent: 32,
         warmup: 16,

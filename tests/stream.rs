@@ -406,7 +406,7 @@ fn sync_config_is_validated_and_defaults_from_yaml_like_json() {
 // Pipeline
 
 use owas::msg::FrameAction;
-use owas::openworld::{ClusterConfig, NoveltyDetector, ScoreKind};
+use owas::openworld::{ClusterConfig, ClusterM, NoveltyDetector, ScoreKind};
 use owas::stream::{
     segments_of, take_inputs, DecidedFrame, Frame, Fusion, Pipeline, PipelineConfig,
     SegmentBuilder, SmoothingConfig, StartPolicy, StreamInput, WindowModel, WindowOutput,
@@ -469,7 +469,7 @@ fn detector() -> NoveltyDetector {
 
 fn cluster() -> ClusterConfig {
     ClusterConfig {
-        m: 2,
+        m: ClusterM::Fixed(2),
         warmup: 2,
         refit_every: 4,
         memory: 16,

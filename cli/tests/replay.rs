@@ -283,9 +283,12 @@ fn replay_end_to_end() {
         let prediction: i64 = rec[col("prediction")].parse().unwrap();
         let closed: usize = rec[col("closed_set")].parse().unwrap();
         // The published label id is a known class for known frames (the closed-set class
-        // unless smoothing held an earlier one), C_known + pseudo for novel ones.
+        // unless smoothing held an earlier one), C_known + pseudo for novel ones, and −1 for
+        // a novel frame of no pseudo-class (cluster.m: auto).
         let k = layout.known_classes().len() as i64;
-        if novel {
+        if novel && pseudo < 0 {
+            assert_eq!((prediction, pseudo), (-1, -1));
+        } else if novel {
             assert_eq!(prediction, k + pseudo);
         } else {
             assert!((0..k).contains(&prediction), "label id {prediction}");

@@ -136,6 +136,39 @@ fn novel_classes_only_in_test_and_split_by_subject() {
 }
 
 #[test]
+fn novel_in_train_puts_every_class_in_training_and_keeps_the_test_split() {
+    let l = Layout::bimacs();
+    let base = cfg("bimacs");
+    let mut c = base.clone();
+    c.novel_in_train = true;
+    let default_takes = synth::generate(&base).unwrap();
+    let takes = synth::generate(&c).unwrap();
+    let mut train: BTreeSet<i32> = BTreeSet::new();
+    for t in takes.iter().filter(|t| t.split == Some(Split::Train)) {
+        train.extend(label_ids(t));
+    }
+    for &n in &l.novel_classes {
+        assert!(train.contains(&(n as i32)), "novel class {n} not in train");
+    }
+    // The test split is the default benchmark's, take for take.
+    let test = |ts: &[Take]| -> Vec<Take> {
+        ts.iter()
+            .filter(|t| t.split == Some(Split::Test))
+            .cloned()
+            .collect()
+    };
+    let (a, b) = (test(&default_takes), test(&takes));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.skeletons, y.skeletons, "{:?}", x.name);
+        assert_eq!(label_ids(x), label_ids(y), "{:?}", x.name);
+    }
+    // The default config does not record the switch, so older manifests read the same.
+    assert!(!base.to_json().contains("novel_in_train"));
+    assert!(c.to_json().contains("\"novel_in_train\":true"));
+}
+
+#[test]
 fn validation_holds_out_one_take_per_task() {
     let mut c = cfg("bimacs");
     c.takes_per_task = 2;

@@ -79,6 +79,16 @@ pub struct SynthConfig {
     pub both_hands: bool,
     /// H2O only: scale of the head-mounted camera's motion (0 = static camera).
     pub camera_motion: f64,
+    /// Every subject, not only the test subject, runs the novel variants and the test-only
+    /// tasks, so the novel classes occur in training and validation too and a training
+    /// config's `data.novel_classes` decides which classes are held out (studies with fewer
+    /// held-out classes than the layout's). Off, the default, gives the paper's protocol.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub novel_in_train: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 impl Default for SynthConfig {
@@ -135,6 +145,7 @@ fn unreachable_default() -> SynthConfig {
         gap_s: [0.3, 1.5],
         both_hands: true,
         camera_motion: 0.0,
+        novel_in_train: false,
     }
 }
 
@@ -301,7 +312,7 @@ pub fn plan(cfg: &SynthConfig) -> Result<Vec<TakeSpec>> {
         let is_test = subject == cfg.test_subject;
         for (ti, &task) in tasks.iter().enumerate() {
             let info = task_info(&cfg.layout, task);
-            if !is_test && info.test_only {
+            if !is_test && info.test_only && !cfg.novel_in_train {
                 continue;
             }
             // One validation recording per task, rotating over the training subjects.
@@ -324,7 +335,7 @@ pub fn plan(cfg: &SynthConfig) -> Result<Vec<TakeSpec>> {
                         take,
                         hand,
                         split,
-                        novel_variant: is_test && info.has_novel_variant,
+                        novel_variant: (is_test || cfg.novel_in_train) && info.has_novel_variant,
                     });
                 }
             }

@@ -255,6 +255,15 @@ impl NodeCore {
             "stamp_resets",
             self.session.stats().stamp_resets.to_string(),
         );
+        let cl = self.session.pipeline().clusterer();
+        kv("cluster_m", cl.config().m.to_string());
+        kv("pseudo_classes_open", cl.open_classes().to_string());
+        if let Some(o) = cl.open_stats() {
+            kv("pseudo_classes_opened", o.opened.to_string());
+            kv("pseudo_classes_merged", o.merged.to_string());
+            kv("pseudo_classes_closed", o.closed.to_string());
+            kv("novel_frames_ungrouped", o.ungrouped.to_string());
+        }
         let ms = |r: &Recent, p: f64| r.percentile(p).map_or("n/a".into(), |v| format!("{v:.2}"));
         kv("inference_ms_p50", ms(&self.infer_ms, 50.0));
         kv("inference_ms_p99", ms(&self.infer_ms, 99.0));

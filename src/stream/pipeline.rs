@@ -34,9 +34,10 @@
 //! A decision reads the frame's columns of logits and features with [`Novelty::score`] under
 //! the detector's score kind (logit scores, or feature scores against the model's feature
 //! statistics); known frames get the model class (label id = index among the known classes),
-//! novel frames get a pseudo-class from the [`StreamingClusterer`] fed with their feature
-//! column, in frame order (label id = number of known classes + pseudo-class, name
-//! `novel-<j>`). Everything is a function of the input messages and the seeds, so the same
+//! novel frames get a pseudo-class from the [`Clusterer`] fed with their feature column, in
+//! frame order (label id = number of known classes + pseudo-class, name `novel-<j>`; with
+//! `cluster.m: auto` a novel frame that belongs to no pseudo-class yet has label id and
+//! pseudo-class −1 and the name `novel`). Everything is a function of the input messages and the seeds, so the same
 //! messages in the same order give the same decisions however they are batched.
 
 use std::collections::VecDeque;
@@ -47,7 +48,7 @@ use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::msg::{ActionSegmentation, FrameAction, Header, Objects, Skeleton};
 use crate::novelty::Novelty;
-use crate::openworld::{ClusterConfig, NoveltyDetector, StreamingClusterer};
+use crate::openworld::{ClusterConfig, Clusterer, NoveltyDetector};
 
 use super::sync::{Frame, FrameAssembler, RejectCounts, StreamInput, SyncConfig};
 
@@ -319,7 +320,7 @@ pub struct Pipeline {
     model: Box<dyn WindowModel + Send>,
     class_names: Vec<String>,
     novelty: Novelty,
-    clusterer: StreamingClusterer,
+    clusterer: Clusterer,
     num_nodes: usize,
     window: VecDeque<Frame>,
     /// Fused outputs of the undecided frames, oldest (= `next_decide`) first.
@@ -381,7 +382,7 @@ impl Pipeline {
         }
         Ok(Pipeline {
             assembler: FrameAssembler::new(layout, &cfg.sync)?,
-            clusterer: StreamingClusterer::new(cluster, model.feat_dim()),
+            clusterer: Clusterer::new(cluster, model.feat_dim(), novelty.shared_stats())?,
             num_nodes: layout.num_nodes(),
             // Grown on demand beyond that: the offline window is far longer than most streams.
             window: VecDeque::with_capacity(cfg.window.min(1024)),
@@ -529,7 +530,7 @@ impl Pipeline {
     }
 
     /// The online clusterer of novel-frame features (for reports).
-    pub fn clusterer(&self) -> &StreamingClusterer {
+    pub fn clusterer(&self) -> &Clusterer {
         &self.clusterer
     }
 
@@ -656,15 +657,16 @@ impl Pipeline {
                 ahead,
             );
             let action = if novel {
+                // With `m: auto` a novel frame may belong to no pseudo-class yet.
                 let j = self.clusterer.assign(&feat);
                 FrameAction {
                     stamp,
-                    label_id: (k + j) as i32,
-                    label_name: format!("novel-{j}"),
+                    label_id: j.map_or(-1, |j| (k + j) as i32),
+                    label_name: j.map_or_else(|| "novel".to_string(), |j| format!("novel-{j}")),
                     novel: true,
                     novelty_score: s.novelty,
                     known_confidence: s.known_confidence,
-                    pseudo_class: j as i32,
+                    pseudo_class: j.map_or(-1, |j| j as i32),
                 }
             } else {
                 FrameAction {

@@ -119,6 +119,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
         None => println!("feature stats: none (max_softmax, max_logit and energy only)"),
     }
+    // What `cluster.m: auto` will work with: the known classes' spread in whitened units.
+    let stats = checkpoint::load(&args.path, &Device::Cpu)?.stats;
+    match &stats {
+        Some(st) => println!(
+            "pseudo-classes: cluster.m auto supported; known-class spread {:.3} whitened units ({})",
+            st.spread(),
+            if st.spread_measured() {
+                "90th percentile measured on validation"
+            } else {
+                "assumed Gaussian: calibrated before the spread was stored; `owas calibrate` measures it"
+            }
+        ),
+        None => println!(
+            "pseudo-classes: cluster.m auto needs feature statistics; without them M is the novel classes' number"
+        ),
+    }
     if let Some(sel) = &meta.score_selection {
         println!(
             "score choice:  {} on validation, {} held-out classes: {}",
