@@ -68,3 +68,71 @@ fn readme_replay_command_runs_on_the_sample_bags() {
     assert!(report.to_string().contains("acc_close"));
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// The shipped model with `cluster.m: auto` on test sequences that hold only known actions,
+/// from a benchmark seed no setting was tuned on: its false alarms open no pseudo-class.
+#[test]
+fn no_pseudo_class_opens_on_sequences_of_known_actions_only() {
+    use owas::data::synth::{self, SynthConfig};
+    use owas::data::Split;
+    let root = common::root();
+    let dir = std::env::temp_dir().join(format!("owas_known_only_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
+    cfg.seed = 11;
+    cfg.takes_per_task = 1;
+    // The tasks whose test-subject version has no novel step.
+    cfg.tasks = [
+        "cooking",
+        "cooking_with_bowls",
+        "cereals",
+        "hammering",
+        "sawing",
+    ]
+    .map(String::from)
+    .to_vec();
+    let takes = synth::plan(&cfg)
+        .unwrap()
+        .into_iter()
+        .filter(|s| s.split == Split::Test)
+        .map(|s| synth::generate_take(&cfg, &s).unwrap());
+    let bags: Vec<std::path::PathBuf> = common::write_split_bags(&dir, takes)
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect();
+    assert_eq!(bags.len(), 10);
+    let rc: owas::config::RuntimeConfig =
+        owas::config::load(Some(&root.join("config/bimacs.yaml")), &[]).unwrap();
+    assert_eq!(rc.cluster.m, owas::openworld::ClusterM::Auto);
+    let rt = owas::runtime::Runtime::load(&rc, Some(&root.join(MODEL))).unwrap();
+    let opts = owas::replay::ReplayOptions {
+        out_dir: None,
+        keep_features: false,
+        keep_logits: false,
+        progress: None,
+        rosbag2: false,
+    };
+    let results = owas::replay::replay_bags(&rt, &bags, &opts).unwrap();
+    let frames: Vec<&owas::replay::FrameRow> = results.iter().flat_map(|r| &r.frames).collect();
+    assert!(frames
+        .iter()
+        .all(|f| f.truth < 0 || !rt.classes.novel.contains(&(f.truth as usize))));
+    let flagged = frames.iter().filter(|f| f.novel).count();
+    // The test has teeth only if there are false alarms to group.
+    assert!(
+        flagged > 100,
+        "{flagged} frames flagged of {}",
+        frames.len()
+    );
+    let opened: std::collections::BTreeSet<i32> = frames
+        .iter()
+        .filter(|f| f.novel && f.pseudo_class >= 0)
+        .map(|f| f.pseudo_class)
+        .collect();
+    assert!(
+        opened.is_empty(),
+        "pseudo-classes {opened:?} opened on {flagged} false alarms of {} frames",
+        frames.len()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
