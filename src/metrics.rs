@@ -577,9 +577,8 @@ fn segments_of(
     let mut data = Vec::new();
     let mut runs = Vec::new();
     let mut run = 0u64;
-    let mut last: Option<i64> = None;
     for s in seqs {
-        last = None;
+        let mut last: Option<i64> = None;
         run += 1;
         for f in &s.frames {
             if f.truth == IGNORE || !keep(f) || f.feat.len() != dim {
@@ -595,7 +594,6 @@ fn segments_of(
             runs.push(run);
         }
     }
-    let _ = last;
     segment_means(&data, dim, &runs, chunk)
 }
 

@@ -209,6 +209,9 @@ fn bad_input_is_counted_and_the_node_goes_on() {
     assert_eq!(diag_value(&d, "input.skeleton_stamp_backwards"), "1");
     assert_eq!(diag_value(&d, "frames_decided"), "27");
     assert_ne!(diag_value(&d, "inference_ms_p50"), "n/a");
+    // The pseudo-classes in use: M given here, so all M are open.
+    assert_eq!(diag_value(&d, "cluster_m"), "2");
+    assert_eq!(diag_value(&d, "pseudo_classes_open"), "2");
 }
 
 #[test]
