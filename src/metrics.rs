@@ -791,13 +791,23 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
     present.dedup();
     let m = cfg.m.unwrap_or(present.len()).max(1);
 
+    // The features the ACC_OOD variants cluster, gathered once: the frames whose truth is
+    // novel (oracle) and the flagged ones (end-to-end).
+    let flagged_frames: Vec<&FrameRecord> = labelled().filter(|f| f.novel).collect();
+    let (oracle_feats, flagged_feats) = if novel_frames > 0 {
+        (
+            gather_features(labelled().filter(|f| classes.is_novel(f.truth)))?,
+            gather_features(flagged_frames.iter().copied())?,
+        )
+    } else {
+        (None, None)
+    };
+
     let mut acc_ood = None;
     let mut acc_ood_mapping = Vec::new();
     if novel_frames >= m {
-        if let Some((data, dim)) =
-            gather_features(labelled().filter(|f| classes.is_novel(f.truth)))?
-        {
-            let (a, map) = kmeans_accuracy(&data, dim, &novel_truth, m, cfg.seed, cfg.n_init)?;
+        if let Some((data, dim)) = &oracle_feats {
+            let (a, map) = kmeans_accuracy(data, *dim, &novel_truth, m, cfg.seed, cfg.n_init)?;
             acc_ood = Some(a);
             acc_ood_mapping = map;
         }
@@ -809,20 +819,34 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         );
     }
 
-    // End-to-end: cluster every flagged frame, score the flagged novel ones.
-    let e2e_hits = |data: &[f32], dim: usize, flagged: &[&FrameRecord], k: usize| -> Result<f64> {
-        let km = kmeans(data, dim, k, cfg.seed, cfg.n_init)?;
-        let (cl, tr): (Vec<usize>, Vec<usize>) = flagged
+    // End-to-end: cluster every flagged frame, score the flagged novel ones (percent of the
+    // novel frames).
+    let e2e_acc = |k: usize| -> Result<Option<f64>> {
+        let Some((data, dim)) = &flagged_feats else {
+            return Ok(None);
+        };
+        let km = kmeans(data, *dim, k, cfg.seed, cfg.n_init)?;
+        let (cl, tr): (Vec<usize>, Vec<usize>) = flagged_frames
             .iter()
             .zip(&km.labels)
             .filter(|(f, _)| classes.is_novel(f.truth))
             .map(|(f, &c)| (c, f.truth as usize))
             .unzip();
-        Ok(hungarian_accuracy(&cl, &tr).0 * cl.len() as f64)
+        let hits = hungarian_accuracy(&cl, &tr).0 * cl.len() as f64;
+        Ok(Some(100.0 * hits / novel_frames as f64))
     };
+    let mut acc_ood_e2e = None;
+    if novel_frames > 0 {
+        if flagged_frames.is_empty() {
+            acc_ood_e2e = Some(0.0);
+        } else {
+            acc_ood_e2e = e2e_acc(m.min(flagged_frames.len()))?;
+        }
+    }
 
     // M estimated, when the features and the statistics are there. The threshold comes from
-    // the frames the model kept known, by the class it published (no truth needed).
+    // the frames the model kept known, by the class it published (no truth needed). At
+    // M̂ = M the ACC_OOD is the one above (K-means with the same seed).
     let (mut m_oracle, mut m_e2e) = (None, None);
     if let (Some(e), Some(st), true) = (&cfg.estimate, &cfg.stats, novel_frames > 0) {
         let published = |f: &FrameRecord| f.label.unwrap_or(f.pred) as i64;
@@ -844,9 +868,10 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         let dim = st.dim();
         match estimate_m(&oracle, &known, k_known, dim, e) {
             Ok(est) => {
-                let acc = match gather_features(labelled().filter(|f| classes.is_novel(f.truth)))? {
+                let acc = match &oracle_feats {
+                    _ if est.m == m => acc_ood,
                     Some((data, d)) if novel_frames >= est.m => Some(
-                        kmeans_accuracy(&data, d, &novel_truth, est.m, cfg.seed, cfg.n_init)?.0,
+                        kmeans_accuracy(data, *d, &novel_truth, est.m, cfg.seed, cfg.n_init)?.0,
                     ),
                     _ => None,
                 };
@@ -856,12 +881,12 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         }
         match estimate_m(&flagged_segs, &known, k_known, dim, e) {
             Ok(est) => {
-                let flagged_frames: Vec<&FrameRecord> = labelled().filter(|f| f.novel).collect();
-                let acc = match gather_features(flagged_frames.iter().copied())? {
-                    Some((data, d)) if flagged_frames.len() >= est.m => Some(
-                        100.0 * e2e_hits(&data, d, &flagged_frames, est.m)? / novel_frames as f64,
-                    ),
-                    _ => None,
+                let acc = if est.m == m.min(flagged_frames.len()) {
+                    acc_ood_e2e
+                } else if flagged_frames.len() >= est.m {
+                    e2e_acc(est.m)?
+                } else {
+                    None
                 };
                 m_e2e = Some(MReport::new(est, present.len(), acc));
             }
@@ -869,38 +894,20 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         }
     }
 
-    let mut acc_ood_e2e = None;
-    if novel_frames > 0 {
-        let flagged_frames: Vec<&FrameRecord> = labelled().filter(|f| f.novel).collect();
-        if let Some((data, dim)) = gather_features(flagged_frames.iter().copied())? {
-            let hits = if flagged_frames.is_empty() {
-                0.0
-            } else {
-                e2e_hits(&data, dim, &flagged_frames, m.min(flagged_frames.len()))?
-            };
-            acc_ood_e2e = Some(100.0 * hits / novel_frames as f64);
-        } else if flagged_frames.is_empty() {
-            acc_ood_e2e = Some(0.0);
-        }
-    }
-
     // Online pseudo-classes, when the run had a clusterer (some flagged frame carries one).
     // With `m: auto` a flagged frame may belong to no pseudo-class yet: it counts as a miss.
+    let has_pseudo = flagged_frames.iter().any(|f| f.pseudo.is_some());
     let mut acc_ood_online = None;
-    if novel_frames > 0 && labelled().any(|f| f.novel && f.pseudo.is_some()) {
-        let (cl, tr): (Vec<usize>, Vec<usize>) = labelled()
-            .filter(|f| f.novel && classes.is_novel(f.truth))
+    if novel_frames > 0 && has_pseudo {
+        let (cl, tr): (Vec<usize>, Vec<usize>) = flagged_frames
+            .iter()
+            .filter(|f| classes.is_novel(f.truth))
             .filter_map(|f| f.pseudo.map(|p| (p, f.truth as usize)))
             .unzip();
         let hits = hungarian_accuracy(&cl, &tr).0 * cl.len() as f64;
         acc_ood_online = Some(100.0 * hits / novel_frames as f64);
     }
-
-    let m_online = if labelled().any(|f| f.novel && f.pseudo.is_some()) {
-        Some(online_m(labelled(), classes, &present))
-    } else {
-        None
-    };
+    let m_online = has_pseudo.then(|| online_m(labelled(), classes, &present));
 
     let h = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| h_score(a, b));
     Ok(Report {

@@ -683,7 +683,7 @@ impl StreamingClusterer {
     /// cleaned (non-finite → 0) rather than rejected, because the node must publish a decision
     /// for every frame; such input is logged.
     pub fn assign(&mut self, feat: &[f32]) -> usize {
-        let x = self.clean(feat);
+        let x = clean_feature(feat, self.dim);
         self.seen += 1;
         self.remember(&x);
         if !self.fitted {
@@ -707,25 +707,6 @@ impl StreamingClusterer {
             self.refit();
         }
         j
-    }
-
-    fn clean(&self, feat: &[f32]) -> Vec<f32> {
-        let mut x: Vec<f32> = feat.iter().take(self.dim).copied().collect();
-        if feat.len() != self.dim {
-            tracing::warn!(
-                got = feat.len(),
-                want = self.dim,
-                "feature of the wrong length"
-            );
-        }
-        x.resize(self.dim, 0.0);
-        if x.iter().any(|v| !v.is_finite()) {
-            tracing::warn!("non-finite feature value replaced by 0");
-            x.iter_mut()
-                .filter(|v| !v.is_finite())
-                .for_each(|v| *v = 0.0);
-        }
-        x
     }
 
     fn remember(&mut self, x: &[f32]) {
@@ -834,6 +815,24 @@ impl StreamingClusterer {
     }
 }
 
+/// `feat` truncated or zero-padded to `dim` values, non-finite ones replaced by 0: the node
+/// must publish a decision for every frame, so bad features are cleaned (and logged), not
+/// rejected.
+fn clean_feature(feat: &[f32], dim: usize) -> Vec<f32> {
+    let mut x: Vec<f32> = feat.iter().take(dim).copied().collect();
+    if feat.len() != dim {
+        tracing::warn!(got = feat.len(), want = dim, "feature of the wrong length");
+    }
+    x.resize(dim, 0.0);
+    if x.iter().any(|v| !v.is_finite()) {
+        tracing::warn!("non-finite feature value replaced by 0");
+        x.iter_mut()
+            .filter(|v| !v.is_finite())
+            .for_each(|v| *v = 0.0);
+    }
+    x
+}
+
 /// The pipeline's pseudo-class clusterer: M given ([`StreamingClusterer`]) or found as the
 /// stream goes ([`OpenSetClusterer`], in the space whitened by the model's feature statistics).
 #[derive(Clone, Debug)]
@@ -901,21 +900,7 @@ impl Clusterer {
     pub fn assign(&mut self, feat: &[f32]) -> Option<usize> {
         match &mut self.inner {
             Inner::Fixed(c) => Some(c.assign(feat)),
-            Inner::Auto(c, st) => {
-                let mut x: Vec<f32> = feat
-                    .iter()
-                    .map(|v| if v.is_finite() { *v } else { 0.0 })
-                    .collect();
-                if x.len() != st.dim() {
-                    tracing::warn!(
-                        got = x.len(),
-                        want = st.dim(),
-                        "feature of the wrong length"
-                    );
-                    x.resize(st.dim(), 0.0);
-                }
-                c.assign(&st.whiten(&x))
-            }
+            Inner::Auto(c, st) => c.assign(&st.whiten(&clean_feature(feat, st.dim()))),
         }
     }
 
