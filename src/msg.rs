@@ -81,15 +81,16 @@ pub struct Objects {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct FrameAction {
     pub stamp: Time,
-    /// Known class id, or the pseudo-class id (>= number of known classes) for novel frames.
+    /// Known class id; for a novel frame, the number of known classes + `pseudo_class`, or −1
+    /// while it belongs to no pseudo-class yet (`cluster.m: auto`).
     pub label_id: i32,
     pub label_name: String,
     pub novel: bool,
-    /// Higher means more likely novel (1 − max softmax probability by default).
+    /// Higher means more likely novel, under the model's novelty score.
     pub novelty_score: f32,
     /// Max softmax probability over the known classes.
     pub known_confidence: f32,
-    /// Pseudo-class id for novel frames, −1 otherwise.
+    /// Pseudo-class id for a novel frame in a pseudo-class, −1 otherwise.
     pub pseudo_class: i32,
 }
 

@@ -3,9 +3,10 @@
 # [screw, drink], on the synthetic benchmark made with every class in training:
 #   owas synth --layout bimacs --seed 101 --set novel_in_train=true --out data/holdout_b101
 #   owas train --config config/holdout/bimacs_m2.yaml
-# Seed 101 is a benchmark seed that no setting of the clusterer was tuned on. 4 epochs
-# instead of 20 (lr decay 0.7), so that the four models train in about an hour on 2 cores
-# (the one-class setting, trained first, had 6 epochs at lr decay 0.8).
+# Seed 101 is a benchmark seed that no setting of the clusterer was tuned on. 8 epochs
+# instead of 20 (lr decay 0.85 instead of 0.95: the rate ends at 0.032 instead of 0.038),
+# so that the four models train in about two hours on 2 cores (the one-class setting, trained
+# first, had 10 epochs; the rate schedule is the same).
 
 # Graph layout: bimacs (26 nodes) or h2o (50 nodes).
 layout: bimacs
@@ -72,9 +73,9 @@ optim:
   nesterov: true
   weight_decay: 0.001
   # Learning rate multiplier per epoch.
-  lr_decay: 0.7
+  lr_decay: 0.85
   batch_size: 16
-  epochs: 4
+  epochs: 8
 
 augment:
   # Rotation about the vertical axis (degrees), scale range and shift (mm for bimacs).
