@@ -278,58 +278,14 @@ impl FeatureStats {
 }
 
 /// The `q` quantile of a χ distribution with `d` degrees of freedom (the norm of a standard
-/// Gaussian vector), by the Wilson–Hilferty cube-root approximation of χ².
+/// Gaussian vector): the square root of the χ² quantile (statrs).
 pub fn chi_quantile(d: usize, q: f64) -> f64 {
-    let d = d.max(1) as f64;
-    let z = std_normal_quantile(q.clamp(1e-9, 1.0 - 1e-9));
-    let a = 2.0 / (9.0 * d);
-    (d * (1.0 - a + z * a.sqrt()).powi(3)).max(0.0).sqrt()
-}
-
-/// Standard normal quantile (Acklam's rational approximation, relative error below 1.2e-9).
-fn std_normal_quantile(p: f64) -> f64 {
-    const A: [f64; 6] = [
-        -3.969683028665376e1,
-        2.209460984245205e2,
-        -2.759285104469687e2,
-        1.383577518672690e2,
-        -3.066479806614716e1,
-        2.506628277459239,
-    ];
-    const B: [f64; 5] = [
-        -5.447609879822406e1,
-        1.615858368580409e2,
-        -1.556989798598866e2,
-        6.680131188771972e1,
-        -1.328068155288572e1,
-    ];
-    const C: [f64; 6] = [
-        -7.784894002430293e-3,
-        -3.223964580411365e-1,
-        -2.400758277161838,
-        -2.549732539343734,
-        4.374664141464968,
-        2.938163982698783,
-    ];
-    const D: [f64; 4] = [
-        7.784695709041462e-3,
-        3.224671290700398e-1,
-        2.445134137142996,
-        3.754408661907416,
-    ];
-    let lo = 0.02425;
-    if p < lo {
-        let q = (-2.0 * p.ln()).sqrt();
-        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
-            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
-    } else if p <= 1.0 - lo {
-        let q = p - 0.5;
-        let r = q * q;
-        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
-            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
-    } else {
-        -std_normal_quantile(1.0 - p)
-    }
+    use statrs::distribution::{ChiSquared, ContinuousCDF};
+    let q = q.clamp(1e-12, 1.0 - 1e-12);
+    // d ≥ 1 is a valid number of degrees of freedom, so the constructor cannot fail.
+    ChiSquared::new(d.max(1) as f64)
+        .map(|c| c.inverse_cdf(q).max(0.0).sqrt())
+        .unwrap_or(0.0)
 }
 
 /// The measured spread: the [`SPREAD_QUANTILE`] quantile of the frames' whitened distance
@@ -890,6 +846,20 @@ mod tests {
         let back = FeatureStats::from_tensors(&t, s.knn_k()).unwrap();
         assert_eq!(&back, s);
         assert!(s.mahalanobis(&[1.0]).is_nan());
+    }
+
+    #[test]
+    fn chi_quantile_matches_closed_forms() {
+        // χ with 1 degree of freedom is |z|: its 0.95 quantile is z at 0.975.
+        assert!((chi_quantile(1, 0.95) - 1.959_963_984_540_054).abs() < 1e-9);
+        // χ² with 2 degrees of freedom is exponential with mean 2.
+        for q in [0.5, 0.9, 0.99] {
+            let want = (-2.0 * (1.0f64 - q).ln()).sqrt();
+            assert!((chi_quantile(2, q) - want).abs() < 1e-9, "q = {q}");
+        }
+        // Large d: the norm concentrates near √d.
+        let c = chi_quantile(256, 0.5);
+        assert!((c - 256f64.sqrt()).abs() < 0.1, "{c}");
     }
 
     #[test]
