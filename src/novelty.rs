@@ -149,15 +149,17 @@ impl FeatureStats {
             return f32::NAN;
         }
         let z = self.whitened(feat);
-        self.wmeans
-            .chunks_exact(self.dim)
-            .map(|m| {
-                z.iter()
-                    .zip(m)
-                    .map(|(&a, &b)| (a - b as f64).powi(2))
-                    .sum::<f64>()
-            })
+        (0..self.wmeans.len() / self.dim)
+            .map(|j| self.whitened_distance2(&z, j))
             .fold(f64::INFINITY, f64::min) as f32
+    }
+
+    /// Squared distance of a whitened feature `z` to the whitened mean of class `j`.
+    fn whitened_distance2(&self, z: &[f64], j: usize) -> f64 {
+        z.iter()
+            .zip(&self.wmeans[j * self.dim..(j + 1) * self.dim])
+            .map(|(&a, &b)| (a - b as f64).powi(2))
+            .sum()
     }
 
     /// Euclidean distance of the unit-norm feature to its k-th nearest bank feature; NaN for
@@ -297,7 +299,6 @@ fn measure_spread(
     dim: usize,
     present: &[usize],
 ) -> Option<f32> {
-    let wm = stats.whitened_means();
     let mut d: Vec<f64> = frames
         .labels
         .iter()
@@ -305,11 +306,7 @@ fn measure_spread(
         .filter_map(|(i, &y)| Some((i, present.iter().position(|&c| c == y)?)))
         .map(|(i, y)| {
             let z = stats.whitened(&frames.feats[i * dim..(i + 1) * dim]);
-            z.iter()
-                .zip(&wm[y * dim..(y + 1) * dim])
-                .map(|(a, &b)| (a - b as f64).powi(2))
-                .sum::<f64>()
-                .sqrt()
+            stats.whitened_distance2(&z, y).sqrt()
         })
         .collect();
     if d.is_empty() {
