@@ -10,6 +10,9 @@ Reads one JSON request per line on stdin, answers one JSON line on stdout:
     {"cmd": "train", "runs": 3, "warmup": 1}
         -> {"times_ms": [...]}            EPGCN, N=16, T=120, V=26, mixup + CE + TC, SGD step
     {"cmd": "sgemm", "n": 2048, "runs": 5} -> {"gflops_best": x, "gflops_median": y}
+    {"cmd": "replay", "decoder": "teu"|"pgcn", "V": 26, "K": 11, "widths": [8, 16, 32],
+     "teu_width": 16, "jpu_width": 8, "windows": n, "batch": b, "T": 120}
+        -> {"seconds": s}                 eval + no_grad over n windows in batches of b
     {"cmd": "quit"}
 The first line written is {"ready": true, "torch": version, "threads": n}.
 """
@@ -85,6 +88,23 @@ def sgemm(req):
     return {"gflops_best": fl / min(ts), "gflops_median": fl / statistics.median(ts)}
 
 
+def replay(req):
+    model = Model(num_class=req["K"], num_point=req["V"], decoder=req["decoder"],
+                  teu_width=req["teu_width"], widths=tuple(req["widths"]),
+                  jpu_width=req["jpu_width"]).eval()
+    n, b, t = req["windows"], max(1, req["batch"]), req.get("T", T)
+    xb = torch.randn(b, 3, t, req["V"])
+    with torch.no_grad():
+        model(xb[:1])  # first-call allocations out of the timing
+        t0 = time.perf_counter()
+        left = n
+        while left > 0:
+            k = min(b, left)
+            model(xb[:k])
+            left -= k
+        return {"seconds": time.perf_counter() - t0}
+
+
 def main():
     print(json.dumps({"ready": True, "torch": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
     for line in sys.stdin:
@@ -96,7 +116,7 @@ def main():
         if cmd == "quit":
             break
         try:
-            out = {"forward": forward, "train": train, "sgemm": sgemm}[cmd](req)
+            out = {"forward": forward, "train": train, "sgemm": sgemm, "replay": replay}[cmd](req)
         except Exception as e:  # reported to the caller, which prints it
             out = {"error": f"{type(e).__name__}: {e}"}
         print(json.dumps(out), flush=True)

@@ -432,3 +432,73 @@ fn table_trains_evaluates_and_writes_table_one() {
     assert!(stdout.contains("stgcn_tpp: using"), "{stdout}");
     assert!(!stdout.contains("training"), "{stdout}");
 }
+
+#[test]
+fn bench_replay_runs_each_corpus_multiple_in_its_own_eval() {
+    let dir = tempdir("bench_replay");
+    let (root, bags) = data(&dir);
+    let model = tiny_model(&dir);
+    let cfg = config(&dir);
+    let json = dir.join("bench.json");
+    let o = owas(&[
+        "bench".as_ref(),
+        "replay".as_ref(),
+        "--model".as_ref(),
+        model.as_os_str(),
+        "--data".as_ref(),
+        root.as_os_str(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+        "--scales".as_ref(),
+        "1".as_ref(),
+        "3".as_ref(),
+        "--json".as_ref(),
+        json.as_os_str(),
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(stdout.contains("| ×3 |"), "{stdout}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let runs = j["owas"]["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    let test_bags = bags.iter().filter(|(s, _)| *s == Split::Test).count() as u64;
+    assert_eq!(runs[0]["bags"].as_u64(), Some(test_bags));
+    assert_eq!(runs[1]["bags"].as_u64(), Some(3 * test_bags));
+    let f1 = runs[0]["frames"].as_u64().unwrap();
+    assert!(f1 > 0);
+    // The copies are the same takes again: three times the frames and the windows.
+    assert_eq!(runs[1]["frames"].as_u64(), Some(3 * f1));
+    assert_eq!(
+        runs[1]["windows"].as_u64(),
+        Some(3 * runs[0]["windows"].as_u64().unwrap())
+    );
+    // hop 16 in this config: at least one window per 16 frames.
+    assert!(runs[0]["windows"].as_u64().unwrap() * 16 >= f1);
+    for r in runs {
+        assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0, "{r}");
+        assert!(r["wall_s"].as_f64().unwrap() > 0.0);
+    }
+    assert!(j["pytorch"].as_array().unwrap().is_empty());
+}
+
+#[test]
+fn bench_replay_refuses_a_zero_multiple() {
+    let dir = tempdir("bench_replay_zero");
+    let (root, _) = data(&dir);
+    let o = owas(&[
+        "bench".as_ref(),
+        "replay".as_ref(),
+        "--data".as_ref(),
+        root.as_os_str(),
+        "--scales".as_ref(),
+        "0".as_ref(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--scales"), "{err}");
+}

@@ -9,6 +9,7 @@
 //! [`node`] times the ROS 2 node end to end over DDS.
 
 pub mod node;
+pub mod replay;
 pub mod soak;
 
 use std::time::Instant;

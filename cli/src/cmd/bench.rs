@@ -67,6 +67,91 @@ pub enum What {
     /// injected, reported per block: only inside a loopback-only network namespace, so not
     /// part of --all.
     Soak(SoakArgs),
+    /// Offline throughput and peak memory: `owas eval` over the corpus and over copies of it,
+    /// one process each; with --with-pytorch, the reference model over the same windows.
+    Replay(ReplayArgs),
+}
+
+/// Arguments of `owas bench replay`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReplayArgs {
+    /// Runtime config given to `owas eval`.
+    #[arg(long, default_value = "config/bimacs.yaml")]
+    pub config: PathBuf,
+    /// Model file [default: the config's].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Folder of bags; its test split is evaluated, as by `owas eval`.
+    #[arg(long, default_value = "bags/bimacs")]
+    pub data: PathBuf,
+    /// Corpus multiples, each run in its own process.
+    #[arg(long, num_args = 1.., default_values_t = [1usize, 10])]
+    pub scales: Vec<usize>,
+    /// Batch sizes of the PyTorch reference's inference.
+    #[arg(long, num_args = 1.., default_values_t = [1usize, 16])]
+    pub torch_batches: Vec<usize>,
+    /// Also write the Markdown report here.
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+}
+
+/// Runs `owas bench replay`: prints the Markdown report, and the figures as JSON with `--json`.
+fn replay_bench(ra: &ReplayArgs, args: &Args) -> anyhow::Result<()> {
+    let opts = crate::bench::replay::ReplayOptions {
+        config: ra.config.clone(),
+        model: ra.model.clone(),
+        data: ra.data.clone(),
+        scales: ra.scales.clone(),
+    };
+    println!("machine: {}; load average {}", cpu_name(), loadavg());
+    let r = crate::bench::replay::run(&opts)?;
+    let mut torch_rows = Vec::new();
+    if args.with_pytorch {
+        let model_path = match &ra.model {
+            Some(m) => m.clone(),
+            None => {
+                let rc: owas::config::RuntimeConfig = owas::config::load(Some(&ra.config), &[])?;
+                rc.model
+                    .context("the runtime config names no model: pass --model")?
+            }
+        };
+        let meta = owas::checkpoint::read_meta(&model_path)?;
+        let m = &meta.model;
+        let v = owas::layout::Layout::by_name(&m.layout)?.num_nodes();
+        let windows = r.runs.first().map_or(0, |x| x.windows);
+        let mut t = Torch::start(
+            &find_python(args)?,
+            &find_reference(args)?,
+            args.torch_passive,
+        )?;
+        for &b in &ra.torch_batches {
+            let reply = t.ask(json!({
+                "cmd": "replay", "decoder": dec_key(m.decoder), "V": v, "K": m.classes.len(),
+                "widths": m.encoder_widths, "teu_width": m.teu_width, "jpu_width": m.jpu_width,
+                "windows": windows, "batch": b, "T": r.window,
+            }))?;
+            let secs = reply["seconds"]
+                .as_f64()
+                .context("PyTorch replied without seconds")?;
+            torch_rows.push((b, secs, windows));
+        }
+    }
+    let md = crate::bench::replay::markdown(&r, &torch_rows);
+    println!("{md}");
+    if let Some(p) = &ra.markdown {
+        owas::fsutil::write_atomic(p, &md)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(p) = &args.json {
+        let torch: Vec<Value> = torch_rows
+            .iter()
+            .map(|(b, s, w)| json!({"batch": b, "seconds": s, "windows": w}))
+            .collect();
+        let j = json!({"owas": r, "pytorch": torch});
+        owas::fsutil::write_atomic(p, serde_json::to_string_pretty(&j)?)?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
 }
 
 /// Arguments of `owas bench soak`.
@@ -664,6 +749,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let (false, Some(What::Soak(sa))) = (args.all, &args.what) {
         return soak_bench(sa, &args);
     }
+    if let (false, Some(What::Replay(ra))) = (args.all, &args.what) {
+        return replay_bench(ra, &args);
+    }
     // Both candle and the fast path size their GEMM parallelism from this.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
@@ -759,7 +847,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         Some(What::Train(ta)) => train_bench(ta, &mut torch, &mut report)?,
         Some(What::Sgemm) => {}
-        Some(What::Node(_) | What::Soak(_)) => unreachable!("run before the machine benchmarks"),
+        Some(What::Node(_) | What::Soak(_) | What::Replay(_)) => {
+            unreachable!("run before the machine benchmarks")
+        }
     }
     let (gb2, _) = sgemm_gflops(2048, args.threads, 3);
     println!();
