@@ -45,6 +45,22 @@ fn tiny_model(dir: &Path) -> PathBuf {
     common::tiny_model(&dir.join("tiny_bimacs.safetensors"), "bimacs", Some(1e-6))
 }
 
+/// The arguments that point a command at the tiny model, the data and the config.
+fn model_data_config<'a>(
+    model: &'a Path,
+    root: &'a Path,
+    cfg: &'a Path,
+) -> [&'a std::ffi::OsStr; 6] {
+    [
+        "--model".as_ref(),
+        model.as_os_str(),
+        "--data".as_ref(),
+        root.as_os_str(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+    ]
+}
+
 #[test]
 fn eval_runs_the_protocol_on_the_test_split() {
     let dir = tempdir("protocol");
@@ -52,17 +68,10 @@ fn eval_runs_the_protocol_on_the_test_split() {
     let model = tiny_model(&dir);
     let cfg = config(&dir);
     let out = dir.join("eval");
-    let o = owas(&[
-        "eval".as_ref(),
-        "--model".as_ref(),
-        model.as_os_str(),
-        "--data".as_ref(),
-        root.as_os_str(),
-        "--config".as_ref(),
-        cfg.as_os_str(),
-        "--out".as_ref(),
-        out.as_os_str(),
-    ]);
+    let mut args = vec!["eval".as_ref()];
+    args.extend(model_data_config(&model, &root, &cfg));
+    args.extend(["--out".as_ref(), out.as_os_str()]);
+    let o = owas(&args);
     let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
@@ -440,21 +449,16 @@ fn bench_replay_runs_each_corpus_multiple_in_its_own_eval() {
     let model = tiny_model(&dir);
     let cfg = config(&dir);
     let json = dir.join("bench.json");
-    let o = owas(&[
-        "bench".as_ref(),
-        "replay".as_ref(),
-        "--model".as_ref(),
-        model.as_os_str(),
-        "--data".as_ref(),
-        root.as_os_str(),
-        "--config".as_ref(),
-        cfg.as_os_str(),
+    let mut args = vec!["bench".as_ref(), "replay".as_ref()];
+    args.extend(model_data_config(&model, &root, &cfg));
+    args.extend([
         "--scales".as_ref(),
         "1".as_ref(),
         "3".as_ref(),
         "--json".as_ref(),
         json.as_os_str(),
     ]);
+    let o = owas(&args);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(
         o.status.success(),
