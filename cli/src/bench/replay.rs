@@ -53,8 +53,9 @@ pub struct ReplayRun {
 pub struct ReplayReport {
     /// Model evaluated.
     pub model: String,
-    /// Window length and hop of the pipeline.
+    /// Window length of the pipeline, frames.
     pub window: u64,
+    /// Frames between the pipeline's inferences.
     pub hop: u64,
     /// One row per scale.
     pub runs: Vec<ReplayRun>,
