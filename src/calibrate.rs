@@ -22,6 +22,8 @@ pub fn labelled_frames(rt: &Runtime, bags: &[PathBuf]) -> Result<Frames> {
         out_dir: None,
         keep_features: true,
         keep_logits: true,
+        // Calibration measures the statistics over every validation frame.
+        feature_frames: None,
         progress: None,
         rosbag2: false,
     };

@@ -458,6 +458,10 @@ impl Default for EvalConfig {
 pub struct Report {
     /// Sequences evaluated.
     pub sequences: usize,
+    /// Sequences whose features the ACC_OOD variants and the estimate of M cover: all of them,
+    /// or the sample the feature budget kept (their novel frames are the denominators then).
+    #[serde(default)]
+    pub feature_sequences: usize,
     /// Labelled frames (truth ≠ −1).
     pub frames: usize,
     /// Labelled frames of a known class.
@@ -567,7 +571,7 @@ impl MReport {
 /// Whitened segment means of the records of `seqs` that `keep` selects, runs split where
 /// `run_key` changes (or a sequence ends, or an unselected frame intervenes).
 fn segments_of(
-    seqs: &[SequenceRecords],
+    seqs: &[&SequenceRecords],
     stats: &FeatureStats,
     chunk: usize,
     keep: impl Fn(&FrameRecord) -> bool,
@@ -725,6 +729,23 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
             .flat_map(|s| s.frames.iter())
             .filter(|f| f.truth != IGNORE)
     };
+    // The features may be kept for a sample of whole sequences only (a feature budget): the
+    // metrics that cluster features then run on that sample, and count its novel frames.
+    // Without any features every sequence stays in, and the clustering metrics find their
+    // features missing.
+    let with_feat = |s: &&SequenceRecords| s.frames.iter().any(|f| !f.feat.is_empty());
+    let fseqs: Vec<&SequenceRecords> = if seqs.iter().any(|s| with_feat(&s)) {
+        seqs.iter().filter(with_feat).collect()
+    } else {
+        seqs.iter().collect()
+    };
+    let flabelled = || {
+        fseqs
+            .iter()
+            .flat_map(|s| s.frames.iter())
+            .filter(|f| f.truth != IGNORE)
+    };
+    let fnovel_frames = flabelled().filter(|f| classes.is_novel(f.truth)).count();
 
     // Open-set label sequences (all frames; `strip` drops the unlabelled ones).
     let mut open_truth = Vec::with_capacity(seqs.len());
@@ -782,22 +803,26 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         None
     };
 
-    let novel_truth: Vec<usize> = labelled()
+    let mut present: Vec<usize> = labelled()
         .filter(|f| classes.is_novel(f.truth))
         .map(|f| f.truth as usize)
         .collect();
-    let mut present = novel_truth.clone();
     present.sort_unstable();
     present.dedup();
     let m = cfg.m.unwrap_or(present.len()).max(1);
+    let novel_truth: Vec<usize> = flabelled()
+        .filter(|f| classes.is_novel(f.truth))
+        .map(|f| f.truth as usize)
+        .collect();
 
     // The features the ACC_OOD variants cluster, gathered once: the frames whose truth is
     // novel (oracle) and the flagged ones (end-to-end).
     let flagged_frames: Vec<&FrameRecord> = labelled().filter(|f| f.novel).collect();
-    let (oracle_feats, flagged_feats) = if novel_frames > 0 {
+    let fflagged: Vec<&FrameRecord> = flabelled().filter(|f| f.novel).collect();
+    let (oracle_feats, flagged_feats) = if fnovel_frames > 0 {
         (
-            gather_features(labelled().filter(|f| classes.is_novel(f.truth)))?,
-            gather_features(flagged_frames.iter().copied())?,
+            gather_features(flabelled().filter(|f| classes.is_novel(f.truth)))?,
+            gather_features(fflagged.iter().copied())?,
         )
     } else {
         (None, None)
@@ -805,15 +830,15 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
 
     let mut acc_ood = None;
     let mut acc_ood_mapping = Vec::new();
-    if novel_frames >= m {
+    if fnovel_frames >= m {
         if let Some((data, dim)) = &oracle_feats {
             let (a, map) = kmeans_accuracy(data, *dim, &novel_truth, m, cfg.seed, cfg.n_init)?;
             acc_ood = Some(a);
             acc_ood_mapping = map;
         }
-    } else if novel_frames > 0 {
+    } else if fnovel_frames > 0 {
         tracing::warn!(
-            novel_frames,
+            novel_frames = fnovel_frames,
             m,
             "fewer novel frames than clusters: no ACC_OOD"
         );
@@ -826,21 +851,21 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
             return Ok(None);
         };
         let km = kmeans(data, *dim, k, cfg.seed, cfg.n_init)?;
-        let (cl, tr): (Vec<usize>, Vec<usize>) = flagged_frames
+        let (cl, tr): (Vec<usize>, Vec<usize>) = fflagged
             .iter()
             .zip(&km.labels)
             .filter(|(f, _)| classes.is_novel(f.truth))
             .map(|(f, &c)| (c, f.truth as usize))
             .unzip();
         let hits = hungarian_accuracy(&cl, &tr).0 * cl.len() as f64;
-        Ok(Some(100.0 * hits / novel_frames as f64))
+        Ok(Some(100.0 * hits / fnovel_frames as f64))
     };
     let mut acc_ood_e2e = None;
-    if novel_frames > 0 {
-        if flagged_frames.is_empty() {
+    if fnovel_frames > 0 {
+        if fflagged.is_empty() {
             acc_ood_e2e = Some(0.0);
         } else {
-            acc_ood_e2e = e2e_acc(m.min(flagged_frames.len()))?;
+            acc_ood_e2e = e2e_acc(m.min(fflagged.len()))?;
         }
     }
 
@@ -848,29 +873,29 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
     // the frames the model kept known, by the class it published (no truth needed). At
     // M̂ = M the ACC_OOD is the one above (K-means with the same seed).
     let (mut m_oracle, mut m_e2e) = (None, None);
-    if let (Some(e), Some(st), true) = (&cfg.estimate, &cfg.stats, novel_frames > 0) {
+    if let (Some(e), Some(st), true) = (&cfg.estimate, &cfg.stats, fnovel_frames > 0) {
         let published = |f: &FrameRecord| f.label.unwrap_or(f.pred) as i64;
-        let known = segments_of(seqs, st, e.chunk, |f| !f.novel, published);
+        let known = segments_of(&fseqs, st, e.chunk, |f| !f.novel, published);
         let k_known = {
-            let mut p: Vec<i64> = labelled().filter(|f| !f.novel).map(published).collect();
+            let mut p: Vec<i64> = flabelled().filter(|f| !f.novel).map(published).collect();
             p.sort_unstable();
             p.dedup();
             p.len()
         };
         let oracle = segments_of(
-            seqs,
+            &fseqs,
             st,
             e.chunk,
             |f| classes.is_novel(f.truth),
             |f| f.truth,
         );
-        let flagged_segs = segments_of(seqs, st, e.chunk, |f| f.novel, |_| 0);
+        let flagged_segs = segments_of(&fseqs, st, e.chunk, |f| f.novel, |_| 0);
         let dim = st.dim();
         match estimate_m(&oracle, &known, k_known, dim, e) {
             Ok(est) => {
                 let acc = match &oracle_feats {
                     _ if est.m == m => acc_ood,
-                    Some((data, d)) if novel_frames >= est.m => Some(
+                    Some((data, d)) if fnovel_frames >= est.m => Some(
                         kmeans_accuracy(data, *d, &novel_truth, est.m, cfg.seed, cfg.n_init)?.0,
                     ),
                     _ => None,
@@ -881,9 +906,9 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
         }
         match estimate_m(&flagged_segs, &known, k_known, dim, e) {
             Ok(est) => {
-                let acc = if est.m == m.min(flagged_frames.len()) {
+                let acc = if est.m == m.min(fflagged.len()) {
                     acc_ood_e2e
-                } else if flagged_frames.len() >= est.m {
+                } else if fflagged.len() >= est.m {
                     e2e_acc(est.m)?
                 } else {
                     None
@@ -912,6 +937,7 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
     let h = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| h_score(a, b));
     Ok(Report {
         sequences: seqs.len(),
+        feature_sequences: seqs.iter().filter(with_feat).count(),
         frames,
         known_frames,
         novel_frames,

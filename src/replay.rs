@@ -46,6 +46,10 @@ use crate::stream::{
 };
 use crate::take::Split;
 
+/// Labelled frames whose features `owas eval` keeps by default (about two hours of 30 fps
+/// frames); beyond it the clustering metrics run on a sample of whole sequences.
+pub const DEFAULT_FEATURE_FRAMES: usize = 200_000;
+
 /// Messages held back to restore log-time order when a bag's file order differs from it.
 pub const REORDER_WINDOW: usize = 4096;
 
@@ -74,6 +78,11 @@ pub struct ReplayOptions {
     pub keep_features: bool,
     /// Keep each labelled frame's logits (for calibration).
     pub keep_logits: bool,
+    /// With `keep_features`: keep them for at most this many labelled frames, over a sample of
+    /// whole sequences (see [`FeatureSample`]); the other sequences' features are dropped as
+    /// soon as their bag is done, so memory for features stays bounded whatever the corpus.
+    /// `None` keeps every sequence's.
+    pub feature_frames: Option<usize>,
     /// Where to report the bags replayed; `None` reports nothing.
     pub progress: Option<Arc<dyn Progress>>,
     /// Write each output bag as a rosbag2 directory (`NAME/NAME_0.mcap` and
@@ -512,6 +521,10 @@ pub fn replay_bags(
     bar.start(bags.len() as u64, "bags", "replay");
     let mut out = Vec::with_capacity(bags.len());
     let mut frames = 0usize;
+    let mut sample = opts
+        .feature_frames
+        .filter(|_| opts.keep_features)
+        .map(FeatureSample::new);
     for bag in bags {
         bar.message(&format!(
             "{frames} frames, {}",
@@ -523,10 +536,102 @@ pub fn replay_bags(
         frames += r.frames.len();
         tracing::debug!(bag = %bag.display(), frames = r.frames.len(), segments = r.segments, "replayed");
         out.push(r);
+        if let Some(s) = sample.as_mut() {
+            s.offer(&mut out);
+        }
         bar.inc(1);
     }
     bar.finish();
+    if let Some(s) = sample.filter(|s| s.dropped > 0) {
+        tracing::info!(
+            kept = s.kept.len(),
+            dropped = s.dropped,
+            frames = s.total,
+            budget = s.budget,
+            "features kept for a sample of the sequences (feature budget)"
+        );
+    }
     Ok(out)
+}
+
+/// A sample of whole sequences whose features are kept, within a budget of labelled frames.
+///
+/// Each sequence gets a pseudo-random key from its name and bag path; the sample is the
+/// sequences of smallest key whose frames fit the budget. That set does not depend on the
+/// order the bags come in, is the same on every run, and is uniform over sequences. Whole
+/// sequences, not frames, are sampled because the estimate of M works on runs of frames.
+#[derive(Debug)]
+pub struct FeatureSample {
+    budget: usize,
+    /// (key, index into the results, labelled frames) of the kept sequences.
+    kept: Vec<(u64, usize, usize)>,
+    /// Smallest key dropped so far: a sequence of larger key can never be kept again.
+    min_dropped: Option<u64>,
+    total: usize,
+    dropped: usize,
+}
+
+impl FeatureSample {
+    /// An empty sample with room for `budget` labelled frames' features.
+    pub fn new(budget: usize) -> Self {
+        FeatureSample {
+            budget,
+            kept: Vec::new(),
+            min_dropped: None,
+            total: 0,
+            dropped: 0,
+        }
+    }
+
+    /// Offers the last sequence of `results` to the sample; the features of whatever falls
+    /// out of it (that one, or earlier ones of larger key) are freed.
+    pub fn offer(&mut self, results: &mut [SequenceResult]) {
+        let Some(idx) = results.len().checked_sub(1) else {
+            return;
+        };
+        let r = &results[idx];
+        if r.features.is_empty() {
+            return;
+        }
+        let n = r.frames.iter().filter(|f| f.truth >= 0).count();
+        let key = sample_key(&r.name, &r.bag);
+        if self.min_dropped.is_some_and(|d| key >= d) {
+            self.drop_features(results, idx, key);
+            return;
+        }
+        self.kept.push((key, idx, n));
+        self.total += n;
+        while self.total > self.budget {
+            let Some(pos) = (0..self.kept.len()).max_by_key(|&i| self.kept[i].0) else {
+                break;
+            };
+            let (k, i, n) = self.kept.swap_remove(pos);
+            self.total -= n;
+            self.drop_features(results, i, k);
+        }
+    }
+
+    fn drop_features(&mut self, results: &mut [SequenceResult], idx: usize, key: u64) {
+        results[idx].features = Vec::new();
+        self.dropped += 1;
+        self.min_dropped = Some(self.min_dropped.map_or(key, |d| d.min(key)));
+    }
+
+    /// Labelled frames whose features are kept.
+    pub fn frames(&self) -> usize {
+        self.total
+    }
+}
+
+/// FNV-1a over the name and the path: stable across runs, platforms and Rust versions,
+/// unlike `std`'s hasher.
+fn sample_key(name: &str, bag: &Path) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in name.bytes().chain([0]).chain(bag.to_string_lossy().bytes()) {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
 }
 
 /// The test-split bags among `bags` (by the `split` key of their `owas` metadata); all of them
@@ -563,4 +668,90 @@ pub fn test_bags(bags: &[PathBuf]) -> Result<Vec<PathBuf>> {
         return Ok(bags.to_vec());
     }
     Ok(test)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A replayed sequence of `n` labelled frames with (one-channel) features.
+    fn seq(name: &str, n: usize) -> SequenceResult {
+        let mut r =
+            SequenceResult::empty(name.into(), Path::new("/bags").join(name).as_path(), None);
+        r.frames = (0..n)
+            .map(|i| FrameRow {
+                frame: i as u64,
+                stamp_ns: i as i64,
+                truth: 0,
+                label_id: 0,
+                closed_set: 0,
+                novel: false,
+                score: 0.0,
+                known_confidence: 1.0,
+                pseudo_class: -1,
+            })
+            .collect();
+        r.features = vec![1.0; n];
+        r
+    }
+
+    fn kept(budget: usize, order: &[(&str, usize)]) -> (Vec<String>, usize) {
+        let mut s = FeatureSample::new(budget);
+        let mut out = Vec::new();
+        for &(name, n) in order {
+            out.push(seq(name, n));
+            s.offer(&mut out);
+        }
+        let mut names: Vec<String> = out
+            .iter()
+            .filter(|r| !r.features.is_empty())
+            .map(|r| r.name.clone())
+            .collect();
+        names.sort();
+        let frames: usize = out.iter().map(|r| r.features.len()).sum();
+        assert_eq!(frames, s.frames());
+        (names, frames)
+    }
+
+    #[test]
+    fn the_feature_sample_fits_the_budget_whatever_the_order_of_the_bags() {
+        let seqs = [
+            ("a", 30),
+            ("b", 50),
+            ("c", 20),
+            ("d", 40),
+            ("e", 10),
+            ("f", 25),
+            ("g", 35),
+        ];
+        let (names, frames) = kept(80, &seqs);
+        assert!(frames <= 80 && !names.is_empty(), "{names:?} {frames}");
+        let mut rev = seqs;
+        rev.reverse();
+        assert_eq!(kept(80, &rev), (names.clone(), frames));
+        let mut mixed = seqs;
+        mixed.swap(0, 5);
+        mixed.swap(2, 6);
+        assert_eq!(kept(80, &mixed), (names.clone(), frames));
+        // The sample is the longest run of smallest keys that fits.
+        let mut by_key: Vec<(u64, &str, usize)> = seqs
+            .iter()
+            .map(|&(n, k)| (sample_key(n, &Path::new("/bags").join(n)), n, k))
+            .collect();
+        by_key.sort();
+        let mut want = Vec::new();
+        let mut total = 0;
+        for (_, n, k) in by_key {
+            if total + k > 80 {
+                break;
+            }
+            total += k;
+            want.push(n.to_string());
+        }
+        want.sort();
+        assert_eq!(names, want);
+        // A budget above the corpus keeps everything; one below every sequence keeps nothing.
+        assert_eq!(kept(1000, &seqs).0.len(), seqs.len());
+        assert_eq!(kept(5, &seqs), (Vec::new(), 0));
+    }
 }

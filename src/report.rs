@@ -528,6 +528,15 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
                 let _ = writeln!(s, "| {k} | {v} |");
             }
             s.push('\n');
+            if r.feature_sequences < r.sequences {
+                let _ = writeln!(
+                    s,
+                    "The ACC_OOD variants, their h-scores and the estimate of M cover the {} of \
+                     {} sequences whose features the feature budget kept (a sample of whole \
+                     sequences; `owas eval --feature-frames`).\n",
+                    r.feature_sequences, r.sequences
+                );
+            }
             m_section(&mut s, r, &report.model.layout);
         }
         None => {

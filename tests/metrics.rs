@@ -249,6 +249,71 @@ fn evaluate_a_hand_worked_protocol() {
 }
 
 #[test]
+fn with_features_for_a_sample_of_sequences_the_clustering_metrics_cover_that_sample() {
+    let classes = ClassSets {
+        known: vec![0, 2],
+        novel: vec![1, 3],
+    };
+    let (a, b) = (vec![0.0, 0.0], vec![10.0, 0.0]);
+    // Sequence one: the two novel classes in two blobs, all flagged.
+    let one = SequenceRecords {
+        name: "one".into(),
+        frames: vec![
+            rec(0, 0, 0.1, false, a.clone(), None),
+            rec(1, 0, 0.9, true, a.clone(), Some(0)),
+            rec(1, 0, 0.8, true, a.clone(), Some(0)),
+            rec(3, 1, 0.6, true, b.clone(), Some(1)),
+        ],
+    };
+    // Sequence two: novel frames that would land in the wrong blobs, one missed.
+    let mut two = SequenceRecords {
+        name: "two".into(),
+        frames: vec![
+            rec(2, 1, 0.2, false, a.clone(), None),
+            rec(1, 0, 0.7, true, b.clone(), Some(1)),
+            rec(3, 1, 0.3, false, a.clone(), None),
+        ],
+    };
+    let cfg = EvalConfig::default();
+    let full = evaluate(&[one.clone(), two.clone()], &classes, &cfg).unwrap();
+    assert_eq!(full.feature_sequences, 2);
+    // The budget dropped sequence two's features.
+    for f in &mut two.frames {
+        f.feat.clear();
+    }
+    let sampled = evaluate(&[one.clone(), two.clone()], &classes, &cfg).unwrap();
+    let alone = evaluate(std::slice::from_ref(&one), &classes, &cfg).unwrap();
+    assert_eq!((sampled.sequences, sampled.feature_sequences), (2, 1));
+    // Clustering metrics: those of sequence one alone (its novel frames the denominator).
+    close(sampled.acc_ood.unwrap(), alone.acc_ood.unwrap(), "acc_ood");
+    close(sampled.acc_ood.unwrap(), 100.0, "acc_ood");
+    close(
+        sampled.acc_ood_e2e.unwrap(),
+        alone.acc_ood_e2e.unwrap(),
+        "e2e",
+    );
+    assert!(
+        full.acc_ood.unwrap() < 100.0,
+        "the dropped sequence mattered: {full:?}"
+    );
+    // Everything else: all frames, as with every feature kept.
+    assert_eq!(sampled.frames, full.frames);
+    assert_eq!(sampled.novel_frames, full.novel_frames);
+    assert_eq!(sampled.auroc, full.auroc);
+    assert_eq!(sampled.acc_open, full.acc_open);
+    assert_eq!(sampled.acc_ood_online, full.acc_ood_online);
+    assert_eq!(sampled.clusters, full.clusters);
+    // Without any features nothing is sampled: the metrics read features as missing.
+    let mut none = one.clone();
+    for f in &mut none.frames {
+        f.feat.clear();
+    }
+    let r = evaluate(&[none, two], &classes, &cfg).unwrap();
+    assert_eq!(r.feature_sequences, 0);
+    assert!(r.acc_ood.is_none() && r.acc_ood_e2e.is_none());
+}
+
+#[test]
 fn evaluate_without_novel_frames_leaves_ood_metrics_undefined() {
     let classes = ClassSets {
         known: vec![0, 1],

@@ -139,6 +139,38 @@ fn eval_runs_the_protocol_on_the_test_split() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let all = report::read_json(&dir.join("all/report.json")).unwrap();
     assert_eq!(all.sequences.len(), bags.len());
+
+    // A feature budget of the larger take's frames keeps one take's features of the two:
+    // the clustering metrics cover it, the others every frame.
+    assert_eq!(m.feature_sequences, 2);
+    let budget = rep
+        .sequences
+        .iter()
+        .map(|s| s.labelled_frames)
+        .max()
+        .unwrap();
+    let bout = dir.join("budget");
+    let mut args = vec!["eval".as_ref()];
+    args.extend(model_data_config(&model, &root, &cfg));
+    let n = budget.to_string();
+    args.extend([
+        "--out".as_ref(),
+        bout.as_os_str(),
+        "--no-plots".as_ref(),
+        "--feature-frames".as_ref(),
+        n.as_ref(),
+    ]);
+    let o = owas(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let b = report::read_json(&bout.join("report.json")).unwrap();
+    let bm = b.metrics.expect("metrics");
+    assert_eq!((bm.sequences, bm.feature_sequences), (2, 1));
+    assert_eq!(
+        (bm.frames, bm.auroc, bm.acc_open, bm.f1_50),
+        (m.frames, m.auroc, m.acc_open, m.f1_50)
+    );
+    let md = std::fs::read_to_string(bout.join("report.md")).unwrap();
+    assert!(md.contains("cover the 1 of 2 sequences"), "{md}");
 }
 
 #[test]

@@ -109,6 +109,7 @@ fn no_pseudo_class_opens_on_sequences_of_known_actions_only() {
         out_dir: None,
         keep_features: false,
         keep_logits: false,
+        feature_frames: None,
         progress: None,
         rosbag2: false,
     };

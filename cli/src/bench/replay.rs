@@ -26,6 +26,8 @@ pub struct ReplayOptions {
     pub data: PathBuf,
     /// Corpus multiples to run, e.g. 1 and 10.
     pub scales: Vec<usize>,
+    /// `owas eval --feature-frames` of every run (`None`: its default).
+    pub feature_frames: Option<usize>,
 }
 
 /// One `owas eval` run.
@@ -46,6 +48,10 @@ pub struct ReplayRun {
     pub frames_per_s: f64,
     /// Peak resident set of the process, MB.
     pub peak_rss_mb: f64,
+    /// Labelled sequences evaluated.
+    pub sequences: u64,
+    /// Of those, the sequences whose features the feature budget kept.
+    pub feature_sequences: u64,
 }
 
 /// Everything `owas bench replay` measured.
@@ -98,6 +104,9 @@ pub fn run(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
         if let Some(m) = &opts.model {
             cmd.arg("--model").arg(m);
         }
+        if let Some(n) = opts.feature_frames {
+            cmd.arg("--feature-frames").arg(n.to_string());
+        }
         let t0 = Instant::now();
         let child = cmd
             .spawn()
@@ -134,6 +143,8 @@ pub fn run(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
             wall_s,
             frames_per_s: frames as f64 / wall_s.max(1e-9),
             peak_rss_mb: maxrss_kb as f64 / 1024.0,
+            sequences: rep["metrics"]["sequences"].as_u64().unwrap_or(0),
+            feature_sequences: rep["metrics"]["feature_sequences"].as_u64().unwrap_or(0),
         });
     }
     let rss_kb_per_frame = match (runs.first(), runs.last()) {
@@ -195,14 +206,22 @@ pub fn markdown(r: &ReplayReport, torch: &[(usize, f64, u64)]) -> String {
     let mut s = format!(
         "owas eval (online protocol, no plots), model {}, window {}, hop {}: each run is one \
          process; wall time includes start-up, bag decoding, metrics and the report\n\n\
-         | corpus | bags | frames | windows | wall s | frames/s | peak RSS MB |\n\
-         |---|---|---|---|---|---|---|\n",
+         | corpus | bags | frames | windows | wall s | frames/s | peak RSS MB | features kept (sequences) |\n\
+         |---|---|---|---|---|---|---|---|\n",
         r.model, r.window, r.hop
     );
     for x in &r.runs {
         s += &format!(
-            "| ×{} | {} | {} | {} | {:.2} | {:.0} | {:.1} |\n",
-            x.scale, x.bags, x.frames, x.windows, x.wall_s, x.frames_per_s, x.peak_rss_mb
+            "| ×{} | {} | {} | {} | {:.2} | {:.0} | {:.1} | {} of {} |\n",
+            x.scale,
+            x.bags,
+            x.frames,
+            x.windows,
+            x.wall_s,
+            x.frames_per_s,
+            x.peak_rss_mb,
+            x.feature_sequences,
+            x.sequences
         );
     }
     if let Some(g) = r.rss_kb_per_frame {

@@ -93,6 +93,9 @@ pub struct ReplayArgs {
     /// Also write the Markdown report here.
     #[arg(long)]
     pub markdown: Option<PathBuf>,
+    /// `owas eval --feature-frames` for every run [default: eval's].
+    #[arg(long, value_name = "N")]
+    pub feature_frames: Option<usize>,
 }
 
 /// Runs `owas bench replay`: prints the Markdown report, and the figures as JSON with `--json`.
@@ -102,6 +105,7 @@ fn replay_bench(ra: &ReplayArgs, args: &Args) -> anyhow::Result<()> {
         model: ra.model.clone(),
         data: ra.data.clone(),
         scales: ra.scales.clone(),
+        feature_frames: ra.feature_frames,
     };
     println!("machine: {}; load average {}", cpu_name(), loadavg());
     let r = crate::bench::replay::run(&opts)?;

@@ -58,6 +58,11 @@ pub struct Args {
     /// Do not draw plots.
     #[arg(long)]
     pub no_plots: bool,
+    /// Keep features for at most this many labelled frames (0 = no limit). Beyond it, the
+    /// ACC_OOD variants, the estimate of M and the t-SNE plot run on a fixed sample of whole
+    /// sequences (the report says which share), so memory stays bounded on any corpus.
+    #[arg(long, value_name = "N", default_value_t = owas::replay::DEFAULT_FEATURE_FRAMES)]
+    pub feature_frames: usize,
     /// Exit 0 when damaged bags were salvaged (every bag readable); without it, any damaged
     /// or unreadable bag makes the command fail after all outputs are written.
     #[arg(long)]
@@ -140,6 +145,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             runs: args.runs.as_deref(),
             protocols,
             out: &args.out,
+            feature_frames: (args.feature_frames > 0).then_some(args.feature_frames),
         })?;
         return Ok(());
     }
@@ -148,7 +154,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         report::DEFAULT_TSNE_POINTS
     };
-    let rep = evaluate(&cfg, protocols, &bags, &args.out, points)?;
+    let feature_frames = (args.feature_frames > 0).then_some(args.feature_frames);
+    let rep = evaluate(&cfg, protocols, &bags, &args.out, points, feature_frames)?;
     let verdict = report::damage_verdict(&rep, args.allow_damaged);
     let Some(m) = &rep.metrics else {
         if let Some(msg) = verdict {
@@ -203,6 +210,7 @@ pub fn evaluate(
     bags: &[PathBuf],
     out: &std::path::Path,
     points: usize,
+    feature_frames: Option<usize>,
 ) -> anyhow::Result<report::EvalReport> {
     let mut cfg = cfg.clone();
     cfg.protocol = protocols.first().copied().unwrap_or(Protocol::Online);
@@ -212,6 +220,7 @@ pub fn evaluate(
         out_dir: None,
         keep_features: true,
         keep_logits: false,
+        feature_frames,
         progress: crate::progress::Bars::shared(),
         rosbag2: false,
     };

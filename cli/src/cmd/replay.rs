@@ -80,6 +80,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out_dir: Some(args.out.clone()),
         keep_features: true,
         keep_logits: false,
+        // `--export-features` writes every labelled frame's feature.
+        feature_frames: None,
         progress: crate::progress::Bars::shared(),
         rosbag2: args.rosbag2,
     };

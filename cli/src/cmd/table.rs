@@ -142,6 +142,8 @@ pub struct TableRequest<'a> {
     pub runs: Option<&'a Path>,
     pub protocols: &'a [Protocol],
     pub out: &'a Path,
+    /// Feature budget of each system's evaluation (`owas eval --feature-frames`).
+    pub feature_frames: Option<usize>,
 }
 
 /// A `key=[path]` override (the path as a JSON string, which YAML reads verbatim).
@@ -211,7 +213,14 @@ pub fn run(req: &TableRequest<'_>) -> anyhow::Result<Table> {
         .parse()?];
         rsets.extend(req.runtime_sets.iter().cloned());
         let rcfg: RuntimeConfig = owas::config::load(req.runtime_config, &rsets)?;
-        let rep = super::eval::evaluate(&rcfg, req.protocols, req.bags, &req.out.join(&system), 0)?;
+        let rep = super::eval::evaluate(
+            &rcfg,
+            req.protocols,
+            req.bags,
+            &req.out.join(&system),
+            0,
+            req.feature_frames,
+        )?;
         let loaded = owas::checkpoint::load(&model, &candle_core::Device::Cpu)?;
         let mc = loaded.model.net.config().clone();
         layout = mc.layout.clone();
