@@ -171,6 +171,25 @@ fn eval_runs_the_protocol_on_the_test_split() {
     );
     let md = std::fs::read_to_string(bout.join("report.md")).unwrap();
     assert!(md.contains("cover the 1 of 2 sequences"), "{md}");
+    // The replay of the same takes under the same budget samples the same take.
+    let rbout = dir.join("replay_budget");
+    let mut args: Vec<&std::ffi::OsStr> = vec!["replay".as_ref()];
+    args.extend(tests.iter().map(|p| p.as_os_str()));
+    args.extend([
+        "--model".as_ref(),
+        model.as_os_str(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+        "--out".as_ref(),
+        rbout.as_os_str(),
+        "--no-plots".as_ref(),
+        "--feature-frames".as_ref(),
+        n.as_ref(),
+    ]);
+    let o = owas(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rb = report::read_json(&rbout.join("report.json")).unwrap();
+    assert_eq!(rb.metrics.as_ref(), Some(&bm));
 }
 
 #[test]

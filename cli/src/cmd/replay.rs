@@ -38,6 +38,11 @@ pub struct Args {
     /// flag and pseudo-class, to this safetensors file (for numpy or PyTorch).
     #[arg(long, value_name = "features.safetensors")]
     pub export_features: Option<PathBuf>,
+    /// Keep features for at most this many labelled frames (0 = no limit), as
+    /// `owas eval --feature-frames`: beyond it the report's clustering metrics and t-SNE run
+    /// on a fixed sample of whole takes. `--export-features` keeps them all.
+    #[arg(long, value_name = "N", default_value_t = owas::replay::DEFAULT_FEATURE_FRAMES)]
+    pub feature_frames: usize,
     /// Novelty threshold, novel iff score > threshold (shorthand for
     /// `--set novelty.threshold=X`).
     #[arg(long)]
@@ -81,7 +86,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         keep_features: true,
         keep_logits: false,
         // `--export-features` writes every labelled frame's feature.
-        feature_frames: None,
+        feature_frames: (args.export_features.is_none() && args.feature_frames > 0)
+            .then_some(args.feature_frames),
         progress: crate::progress::Bars::shared(),
         rosbag2: args.rosbag2,
     };
