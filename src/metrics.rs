@@ -601,6 +601,13 @@ fn segments_of(
     segment_means(&data, dim, &runs, chunk)
 }
 
+/// The labelled frames of `seqs`, in order.
+fn labelled_frames<'a>(seqs: &'a [&'a SequenceRecords]) -> impl Iterator<Item = &'a FrameRecord> {
+    seqs.iter()
+        .flat_map(|s| s.frames.iter())
+        .filter(|f| f.truth != IGNORE)
+}
+
 /// Header matching [`Report::table_row`] (the paper's Table I columns).
 pub const TABLE_HEADER: &str =
     "ACC_close | ACC_open | F1@10 | F1@25 | F1@50 | AUROC | ACC_OOD | h_score";
@@ -724,27 +731,24 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
             ))
         })
     };
-    let labelled = || {
-        seqs.iter()
-            .flat_map(|s| s.frames.iter())
-            .filter(|f| f.truth != IGNORE)
-    };
+    let all: Vec<&SequenceRecords> = seqs.iter().collect();
+    let labelled = || labelled_frames(&all);
     // The features may be kept for a sample of whole sequences only (a feature budget): the
     // metrics that cluster features then run on that sample, and count its novel frames.
     // Without any features every sequence stays in, and the clustering metrics find their
     // features missing.
-    let with_feat = |s: &&SequenceRecords| s.frames.iter().any(|f| !f.feat.is_empty());
-    let fseqs: Vec<&SequenceRecords> = if seqs.iter().any(|s| with_feat(&s)) {
-        seqs.iter().filter(with_feat).collect()
+    let with_feat: Vec<&SequenceRecords> = all
+        .iter()
+        .copied()
+        .filter(|s| s.frames.iter().any(|f| !f.feat.is_empty()))
+        .collect();
+    let feature_sequences = with_feat.len();
+    let fseqs = if with_feat.is_empty() {
+        all.clone()
     } else {
-        seqs.iter().collect()
+        with_feat
     };
-    let flabelled = || {
-        fseqs
-            .iter()
-            .flat_map(|s| s.frames.iter())
-            .filter(|f| f.truth != IGNORE)
-    };
+    let flabelled = || labelled_frames(&fseqs);
     let fnovel_frames = flabelled().filter(|f| classes.is_novel(f.truth)).count();
 
     // Open-set label sequences (all frames; `strip` drops the unlabelled ones).
@@ -937,7 +941,7 @@ pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig)
     let h = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| h_score(a, b));
     Ok(Report {
         sequences: seqs.len(),
-        feature_sequences: seqs.iter().filter(with_feat).count(),
+        feature_sequences,
         frames,
         known_frames,
         novel_frames,

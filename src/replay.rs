@@ -558,7 +558,8 @@ pub fn replay_bags(
 ///
 /// Each sequence gets a pseudo-random key from its name and bag path; the sample is the
 /// sequences of smallest key whose frames fit the budget. That set does not depend on the
-/// order the bags come in, is the same on every run, and is uniform over sequences. Whole
+/// order the bags come in and is the same on every run; every take is equally likely to come
+/// early in key order, though a long take is a little less likely to still fit. Whole
 /// sequences, not frames, are sampled because the estimate of M works on runs of frames.
 #[derive(Debug)]
 pub struct FeatureSample {

@@ -105,21 +105,24 @@ fn eval_runs_the_protocol_on_the_test_split() {
     assert!(out.join("report.md").exists() && out.join("plots/confusion.png").exists());
 
     // One implementation: a replay of the same bags gives the same metrics.
-    let rout = dir.join("replay");
-    let mut args: Vec<&std::ffi::OsStr> = vec!["replay".as_ref()];
-    args.extend(tests.iter().map(|p| p.as_os_str()));
-    args.extend([
-        "--model".as_ref(),
-        model.as_os_str(),
-        "--config".as_ref(),
-        cfg.as_os_str(),
-        "--out".as_ref(),
-        rout.as_os_str(),
-        "--no-plots".as_ref(),
-    ]);
-    let o = owas(&args);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r = report::read_json(&rout.join("report.json")).unwrap();
+    let replay = |out: &Path, extra: &[&std::ffi::OsStr]| {
+        let mut args: Vec<&std::ffi::OsStr> = vec!["replay".as_ref()];
+        args.extend(tests.iter().map(|p| p.as_os_str()));
+        args.extend([
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--config".as_ref(),
+            cfg.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+            "--no-plots".as_ref(),
+        ]);
+        args.extend(extra);
+        let o = owas(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        report::read_json(&out.join("report.json")).unwrap()
+    };
+    let r = replay(&dir.join("replay"), &[]);
     assert_eq!(r.metrics, rep.metrics);
 
     // --all takes every bag.
@@ -172,23 +175,10 @@ fn eval_runs_the_protocol_on_the_test_split() {
     let md = std::fs::read_to_string(bout.join("report.md")).unwrap();
     assert!(md.contains("cover the 1 of 2 sequences"), "{md}");
     // The replay of the same takes under the same budget samples the same take.
-    let rbout = dir.join("replay_budget");
-    let mut args: Vec<&std::ffi::OsStr> = vec!["replay".as_ref()];
-    args.extend(tests.iter().map(|p| p.as_os_str()));
-    args.extend([
-        "--model".as_ref(),
-        model.as_os_str(),
-        "--config".as_ref(),
-        cfg.as_os_str(),
-        "--out".as_ref(),
-        rbout.as_os_str(),
-        "--no-plots".as_ref(),
-        "--feature-frames".as_ref(),
-        n.as_ref(),
-    ]);
-    let o = owas(&args);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let rb = report::read_json(&rbout.join("report.json")).unwrap();
+    let rb = replay(
+        &dir.join("replay_budget"),
+        &["--feature-frames".as_ref(), n.as_ref()],
+    );
     assert_eq!(rb.metrics.as_ref(), Some(&bm));
 }
 

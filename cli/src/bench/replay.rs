@@ -13,7 +13,6 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use serde::Serialize;
-use serde_json::Value;
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -116,35 +115,29 @@ pub fn run(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
         if !ok {
             bail!("owas eval failed on the corpus ×{scale} (its messages are above)");
         }
-        let rep_path = out.join("report.json");
-        let rep: Value = serde_json::from_str(
-            &std::fs::read_to_string(&rep_path)
-                .with_context(|| format!("reading {}", rep_path.display()))?,
-        )
-        .with_context(|| format!("parsing {}", rep_path.display()))?;
-        let hop = rep["pipeline"]["hop"].as_u64().unwrap_or(1).max(1);
-        let window = rep["pipeline"]["window"].as_u64().unwrap_or(0);
-        let model = rep["model"]["path"].as_str().unwrap_or("?").to_string();
-        meta.get_or_insert((model, window, hop));
-        let frames = rep["totals"]["frames"].as_u64().unwrap_or(0);
-        let windows = rep["sequences"]
-            .as_array()
-            .map(|s| {
-                s.iter()
-                    .map(|q| q["frames"].as_u64().unwrap_or(0).div_ceil(hop))
-                    .sum()
-            })
-            .unwrap_or(0);
+        let rep = owas::report::read_json(&out.join("report.json"))?;
+        let hop = rep.pipeline.hop.max(1) as u64;
+        meta.get_or_insert((rep.model.path.clone(), rep.pipeline.window as u64, hop));
+        let frames = rep.totals.frames as u64;
+        let windows = rep
+            .sequences
+            .iter()
+            .map(|q| (q.frames as u64).div_ceil(hop))
+            .sum();
+        let (sequences, feature_sequences) = rep
+            .metrics
+            .as_ref()
+            .map_or((0, 0), |m| (m.sequences as u64, m.feature_sequences as u64));
         runs.push(ReplayRun {
             scale,
-            bags: rep["totals"]["bags"].as_u64().unwrap_or(0),
+            bags: rep.totals.bags as u64,
             frames,
             windows,
             wall_s,
             frames_per_s: frames as f64 / wall_s.max(1e-9),
             peak_rss_mb: maxrss_kb as f64 / 1024.0,
-            sequences: rep["metrics"]["sequences"].as_u64().unwrap_or(0),
-            feature_sequences: rep["metrics"]["feature_sequences"].as_u64().unwrap_or(0),
+            sequences,
+            feature_sequences,
         });
     }
     let rss_kb_per_frame = match (runs.first(), runs.last()) {

@@ -60,7 +60,8 @@ pub struct Args {
     pub no_plots: bool,
     /// Keep features for at most this many labelled frames (0 = no limit). Beyond it, the
     /// ACC_OOD variants, the estimate of M and the t-SNE plot run on a fixed sample of whole
-    /// sequences (the report says which share), so memory stays bounded on any corpus.
+    /// sequences (the report says which share), so the memory the features take stays
+    /// bounded on any corpus.
     #[arg(long, value_name = "N", default_value_t = owas::replay::DEFAULT_FEATURE_FRAMES)]
     pub feature_frames: usize,
     /// Exit 0 when damaged bags were salvaged (every bag readable); without it, any damaged
@@ -120,6 +121,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut cfg: RuntimeConfig = args.sets.load(args.config.as_deref(), flags)?;
     let protocols = args.protocol.protocols();
     cfg.protocol = protocols[0];
+    let feature_frames = (args.feature_frames > 0).then_some(args.feature_frames);
     let all = find_bags(std::slice::from_ref(&args.data))?;
     let bags = if args.all {
         all.clone()
@@ -145,7 +147,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             runs: args.runs.as_deref(),
             protocols,
             out: &args.out,
-            feature_frames: (args.feature_frames > 0).then_some(args.feature_frames),
+            feature_frames,
         })?;
         return Ok(());
     }
@@ -154,7 +156,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         report::DEFAULT_TSNE_POINTS
     };
-    let feature_frames = (args.feature_frames > 0).then_some(args.feature_frames);
     let rep = evaluate(&cfg, protocols, &bags, &args.out, points, feature_frames)?;
     let verdict = report::damage_verdict(&rep, args.allow_damaged);
     let Some(m) = &rep.metrics else {
