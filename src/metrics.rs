@@ -23,7 +23,8 @@ use std::sync::Arc;
 
 use crate::novelty::FeatureStats;
 use crate::openworld::{
-    estimate_m, hungarian_accuracy, kmeans, segment_means, EstimateConfig, MEstimate,
+    estimate_m, hungarian_accuracy, hungarian_table, kmeans, segment_means, EstimateConfig,
+    MEstimate,
 };
 
 /// Ground-truth label of frames that no metric sees.
@@ -199,38 +200,47 @@ pub fn f1_at_k<P: AsRef<[i64]>, G: AsRef<[i64]>>(
     opts: &SegmentOptions,
 ) -> Result<Vec<f64>> {
     check_pairs(preds, gts)?;
-    let stripped: Vec<(Vec<i64>, Vec<i64>)> = preds
-        .iter()
-        .zip(gts)
-        .map(|(p, g)| strip(p.as_ref(), g.as_ref()))
-        .collect();
-    Ok(overlaps
-        .iter()
-        .map(|&k| {
-            let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
-            for (p, g) in &stripped {
-                let (a, b, c) = f_score_counts(p, g, k, opts);
-                tp += a;
-                fp += b;
-                fn_ += c;
-            }
-            let prec = if tp + fp > 0 {
-                tp as f64 / (tp + fp) as f64
-            } else {
-                0.0
-            };
-            let rec = if tp + fn_ > 0 {
-                tp as f64 / (tp + fn_) as f64
-            } else {
-                0.0
-            };
-            if prec + rec > 0.0 {
-                100.0 * 2.0 * prec * rec / (prec + rec)
-            } else {
-                0.0
-            }
-        })
-        .collect())
+    let mut counts = vec![(0usize, 0usize, 0usize); overlaps.len()];
+    for (p, g) in preds.iter().zip(gts) {
+        let (p, g) = strip(p.as_ref(), g.as_ref());
+        add_f_counts(&mut counts, &p, &g, overlaps, opts);
+    }
+    Ok(counts.iter().map(|&c| f1_of_counts(c)).collect())
+}
+
+/// Adds one (stripped) sequence's TP/FP/FN at each IoU threshold to `counts`.
+fn add_f_counts(
+    counts: &mut [(usize, usize, usize)],
+    pred: &[i64],
+    gt: &[i64],
+    overlaps: &[f64],
+    opts: &SegmentOptions,
+) {
+    for (c, &k) in counts.iter_mut().zip(overlaps) {
+        let (tp, fp, fn_) = f_score_counts(pred, gt, k, opts);
+        c.0 += tp;
+        c.1 += fp;
+        c.2 += fn_;
+    }
+}
+
+/// F1 (percent) of summed TP/FP/FN; 0 when undefined.
+fn f1_of_counts((tp, fp, fn_): (usize, usize, usize)) -> f64 {
+    let prec = if tp + fp > 0 {
+        tp as f64 / (tp + fp) as f64
+    } else {
+        0.0
+    };
+    let rec = if tp + fn_ > 0 {
+        tp as f64 / (tp + fn_) as f64
+    } else {
+        0.0
+    };
+    if prec + rec > 0.0 {
+        100.0 * 2.0 * prec * rec / (prec + rec)
+    } else {
+        0.0
+    }
 }
 
 /// Levenshtein distance between two label sequences (unit costs).
@@ -263,16 +273,21 @@ pub fn edit_score<P: AsRef<[i64]>, G: AsRef<[i64]>>(
     let mut sum = 0.0;
     for (p, g) in preds.iter().zip(gts) {
         let (p, g) = strip(p.as_ref(), g.as_ref());
-        let pl: Vec<i64> = segments(&p, opts).iter().map(|s| s.label).collect();
-        let gl: Vec<i64> = segments(&g, opts).iter().map(|s| s.label).collect();
-        let l = pl.len().max(gl.len());
-        sum += if l == 0 {
-            100.0
-        } else {
-            100.0 * (1.0 - levenshtein(&pl, &gl) as f64 / l as f64)
-        };
+        sum += edit_of(&p, &g, opts);
     }
     Ok(sum / preds.len() as f64)
+}
+
+/// Edit score (percent) of one stripped sequence pair; 100 without segments.
+fn edit_of(pred: &[i64], gt: &[i64], opts: &SegmentOptions) -> f64 {
+    let pl: Vec<i64> = segments(pred, opts).iter().map(|s| s.label).collect();
+    let gl: Vec<i64> = segments(gt, opts).iter().map(|s| s.label).collect();
+    let l = pl.len().max(gl.len());
+    if l == 0 {
+        100.0
+    } else {
+        100.0 * (1.0 - levenshtein(&pl, &gl) as f64 / l as f64)
+    }
 }
 
 /// AUROC (percent) of detecting the positive frames (`is_positive`) by `score` (higher = more
@@ -286,32 +301,112 @@ pub fn auroc(is_positive: &[bool], score: &[f32]) -> Result<f64> {
             score.len()
         )));
     }
-    if score.iter().any(|s| s.is_nan()) {
-        return Err(Error::Input("NaN score in AUROC input".into()));
+    let mut counts = ScoreCounts::exact();
+    for (&p, &s) in is_positive.iter().zip(score) {
+        counts.add(p, s)?;
     }
-    let pos = is_positive.iter().filter(|p| **p).count();
-    let neg = is_positive.len() - pos;
-    if pos == 0 || neg == 0 {
-        return Err(Error::Input(format!(
-            "AUROC needs positive and negative frames ({pos} positive, {neg} negative)"
-        )));
+    counts.auroc()
+}
+
+/// Frames per novelty-score value, positive (novel) and negative (known) apart: what the
+/// AUROC needs, in memory that does not grow with the number of frames.
+///
+/// Counts are exact while the distinct values fit the cap; past it every value is rounded to
+/// one significant bit less (neighbouring values merge, one bit at a time) until they fit
+/// again. A value rounded with others is a tie, counted one half, so the AUROC stays within
+/// the share of (positive, negative) pairs that share a rounded value.
+#[derive(Clone, Debug)]
+pub struct ScoreCounts {
+    /// Order-preserving key of the rounded value → `[negatives, positives]`.
+    counts: std::collections::BTreeMap<u32, [u64; 2]>,
+    /// Low bits of the key dropped by rounding.
+    shift: u32,
+    max_keys: usize,
+}
+
+impl Default for ScoreCounts {
+    fn default() -> Self {
+        Self::with_max_keys(Self::MAX_KEYS)
     }
-    // Mann–Whitney U from mid-ranks: sum of the positives' ranks minus its minimum.
-    let mut idx: Vec<usize> = (0..score.len()).collect();
-    idx.sort_by(|&a, &b| score[a].total_cmp(&score[b]));
-    let mut rank_sum_pos = 0f64;
-    let mut i = 0;
-    while i < idx.len() {
-        let mut j = i;
-        while j + 1 < idx.len() && score[idx[j + 1]] == score[idx[i]] {
-            j += 1;
+}
+
+impl ScoreCounts {
+    /// Distinct values counted before rounding starts (about 2 MB of counts at most).
+    pub const MAX_KEYS: usize = 1 << 16;
+
+    /// Counts that never round, for inputs already in memory.
+    pub fn exact() -> Self {
+        Self::with_max_keys(usize::MAX)
+    }
+
+    /// Counts that round once more than `max_keys` values are distinct (at least 2).
+    pub fn with_max_keys(max_keys: usize) -> Self {
+        ScoreCounts {
+            counts: Default::default(),
+            shift: 0,
+            max_keys: max_keys.max(2),
         }
-        let mid_rank = (i + j) as f64 / 2.0 + 1.0;
-        rank_sum_pos += mid_rank * idx[i..=j].iter().filter(|&&k| is_positive[k]).count() as f64;
-        i = j + 1;
     }
-    let u = rank_sum_pos - (pos as f64) * (pos as f64 + 1.0) / 2.0;
-    Ok(100.0 * u / (pos as f64 * neg as f64))
+
+    /// The value's place in f32 order as an unsigned key (−0 and +0 are one value).
+    fn key(&self, s: f32) -> u32 {
+        let b = if s == 0.0 { 0 } else { s.to_bits() };
+        let ordered = if b >> 31 == 1 { !b } else { b | 0x8000_0000 };
+        ordered >> self.shift
+    }
+
+    /// Counts one frame; errors on a NaN score.
+    pub fn add(&mut self, positive: bool, score: f32) -> Result<()> {
+        if score.is_nan() {
+            return Err(Error::Input("NaN score in AUROC input".into()));
+        }
+        let key = self.key(score);
+        self.counts.entry(key).or_default()[usize::from(positive)] += 1;
+        while self.counts.len() > self.max_keys && self.shift < 32 {
+            self.shift += 1;
+            let old = std::mem::take(&mut self.counts);
+            for (k, c) in old {
+                let e = self.counts.entry(k >> 1).or_default();
+                e[0] += c[0];
+                e[1] += c[1];
+            }
+        }
+        Ok(())
+    }
+
+    /// (negatives, positives) counted.
+    pub fn totals(&self) -> (u64, u64) {
+        self.counts
+            .values()
+            .fold((0, 0), |(n, p), c| (n + c[0], p + c[1]))
+    }
+
+    /// Mantissa bits the values were rounded to (relative precision 2^−bits), `None` while
+    /// exact.
+    pub fn rounded_to_bits(&self) -> Option<u32> {
+        (self.shift > 0).then(|| 23u32.saturating_sub(self.shift))
+    }
+
+    /// AUROC (percent), ties counted one half (Mann–Whitney U from mid-ranks); errors when a
+    /// class is missing.
+    pub fn auroc(&self) -> Result<f64> {
+        let (neg, pos) = self.totals();
+        if pos == 0 || neg == 0 {
+            return Err(Error::Input(format!(
+                "AUROC needs positive and negative frames ({pos} positive, {neg} negative)"
+            )));
+        }
+        let mut below = 0f64;
+        let mut rank_sum_pos = 0f64;
+        for c in self.counts.values() {
+            let n = (c[0] + c[1]) as f64;
+            rank_sum_pos += (below + (n + 1.0) / 2.0) * c[1] as f64;
+            below += n;
+        }
+        let (pos, neg) = (pos as f64, neg as f64);
+        let u = rank_sum_pos - pos * (pos + 1.0) / 2.0;
+        Ok(100.0 * u / (pos * neg))
+    }
 }
 
 /// Harmonic mean `2 / (1/a + 1/b)` (same units in and out); 0 when either is not positive.
@@ -491,6 +586,10 @@ pub struct Report {
     pub novel_recall: Option<f64>,
     /// AUROC of novel-vs-known by the novelty score.
     pub auroc: Option<f64>,
+    /// `None` when the AUROC is exact; else the mantissa bits its scores were rounded to, to
+    /// bound memory over many distinct scores (see [`ScoreCounts`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub auroc_rounded_to_bits: Option<u32>,
     /// Number of clusters used for ACC_OOD.
     pub clusters: usize,
     /// Oracle ACC_OOD: K-means on the frames whose truth is novel.
@@ -655,54 +754,75 @@ fn gather_features<'a>(
     Ok(dim.map(|d| (data, d)))
 }
 
-/// The online pseudo-classes' account of M over `frames` (labelled, in stream order).
-fn online_m<'a>(
-    frames: impl Iterator<Item = &'a FrameRecord>,
-    classes: &ClassSets,
-    present: &[usize],
-) -> OnlineM {
-    use std::collections::BTreeMap;
-    let frames: Vec<&FrameRecord> = frames.collect();
-    // id → truth class → frames.
-    let mut by_id: BTreeMap<usize, BTreeMap<i64, usize>> = BTreeMap::new();
-    for f in &frames {
+/// What the online pseudo-classes did, counted as the labelled frames stream by: bounded by
+/// the numbers of pseudo-class ids and novel classes, not by the frames.
+#[derive(Debug, Default)]
+struct OnlineCounts {
+    /// Labelled frames seen so far (the stream position of the next one).
+    pos: usize,
+    /// Whether some flagged frame carried a pseudo-class (the run had a clusterer).
+    any_pseudo: bool,
+    /// id → truth → flagged frames published with that id.
+    by_id: std::collections::BTreeMap<usize, std::collections::BTreeMap<i64, usize>>,
+    /// (id, novel class) → flagged frames of that class published with that id.
+    table: std::collections::BTreeMap<(usize, usize), u64>,
+    /// Novel class → position of its first frame.
+    first: std::collections::BTreeMap<usize, usize>,
+    /// (novel class, id) → position of the class's first frame published with that id.
+    first_with: std::collections::BTreeMap<(usize, usize), usize>,
+}
+
+impl OnlineCounts {
+    fn add(&mut self, f: &FrameRecord, classes: &ClassSets) {
+        let novel_truth = classes.is_novel(f.truth);
+        if novel_truth {
+            self.first.entry(f.truth as usize).or_insert(self.pos);
+        }
         if let (true, Some(p)) = (f.novel, f.pseudo) {
-            *by_id.entry(p).or_default().entry(f.truth).or_default() += 1;
+            self.any_pseudo = true;
+            *self.by_id.entry(p).or_default().entry(f.truth).or_default() += 1;
+            if novel_truth {
+                let c = f.truth as usize;
+                *self.table.entry((p, c)).or_default() += 1;
+                self.first_with.entry((c, p)).or_insert(self.pos);
+            }
         }
+        self.pos += 1;
     }
-    // The class each id stands for: the plurality of its frames.
-    let mut own: BTreeMap<usize, usize> = BTreeMap::new();
-    let mut on_known = 0usize;
-    for (&id, counts) in &by_id {
-        let (&top, _) = counts
+
+    /// The online pseudo-classes' account of M over the stream.
+    fn report(&self, classes: &ClassSets, present: &[usize]) -> OnlineM {
+        use std::collections::BTreeMap;
+        // The class each id stands for: the plurality of its frames.
+        let mut own: BTreeMap<usize, usize> = BTreeMap::new();
+        let mut on_known = 0usize;
+        for (&id, counts) in &self.by_id {
+            let (&top, _) = counts
+                .iter()
+                .max_by_key(|(_, &n)| n)
+                .unwrap_or((&IGNORE, &0));
+            if classes.is_novel(top) {
+                own.entry(top as usize).or_insert(id);
+            } else {
+                on_known += 1;
+            }
+        }
+        let frames_to_open = present
             .iter()
-            .max_by_key(|(_, &n)| n)
-            .unwrap_or((&IGNORE, &0));
-        if classes.is_novel(top) {
-            own.entry(top as usize).or_insert(id);
-        } else {
-            on_known += 1;
+            .map(|&c| {
+                let first = self.first.get(&c);
+                let opened = own.get(&c).and_then(|&id| self.first_with.get(&(c, id)));
+                (c, first.zip(opened).map(|(a, b)| b.saturating_sub(*a)))
+            })
+            .collect();
+        OnlineM {
+            m_true: present.len(),
+            published: self.by_id.len(),
+            found: own.len(),
+            spurious: self.by_id.len() - own.len(),
+            on_known,
+            frames_to_open,
         }
-    }
-    let frames_to_open = present
-        .iter()
-        .map(|&c| {
-            let first = frames.iter().position(|f| f.truth == c as i64);
-            let opened = own.get(&c).and_then(|&id| {
-                frames
-                    .iter()
-                    .position(|f| f.truth == c as i64 && f.novel && f.pseudo == Some(id))
-            });
-            (c, first.zip(opened).map(|(a, b)| b.saturating_sub(a)))
-        })
-        .collect();
-    OnlineM {
-        m_true: present.len(),
-        published: by_id.len(),
-        found: own.len(),
-        spurious: by_id.len() - own.len(),
-        on_known,
-        frames_to_open,
     }
 }
 
@@ -721,250 +841,333 @@ fn online_m<'a>(
 /// * ACC_OOD (online): as end-to-end, with the records' pseudo-classes as clusters;
 /// * h-scores from AUROC and the two ACC_OOD values.
 ///
-/// The OOD metrics are `None` when features are missing or there are no novel frames.
+/// The OOD metrics are `None` when features are missing or there are no novel frames. This is
+/// [`Evaluator`] over `seqs` in order.
 pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig) -> Result<Report> {
-    let known_of = |pred: usize| -> Result<i64> {
-        classes.known.get(pred).map(|&c| c as i64).ok_or_else(|| {
-            Error::Input(format!(
-                "closed-set prediction {pred} but only {} known classes",
-                classes.known.len()
-            ))
-        })
-    };
-    let all: Vec<&SequenceRecords> = seqs.iter().collect();
-    let labelled = || labelled_frames(&all);
-    // The features may be kept for a sample of whole sequences only (a feature budget): the
-    // metrics that cluster features then run on that sample, and count its novel frames.
-    // Without any features every sequence stays in, and the clustering metrics find their
-    // features missing.
-    let with_feat: Vec<&SequenceRecords> = all
-        .iter()
-        .copied()
-        .filter(|s| s.frames.iter().any(|f| !f.feat.is_empty()))
-        .collect();
-    let feature_sequences = with_feat.len();
-    let fseqs = if with_feat.is_empty() {
-        all.clone()
-    } else {
-        with_feat
-    };
-    let flabelled = || labelled_frames(&fseqs);
-    let fnovel_frames = flabelled().filter(|f| classes.is_novel(f.truth)).count();
-
-    // Open-set label sequences (all frames; `strip` drops the unlabelled ones).
-    let mut open_truth = Vec::with_capacity(seqs.len());
-    let mut open_pred = Vec::with_capacity(seqs.len());
+    let mut e = Evaluator::new(classes, cfg);
     for s in seqs {
-        let mut t = Vec::with_capacity(s.frames.len());
-        let mut p = Vec::with_capacity(s.frames.len());
-        for f in &s.frames {
-            t.push(if classes.is_novel(f.truth) {
+        e.push(s.clone())?;
+    }
+    e.finish()
+}
+
+/// [`evaluate`], one sequence at a time: every metric but those that cluster features is
+/// accumulated as the sequences come (counts, segment scores per sequence, the AUROC's
+/// [`ScoreCounts`], the online pseudo-classes' counts), so only the sequences that carry
+/// features are kept (a feature budget bounds those, see
+/// [`crate::replay::FeatureSample`]). Without any features every sequence counts for the
+/// clustering metrics, which then find their features missing.
+#[derive(Debug)]
+pub struct Evaluator<'a> {
+    classes: &'a ClassSets,
+    cfg: &'a EvalConfig,
+    sequences: usize,
+    frames: usize,
+    known_frames: usize,
+    novel_frames: usize,
+    flagged: usize,
+    close_right: usize,
+    id_kept: usize,
+    novel_flagged: usize,
+    open_right: usize,
+    f1: [(usize, usize, usize); 3],
+    edit_sum: f64,
+    scores: ScoreCounts,
+    /// A NaN novelty score was seen (an error once the AUROC is asked for).
+    nan_score: bool,
+    present: std::collections::BTreeSet<usize>,
+    online: OnlineCounts,
+    with_feat: Vec<SequenceRecords>,
+}
+
+impl<'a> Evaluator<'a> {
+    /// An evaluation of no sequence yet.
+    pub fn new(classes: &'a ClassSets, cfg: &'a EvalConfig) -> Self {
+        Evaluator {
+            classes,
+            cfg,
+            sequences: 0,
+            frames: 0,
+            known_frames: 0,
+            novel_frames: 0,
+            flagged: 0,
+            close_right: 0,
+            id_kept: 0,
+            novel_flagged: 0,
+            open_right: 0,
+            f1: [(0, 0, 0); 3],
+            edit_sum: 0.0,
+            scores: ScoreCounts::default(),
+            nan_score: false,
+            present: Default::default(),
+            online: OnlineCounts::default(),
+            with_feat: Vec::new(),
+        }
+    }
+
+    fn known_of(&self, pred: usize) -> Result<i64> {
+        self.classes
+            .known
+            .get(pred)
+            .map(|&c| c as i64)
+            .ok_or_else(|| {
+                Error::Input(format!(
+                    "closed-set prediction {pred} but only {} known classes",
+                    self.classes.known.len()
+                ))
+            })
+    }
+
+    fn count_score(&mut self, positive: bool, score: f32) {
+        if score.is_nan() {
+            self.nan_score = true;
+        } else if let Err(e) = self.scores.add(positive, score) {
+            // Only NaN fails, and that was caught above.
+            tracing::warn!("novelty score not counted: {e}");
+        }
+    }
+
+    /// Sequences kept so far (those with features).
+    pub fn kept_sequences(&self) -> usize {
+        self.with_feat.len()
+    }
+
+    /// Counts the next sequence; it is kept only if it carries features.
+    pub fn push(&mut self, seq: SequenceRecords) -> Result<()> {
+        let classes = self.classes;
+        // Open-set labels of the labelled frames (the unlabelled ones are stripped, but a
+        // prediction out of range is an error wherever it is).
+        let mut truth = Vec::with_capacity(seq.frames.len());
+        let mut pred = Vec::with_capacity(seq.frames.len());
+        for f in &seq.frames {
+            let p = if f.novel {
+                UNKNOWN
+            } else {
+                self.known_of(f.label.unwrap_or(f.pred))?
+            };
+            if f.truth == IGNORE {
+                continue;
+            }
+            let t = if classes.is_novel(f.truth) {
                 UNKNOWN
             } else {
                 f.truth
-            });
-            p.push(if f.novel {
-                UNKNOWN
-            } else {
-                known_of(f.label.unwrap_or(f.pred))?
-            });
+            };
+            truth.push(t);
+            pred.push(p);
+            self.open_right += usize::from(t == p);
+
+            self.frames += 1;
+            self.flagged += usize::from(f.novel);
+            if classes.is_novel(f.truth) {
+                self.novel_frames += 1;
+                self.novel_flagged += usize::from(f.novel);
+                self.present.insert(f.truth as usize);
+                self.count_score(true, f.novelty);
+            } else if f.truth >= 0 && classes.known.contains(&(f.truth as usize)) {
+                self.known_frames += 1;
+                self.close_right += usize::from(self.known_of(f.pred)? == f.truth);
+                self.id_kept += usize::from(!f.novel);
+                self.count_score(false, f.novelty);
+            }
+            self.online.add(f, classes);
         }
-        open_truth.push(t);
-        open_pred.push(p);
-    }
-
-    let (mut frames, mut known_frames, mut novel_frames, mut flagged) = (0, 0, 0, 0);
-    let (mut close_right, mut id_kept, mut novel_flagged) = (0usize, 0usize, 0usize);
-    for f in labelled() {
-        frames += 1;
-        flagged += usize::from(f.novel);
-        if classes.is_novel(f.truth) {
-            novel_frames += 1;
-            novel_flagged += usize::from(f.novel);
-        } else if f.truth >= 0 && classes.known.contains(&(f.truth as usize)) {
-            known_frames += 1;
-            close_right += usize::from(known_of(f.pred)? == f.truth);
-            id_kept += usize::from(!f.novel);
-        }
-    }
-    let pct = |a: usize, b: usize| (b > 0).then(|| 100.0 * a as f64 / b as f64);
-
-    let acc_open = (frames > 0)
-        .then(|| frame_accuracy(&open_pred, &open_truth))
-        .transpose()?;
-    let f1 = f1_at_k(&open_pred, &open_truth, &F1_OVERLAPS, &cfg.segments)?;
-    let edit = edit_score(&open_pred, &open_truth, &cfg.segments)?;
-
-    // AUROC over known and novel frames only (frames of classes outside both sets are neither).
-    let (is_novel, scores): (Vec<bool>, Vec<f32>) = labelled()
-        .filter(|f| f.truth >= 0)
-        .filter(|f| classes.is_novel(f.truth) || classes.known.contains(&(f.truth as usize)))
-        .map(|f| (classes.is_novel(f.truth), f.novelty))
-        .unzip();
-    let auroc_v = if known_frames > 0 && novel_frames > 0 {
-        Some(auroc(&is_novel, &scores)?)
-    } else {
-        None
-    };
-
-    let mut present: Vec<usize> = labelled()
-        .filter(|f| classes.is_novel(f.truth))
-        .map(|f| f.truth as usize)
-        .collect();
-    present.sort_unstable();
-    present.dedup();
-    let m = cfg.m.unwrap_or(present.len()).max(1);
-    let novel_truth: Vec<usize> = flabelled()
-        .filter(|f| classes.is_novel(f.truth))
-        .map(|f| f.truth as usize)
-        .collect();
-
-    // The features the ACC_OOD variants cluster, gathered once: the frames whose truth is
-    // novel (oracle) and the flagged ones (end-to-end).
-    let flagged_frames: Vec<&FrameRecord> = labelled().filter(|f| f.novel).collect();
-    let fflagged: Vec<&FrameRecord> = flabelled().filter(|f| f.novel).collect();
-    let (oracle_feats, flagged_feats) = if fnovel_frames > 0 {
-        (
-            gather_features(flabelled().filter(|f| classes.is_novel(f.truth)))?,
-            gather_features(fflagged.iter().copied())?,
-        )
-    } else {
-        (None, None)
-    };
-
-    let mut acc_ood = None;
-    let mut acc_ood_mapping = Vec::new();
-    if fnovel_frames >= m {
-        if let Some((data, dim)) = &oracle_feats {
-            let (a, map) = kmeans_accuracy(data, *dim, &novel_truth, m, cfg.seed, cfg.n_init)?;
-            acc_ood = Some(a);
-            acc_ood_mapping = map;
-        }
-    } else if fnovel_frames > 0 {
-        tracing::warn!(
-            novel_frames = fnovel_frames,
-            m,
-            "fewer novel frames than clusters: no ACC_OOD"
+        add_f_counts(
+            &mut self.f1,
+            &pred,
+            &truth,
+            &F1_OVERLAPS,
+            &self.cfg.segments,
         );
+        self.edit_sum += edit_of(&pred, &truth, &self.cfg.segments);
+        self.sequences += 1;
+        if seq.frames.iter().any(|f| !f.feat.is_empty()) {
+            self.with_feat.push(seq);
+        }
+        Ok(())
     }
 
-    // End-to-end: cluster every flagged frame, score the flagged novel ones (percent of the
-    // novel frames).
-    let e2e_acc = |k: usize| -> Result<Option<f64>> {
-        let Some((data, dim)) = &flagged_feats else {
-            return Ok(None);
-        };
-        let km = kmeans(data, *dim, k, cfg.seed, cfg.n_init)?;
-        let (cl, tr): (Vec<usize>, Vec<usize>) = fflagged
-            .iter()
-            .zip(&km.labels)
-            .filter(|(f, _)| classes.is_novel(f.truth))
-            .map(|(f, &c)| (c, f.truth as usize))
-            .unzip();
-        let hits = hungarian_accuracy(&cl, &tr).0 * cl.len() as f64;
-        Ok(Some(100.0 * hits / fnovel_frames as f64))
-    };
-    let mut acc_ood_e2e = None;
-    if fnovel_frames > 0 {
-        if fflagged.is_empty() {
-            acc_ood_e2e = Some(0.0);
+    /// The report over every sequence pushed.
+    pub fn finish(self) -> Result<Report> {
+        let (classes, cfg) = (self.classes, self.cfg);
+        let pct = |a: usize, b: usize| (b > 0).then(|| 100.0 * a as f64 / b as f64);
+        let acc_open = (self.frames > 0).then(|| pct(self.open_right, self.frames).unwrap_or(0.0));
+        let edit = if self.sequences == 0 {
+            0.0
         } else {
-            acc_ood_e2e = e2e_acc(m.min(fflagged.len()))?;
-        }
-    }
-
-    // M estimated, when the features and the statistics are there. The threshold comes from
-    // the frames the model kept known, by the class it published (no truth needed). At
-    // M̂ = M the ACC_OOD is the one above (K-means with the same seed).
-    let (mut m_oracle, mut m_e2e) = (None, None);
-    if let (Some(e), Some(st), true) = (&cfg.estimate, &cfg.stats, fnovel_frames > 0) {
-        let published = |f: &FrameRecord| f.label.unwrap_or(f.pred) as i64;
-        let known = segments_of(&fseqs, st, e.chunk, |f| !f.novel, published);
-        let k_known = {
-            let mut p: Vec<i64> = flabelled().filter(|f| !f.novel).map(published).collect();
-            p.sort_unstable();
-            p.dedup();
-            p.len()
+            self.edit_sum / self.sequences as f64
         };
-        let oracle = segments_of(
-            &fseqs,
-            st,
-            e.chunk,
-            |f| classes.is_novel(f.truth),
-            |f| f.truth,
-        );
-        let flagged_segs = segments_of(&fseqs, st, e.chunk, |f| f.novel, |_| 0);
-        let dim = st.dim();
-        match estimate_m(&oracle, &known, k_known, dim, e) {
-            Ok(est) => {
-                let acc = match &oracle_feats {
-                    _ if est.m == m => acc_ood,
-                    Some((data, d)) if fnovel_frames >= est.m => Some(
-                        kmeans_accuracy(data, *d, &novel_truth, est.m, cfg.seed, cfg.n_init)?.0,
-                    ),
-                    _ => None,
-                };
-                m_oracle = Some(MReport::new(est, present.len(), acc));
+        let auroc_v = if self.known_frames > 0 && self.novel_frames > 0 {
+            if self.nan_score {
+                return Err(Error::Input("NaN score in AUROC input".into()));
             }
-            Err(err) => tracing::warn!("no oracle estimate of M: {err}"),
-        }
-        match estimate_m(&flagged_segs, &known, k_known, dim, e) {
-            Ok(est) => {
-                let acc = if est.m == m.min(fflagged.len()) {
-                    acc_ood_e2e
-                } else if fflagged.len() >= est.m {
-                    e2e_acc(est.m)?
-                } else {
-                    None
-                };
-                m_e2e = Some(MReport::new(est, present.len(), acc));
-            }
-            Err(err) => tracing::warn!("no end-to-end estimate of M: {err}"),
-        }
-    }
+            Some(self.scores.auroc()?)
+        } else {
+            None
+        };
+        let present: Vec<usize> = self.present.iter().copied().collect();
+        let m = cfg.m.unwrap_or(present.len()).max(1);
 
-    // Online pseudo-classes, when the run had a clusterer (some flagged frame carries one).
-    // With `m: auto` a flagged frame may belong to no pseudo-class yet: it counts as a miss.
-    let has_pseudo = flagged_frames.iter().any(|f| f.pseudo.is_some());
-    let mut acc_ood_online = None;
-    if novel_frames > 0 && has_pseudo {
-        let (cl, tr): (Vec<usize>, Vec<usize>) = flagged_frames
-            .iter()
+        // The metrics that cluster features, on the sequences that carry them.
+        let fseqs: Vec<&SequenceRecords> = self.with_feat.iter().collect();
+        let flabelled = || labelled_frames(&fseqs);
+        let (fnovel_frames, fflagged_count) = if fseqs.is_empty() {
+            (self.novel_frames, self.flagged)
+        } else {
+            (
+                flabelled().filter(|f| classes.is_novel(f.truth)).count(),
+                flabelled().filter(|f| f.novel).count(),
+            )
+        };
+        let novel_truth: Vec<usize> = flabelled()
             .filter(|f| classes.is_novel(f.truth))
-            .filter_map(|f| f.pseudo.map(|p| (p, f.truth as usize)))
-            .unzip();
-        let hits = hungarian_accuracy(&cl, &tr).0 * cl.len() as f64;
-        acc_ood_online = Some(100.0 * hits / novel_frames as f64);
-    }
-    let m_online = has_pseudo.then(|| online_m(labelled(), classes, &present));
+            .map(|f| f.truth as usize)
+            .collect();
 
-    let h = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| h_score(a, b));
-    Ok(Report {
-        sequences: seqs.len(),
-        feature_sequences,
-        frames,
-        known_frames,
-        novel_frames,
-        other_frames: frames - known_frames - novel_frames,
-        flagged_frames: flagged,
-        acc_close: pct(close_right, known_frames),
-        acc_open,
-        f1_10: f1[0],
-        f1_25: f1[1],
-        f1_50: f1[2],
-        edit,
-        id_recall: pct(id_kept, known_frames),
-        novel_recall: pct(novel_flagged, novel_frames),
-        auroc: auroc_v,
-        clusters: m,
-        acc_ood,
-        acc_ood_mapping,
-        acc_ood_e2e,
-        acc_ood_online,
-        h_score: h(auroc_v, acc_ood),
-        h_score_e2e: h(auroc_v, acc_ood_e2e),
-        m_oracle,
-        m_e2e,
-        m_online,
-    })
+        // The features the ACC_OOD variants cluster, gathered once: the frames whose truth is
+        // novel (oracle) and the flagged ones (end-to-end).
+        let fflagged: Vec<&FrameRecord> = flabelled().filter(|f| f.novel).collect();
+        let (oracle_feats, flagged_feats) = if fnovel_frames > 0 && !fseqs.is_empty() {
+            (
+                gather_features(flabelled().filter(|f| classes.is_novel(f.truth)))?,
+                gather_features(fflagged.iter().copied())?,
+            )
+        } else {
+            (None, None)
+        };
+
+        let mut acc_ood = None;
+        let mut acc_ood_mapping = Vec::new();
+        if fnovel_frames >= m {
+            if let Some((data, dim)) = &oracle_feats {
+                let (a, map) = kmeans_accuracy(data, *dim, &novel_truth, m, cfg.seed, cfg.n_init)?;
+                acc_ood = Some(a);
+                acc_ood_mapping = map;
+            }
+        } else if fnovel_frames > 0 {
+            tracing::warn!(
+                novel_frames = fnovel_frames,
+                m,
+                "fewer novel frames than clusters: no ACC_OOD"
+            );
+        }
+
+        // End-to-end: cluster every flagged frame, score the flagged novel ones (percent of
+        // the novel frames).
+        let e2e_acc = |k: usize| -> Result<Option<f64>> {
+            let Some((data, dim)) = &flagged_feats else {
+                return Ok(None);
+            };
+            let km = kmeans(data, *dim, k, cfg.seed, cfg.n_init)?;
+            let (cl, tr): (Vec<usize>, Vec<usize>) = fflagged
+                .iter()
+                .zip(&km.labels)
+                .filter(|(f, _)| classes.is_novel(f.truth))
+                .map(|(f, &c)| (c, f.truth as usize))
+                .unzip();
+            let hits = hungarian_accuracy(&cl, &tr).0 * cl.len() as f64;
+            Ok(Some(100.0 * hits / fnovel_frames as f64))
+        };
+        let mut acc_ood_e2e = None;
+        if fnovel_frames > 0 {
+            if fflagged_count == 0 {
+                acc_ood_e2e = Some(0.0);
+            } else {
+                acc_ood_e2e = e2e_acc(m.min(fflagged_count))?;
+            }
+        }
+
+        // M estimated, when the features and the statistics are there. The threshold comes
+        // from the frames the model kept known, by the class it published (no truth needed).
+        // At M̂ = M the ACC_OOD is the one above (K-means with the same seed).
+        let (mut m_oracle, mut m_e2e) = (None, None);
+        if let (Some(e), Some(st), true) = (&cfg.estimate, &cfg.stats, fnovel_frames > 0) {
+            let published = |f: &FrameRecord| f.label.unwrap_or(f.pred) as i64;
+            let known = segments_of(&fseqs, st, e.chunk, |f| !f.novel, published);
+            let k_known = {
+                let mut p: Vec<i64> = flabelled().filter(|f| !f.novel).map(published).collect();
+                p.sort_unstable();
+                p.dedup();
+                p.len()
+            };
+            let oracle = segments_of(
+                &fseqs,
+                st,
+                e.chunk,
+                |f| classes.is_novel(f.truth),
+                |f| f.truth,
+            );
+            let flagged_segs = segments_of(&fseqs, st, e.chunk, |f| f.novel, |_| 0);
+            let dim = st.dim();
+            match estimate_m(&oracle, &known, k_known, dim, e) {
+                Ok(est) => {
+                    let acc = match &oracle_feats {
+                        _ if est.m == m => acc_ood,
+                        Some((data, d)) if fnovel_frames >= est.m => Some(
+                            kmeans_accuracy(data, *d, &novel_truth, est.m, cfg.seed, cfg.n_init)?.0,
+                        ),
+                        _ => None,
+                    };
+                    m_oracle = Some(MReport::new(est, present.len(), acc));
+                }
+                Err(err) => tracing::warn!("no oracle estimate of M: {err}"),
+            }
+            match estimate_m(&flagged_segs, &known, k_known, dim, e) {
+                Ok(est) => {
+                    let acc = if est.m == m.min(fflagged_count) {
+                        acc_ood_e2e
+                    } else if fflagged_count >= est.m {
+                        e2e_acc(est.m)?
+                    } else {
+                        None
+                    };
+                    m_e2e = Some(MReport::new(est, present.len(), acc));
+                }
+                Err(err) => tracing::warn!("no end-to-end estimate of M: {err}"),
+            }
+        }
+
+        // Online pseudo-classes, when the run had a clusterer (some flagged frame carries
+        // one). With `m: auto` a flagged frame may belong to no pseudo-class yet: it counts as
+        // a miss.
+        let has_pseudo = self.online.any_pseudo;
+        let acc_ood_online = (self.novel_frames > 0 && has_pseudo).then(|| {
+            let (frac, _) = hungarian_table(&self.online.table);
+            let n: u64 = self.online.table.values().sum();
+            100.0 * frac * n as f64 / self.novel_frames as f64
+        });
+        let m_online = has_pseudo.then(|| self.online.report(classes, &present));
+
+        let h = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| h_score(a, b));
+        let f1 = self.f1.map(f1_of_counts);
+        Ok(Report {
+            sequences: self.sequences,
+            feature_sequences: fseqs.len(),
+            frames: self.frames,
+            known_frames: self.known_frames,
+            novel_frames: self.novel_frames,
+            other_frames: self.frames - self.known_frames - self.novel_frames,
+            flagged_frames: self.flagged,
+            acc_close: pct(self.close_right, self.known_frames),
+            acc_open,
+            f1_10: f1[0],
+            f1_25: f1[1],
+            f1_50: f1[2],
+            edit,
+            id_recall: pct(self.id_kept, self.known_frames),
+            novel_recall: pct(self.novel_flagged, self.novel_frames),
+            auroc: auroc_v,
+            auroc_rounded_to_bits: self.scores.rounded_to_bits(),
+            clusters: m,
+            acc_ood,
+            acc_ood_mapping,
+            acc_ood_e2e,
+            acc_ood_online,
+            h_score: h(auroc_v, acc_ood),
+            h_score_e2e: h(auroc_v, acc_ood_e2e),
+            m_oracle,
+            m_e2e,
+            m_online,
+        })
+    }
 }

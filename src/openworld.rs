@@ -18,6 +18,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
@@ -425,21 +426,31 @@ pub fn hungarian_accuracy(clusters: &[usize], truth: &[usize]) -> (f64, Vec<(usi
             "hungarian_accuracy: length mismatch, using the common prefix"
         );
     }
-    let n = clusters.len().min(truth.len());
+    let mut table: BTreeMap<(usize, usize), u64> = BTreeMap::new();
+    for (&c, &g) in clusters.iter().zip(truth) {
+        *table.entry((c, g)).or_default() += 1;
+    }
+    hungarian_table(&table)
+}
+
+/// [`hungarian_accuracy`] from the contingency counts: frames per `(cluster, truth)` pair.
+/// Streaming evaluations keep only these counts, whatever the number of frames.
+pub fn hungarian_table(table: &BTreeMap<(usize, usize), u64>) -> (f64, Vec<(usize, usize)>) {
+    let n: u64 = table.values().sum();
     if n == 0 {
         return (0.0, Vec::new());
     }
-    let mut cu: Vec<usize> = clusters[..n].to_vec();
+    let mut cu: Vec<usize> = table.keys().map(|k| k.0).collect();
     cu.sort_unstable();
     cu.dedup();
-    let mut gu: Vec<usize> = truth[..n].to_vec();
+    let mut gu: Vec<usize> = table.keys().map(|k| k.1).collect();
     gu.sort_unstable();
     gu.dedup();
-    let mut table = vec![0i64; cu.len() * gu.len()];
-    for (c, g) in clusters.iter().zip(truth) {
+    let mut dense = vec![0i64; cu.len() * gu.len()];
+    for (&(c, g), &count) in table {
         // Both ids come from the sorted unique lists, so the searches cannot fail.
-        if let (Ok(i), Ok(j)) = (cu.binary_search(c), gu.binary_search(g)) {
-            table[i * gu.len() + j] += 1;
+        if let (Ok(i), Ok(j)) = (cu.binary_search(&c), gu.binary_search(&g)) {
+            dense[i * gu.len() + j] += count as i64;
         }
     }
     // kuhn_munkres needs rows ≤ columns: put the shorter side on the rows.
@@ -451,9 +462,9 @@ pub fn hungarian_accuracy(clusters: &[usize], truth: &[usize]) -> (f64, Vec<(usi
     };
     let weights = Matrix::from_fn(rows, cols, |(r, c)| {
         if transpose {
-            table[c * gu.len() + r]
+            dense[c * gu.len() + r]
         } else {
-            table[r * gu.len() + c]
+            dense[r * gu.len() + c]
         }
     });
     let (total, assign) = kuhn_munkres(&weights);

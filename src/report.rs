@@ -1,7 +1,7 @@
 //! Evaluation reports of a replay (or `owas eval`): `report.json`, `report.md`, the figures
 //! (as data, for the caller to draw) and the per-frame export `frames.csv`.
 //!
-//! Every number in the report comes from [`crate::metrics::evaluate`] over the replayed
+//! Every number in the report comes from [`crate::metrics::Evaluator`] (the streaming [`crate::metrics::evaluate`]) over the replayed
 //! frames, with ACC_OOD's K-means using M = the number of novel classes the model was trained
 //! without (the paper's protocol). `report.json` holds only deterministic values (no times, no
 //! output paths), so two runs over the same input give the same bytes; there are figures only
@@ -19,7 +19,7 @@ use crate::config::Protocol;
 use crate::error::{Error, Result};
 use crate::figure::{Figure, Lane, Plot, ScatterGroup, Swatch};
 use crate::layout::Layout;
-use crate::metrics::{self, EvalConfig, Report, SequenceRecords, TABLE_HEADER, UNKNOWN};
+use crate::metrics::{self, EvalConfig, Report, TABLE_HEADER, UNKNOWN};
 use crate::openworld::{ClusterConfig, NoveltyDetector};
 use crate::replay::SequenceResult;
 use crate::runtime::Runtime;
@@ -291,9 +291,12 @@ pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
         (None, None)
     } else {
         let feat_dim = rt.meta.model.feat_dim();
-        let records: Vec<SequenceRecords> =
-            with_truth.iter().map(|r| r.records(feat_dim)).collect();
-        let report = metrics::evaluate(&records, &rt.classes, &eval)?;
+        // One sequence's records at a time: only those with features stay.
+        let mut ev = metrics::Evaluator::new(&rt.classes, &eval);
+        for r in &with_truth {
+            ev.push(r.records(feat_dim))?;
+        }
+        let report = ev.finish()?;
         // Confusion: truth classes that occur × model classes, pseudo-classes and, with
         // `m: auto`, the novel frames of no pseudo-class.
         let m = pseudo_columns(&with_truth);
@@ -535,6 +538,14 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
                      {} sequences whose features the feature budget kept (a sample of whole \
                      sequences; `owas eval --feature-frames`).\n",
                     r.feature_sequences, r.sequences
+                );
+            }
+            if let Some(bits) = r.auroc_rounded_to_bits {
+                let _ = writeln!(
+                    s,
+                    "The AUROC counts the novelty scores rounded to {bits} mantissa bits (there \
+                     were too many distinct scores for exact counts in bounded memory); scores \
+                     that round together count as ties.\n"
                 );
             }
             m_section(&mut s, r, &report.model.layout);

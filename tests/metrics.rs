@@ -4,9 +4,10 @@
 
 use owas::metrics::{
     auroc, edit_score, evaluate, f1_at_k, f_score_counts, frame_accuracy, h_score, kmeans_accuracy,
-    levenshtein, segments, ClassSets, EvalConfig, FrameRecord, Report, Segment, SegmentOptions,
-    SequenceRecords, F1_OVERLAPS, UNKNOWN,
+    levenshtein, segments, ClassSets, EvalConfig, Evaluator, FrameRecord, Report, ScoreCounts,
+    Segment, SegmentOptions, SequenceRecords, F1_OVERLAPS, UNKNOWN,
 };
+use rand::{Rng, SeedableRng};
 use serde_json::Value;
 
 const TOL: f64 = 1e-9;
@@ -311,6 +312,103 @@ fn with_features_for_a_sample_of_sequences_the_clustering_metrics_cover_that_sam
     let r = evaluate(&[none, two], &classes, &cfg).unwrap();
     assert_eq!(r.feature_sequences, 0);
     assert!(r.acc_ood.is_none() && r.acc_ood_e2e.is_none());
+}
+
+#[test]
+fn score_counts_stay_within_their_cap_and_keep_the_auroc_close() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let n = 20_000;
+    let (mut pos, mut score) = (Vec::new(), Vec::new());
+    for _ in 0..n {
+        let p = rng.random_bool(0.3);
+        // Overlapping score clouds of both signs, as energy scores are.
+        let s: f32 = rng.random_range(-3.0..2.0) + if p { 0.8 } else { 0.0 };
+        pos.push(p);
+        score.push(s);
+    }
+    let exact = auroc(&pos, &score).unwrap();
+    let mut c = ScoreCounts::with_max_keys(512);
+    for (&p, &s) in pos.iter().zip(&score) {
+        c.add(p, s).unwrap();
+    }
+    let bits = c
+        .rounded_to_bits()
+        .expect("20,000 distinct scores over 512 keys round");
+    let rounded = c.auroc().unwrap();
+    assert_eq!(
+        c.totals(),
+        (
+            pos.iter().filter(|p| !**p).count() as u64,
+            pos.iter().filter(|p| **p).count() as u64
+        )
+    );
+    // Rounding to `bits` mantissa bits: ties only among scores within a relative 2^-bits, a
+    // small share of the pairs here.
+    assert!(bits >= 4, "rounded to {bits} bits");
+    assert!(
+        (rounded - exact).abs() < 0.5,
+        "rounded {rounded} against exact {exact} ({bits} bits)"
+    );
+    // Under the cap the counts are exact, −0 and +0 one value.
+    let mut e = ScoreCounts::default();
+    for (&p, &s) in pos.iter().zip(&score).take(1000) {
+        e.add(p, s).unwrap();
+    }
+    assert_eq!(e.rounded_to_bits(), None);
+    assert_eq!(
+        e.auroc().unwrap(),
+        auroc(&pos[..1000], &score[..1000]).unwrap()
+    );
+    close(
+        auroc(&[false, true], &[-0.0, 0.0]).unwrap(),
+        50.0,
+        "signed zeros tie",
+    );
+    assert!(c.add(true, f32::NAN).is_err());
+}
+
+#[test]
+fn the_evaluator_keeps_only_the_sequences_with_features_and_agrees_with_evaluate() {
+    let classes = ClassSets {
+        known: vec![0, 2],
+        novel: vec![1, 3],
+    };
+    let (a, b) = (vec![0.0, 0.0], vec![10.0, 0.0]);
+    let feats = |on: bool, v: &Vec<f32>| if on { v.clone() } else { vec![] };
+    let seq = |name: &str, on: bool| SequenceRecords {
+        name: name.into(),
+        frames: vec![
+            rec(0, 0, 0.1, false, feats(on, &a), None),
+            rec(1, 0, 0.9, true, feats(on, &a), Some(0)),
+            rec(1, 1, 0.4, false, feats(on, &a), None),
+            rec(3, 1, 0.6, true, feats(on, &b), Some(1)),
+            rec(3, 1, 0.65, true, feats(on, &b), Some(1)),
+            rec(2, 1, 0.7, true, feats(on, &b), Some(1)),
+            rec(-1, 0, 0.5, true, vec![], Some(0)),
+        ],
+    };
+    let seqs = vec![seq("x", false), seq("y", true), seq("z", false)];
+    let cfg = EvalConfig::default();
+    let mut e = Evaluator::new(&classes, &cfg);
+    for s in &seqs {
+        e.push(s.clone()).unwrap();
+    }
+    assert_eq!(e.kept_sequences(), 1, "only y carries features");
+    let streamed = e.finish().unwrap();
+    assert_eq!(streamed, evaluate(&seqs, &classes, &cfg).unwrap());
+    assert_eq!((streamed.sequences, streamed.feature_sequences), (3, 1));
+    assert_eq!((streamed.frames, streamed.novel_frames), (18, 12));
+    // The online account over the whole stream: ids 0 and 1 each stand for a novel class,
+    // both open on their class's first frame.
+    let online = streamed.m_online.unwrap();
+    assert_eq!((online.published, online.found, online.spurious), (2, 2, 0));
+    assert_eq!(online.frames_to_open, vec![(1, Some(0)), (3, Some(0))]);
+    // ACC_OOD online: 9 novel frames flagged with their class's id of 12 novel frames.
+    close(streamed.acc_ood_online.unwrap(), 75.0, "online");
+    // A NaN score fails once the AUROC is wanted.
+    let mut bad = seq("bad", false);
+    bad.frames[0].novelty = f32::NAN;
+    assert!(evaluate(&[bad], &classes, &cfg).is_err());
 }
 
 #[test]
