@@ -26,13 +26,42 @@ pub struct ScatterGroup {
     pub points: Vec<(f64, f64)>,
 }
 
-/// One lane of a timeline: a label per frame (`None` = unlabelled, drawn blank).
+/// One lane of a timeline: runs of one label (`None` = unlabelled, drawn blank), so that a
+/// lane's size is its number of segments, not of frames.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Lane {
     /// Lane title (left of the lane).
     pub name: String,
-    /// One label per frame.
-    pub labels: Vec<Option<usize>>,
+    /// `(label, frames)` runs in order.
+    pub runs: Vec<(Option<usize>, usize)>,
+}
+
+impl Lane {
+    /// A lane of no frame yet.
+    pub fn new(name: impl Into<String>) -> Self {
+        Lane {
+            name: name.into(),
+            runs: Vec::new(),
+        }
+    }
+
+    /// Appends one frame's label.
+    pub fn push(&mut self, label: Option<usize>) {
+        match self.runs.last_mut() {
+            Some((l, n)) if *l == label => *n += 1,
+            _ => self.runs.push((label, 1)),
+        }
+    }
+
+    /// Frames in the lane.
+    pub fn len(&self) -> usize {
+        self.runs.iter().map(|r| r.1).sum()
+    }
+
+    /// Whether the lane has no frame.
+    pub fn is_empty(&self) -> bool {
+        self.runs.is_empty()
+    }
 }
 
 /// What one figure shows.

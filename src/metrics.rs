@@ -303,7 +303,7 @@ pub fn auroc(is_positive: &[bool], score: &[f32]) -> Result<f64> {
     }
     let mut counts = ScoreCounts::exact();
     for (&p, &s) in is_positive.iter().zip(score) {
-        counts.add(p, s)?;
+        counts.add(p, s);
     }
     counts.auroc()
 }
@@ -322,6 +322,8 @@ pub struct ScoreCounts {
     /// Low bits of the key dropped by rounding.
     shift: u32,
     max_keys: usize,
+    /// NaN scores seen (the AUROC is an error then).
+    nan: u64,
 }
 
 impl Default for ScoreCounts {
@@ -345,6 +347,7 @@ impl ScoreCounts {
             counts: Default::default(),
             shift: 0,
             max_keys: max_keys.max(2),
+            nan: 0,
         }
     }
 
@@ -355,10 +358,11 @@ impl ScoreCounts {
         ordered >> self.shift
     }
 
-    /// Counts one frame; errors on a NaN score.
-    pub fn add(&mut self, positive: bool, score: f32) -> Result<()> {
+    /// Counts one frame (a NaN score makes the AUROC an error).
+    pub fn add(&mut self, positive: bool, score: f32) {
         if score.is_nan() {
-            return Err(Error::Input("NaN score in AUROC input".into()));
+            self.nan += 1;
+            return;
         }
         let key = self.key(score);
         self.counts.entry(key).or_default()[usize::from(positive)] += 1;
@@ -371,7 +375,6 @@ impl ScoreCounts {
                 e[1] += c[1];
             }
         }
-        Ok(())
     }
 
     /// (negatives, positives) counted.
@@ -388,8 +391,14 @@ impl ScoreCounts {
     }
 
     /// AUROC (percent), ties counted one half (Mann–Whitney U from mid-ranks); errors when a
-    /// class is missing.
+    /// class is missing or a score was NaN.
     pub fn auroc(&self) -> Result<f64> {
+        if self.nan > 0 {
+            return Err(Error::Input(format!(
+                "NaN score in AUROC input ({} frames)",
+                self.nan
+            )));
+        }
         let (neg, pos) = self.totals();
         if pos == 0 || neg == 0 {
             return Err(Error::Input(format!(
@@ -844,23 +853,23 @@ impl OnlineCounts {
 /// The OOD metrics are `None` when features are missing or there are no novel frames. This is
 /// [`Evaluator`] over `seqs` in order.
 pub fn evaluate(seqs: &[SequenceRecords], classes: &ClassSets, cfg: &EvalConfig) -> Result<Report> {
-    let mut e = Evaluator::new(classes, cfg);
+    let mut e = Evaluator::new(classes.clone(), cfg.clone());
     for s in seqs {
-        e.push(s.clone())?;
+        e.push(s)?;
     }
-    e.finish()
+    e.finish(seqs)
 }
 
 /// [`evaluate`], one sequence at a time: every metric but those that cluster features is
-/// accumulated as the sequences come (counts, segment scores per sequence, the AUROC's
-/// [`ScoreCounts`], the online pseudo-classes' counts), so only the sequences that carry
-/// features are kept (a feature budget bounds those, see
-/// [`crate::replay::FeatureSample`]). Without any features every sequence counts for the
-/// clustering metrics, which then find their features missing.
+/// accumulated as the sequences are pushed (counts, segment scores per sequence, the AUROC's
+/// [`ScoreCounts`], the online pseudo-classes' counts), in memory that does not grow with the
+/// frames. The metrics that cluster features run at [`Evaluator::finish`] on the sequences
+/// handed to it that carry features (a feature budget bounds those, see
+/// [`crate::replay::FeatureSample`]); without any, they find their features missing.
 #[derive(Debug)]
-pub struct Evaluator<'a> {
-    classes: &'a ClassSets,
-    cfg: &'a EvalConfig,
+pub struct Evaluator {
+    classes: ClassSets,
+    cfg: EvalConfig,
     sequences: usize,
     frames: usize,
     known_frames: usize,
@@ -873,16 +882,13 @@ pub struct Evaluator<'a> {
     f1: [(usize, usize, usize); 3],
     edit_sum: f64,
     scores: ScoreCounts,
-    /// A NaN novelty score was seen (an error once the AUROC is asked for).
-    nan_score: bool,
     present: std::collections::BTreeSet<usize>,
     online: OnlineCounts,
-    with_feat: Vec<SequenceRecords>,
 }
 
-impl<'a> Evaluator<'a> {
+impl Evaluator {
     /// An evaluation of no sequence yet.
-    pub fn new(classes: &'a ClassSets, cfg: &'a EvalConfig) -> Self {
+    pub fn new(classes: ClassSets, cfg: EvalConfig) -> Self {
         Evaluator {
             classes,
             cfg,
@@ -898,10 +904,8 @@ impl<'a> Evaluator<'a> {
             f1: [(0, 0, 0); 3],
             edit_sum: 0.0,
             scores: ScoreCounts::default(),
-            nan_score: false,
             present: Default::default(),
             online: OnlineCounts::default(),
-            with_feat: Vec::new(),
         }
     }
 
@@ -918,23 +922,9 @@ impl<'a> Evaluator<'a> {
             })
     }
 
-    fn count_score(&mut self, positive: bool, score: f32) {
-        if score.is_nan() {
-            self.nan_score = true;
-        } else if let Err(e) = self.scores.add(positive, score) {
-            // Only NaN fails, and that was caught above.
-            tracing::warn!("novelty score not counted: {e}");
-        }
-    }
-
-    /// Sequences kept so far (those with features).
-    pub fn kept_sequences(&self) -> usize {
-        self.with_feat.len()
-    }
-
-    /// Counts the next sequence; it is kept only if it carries features.
-    pub fn push(&mut self, seq: SequenceRecords) -> Result<()> {
-        let classes = self.classes;
+    /// Counts the next sequence of the stream.
+    pub fn push(&mut self, seq: &SequenceRecords) -> Result<()> {
+        let classes = &self.classes;
         // Open-set labels of the labelled frames (the unlabelled ones are stripped, but a
         // prediction out of range is an error wherever it is).
         let mut truth = Vec::with_capacity(seq.frames.len());
@@ -963,12 +953,12 @@ impl<'a> Evaluator<'a> {
                 self.novel_frames += 1;
                 self.novel_flagged += usize::from(f.novel);
                 self.present.insert(f.truth as usize);
-                self.count_score(true, f.novelty);
+                self.scores.add(true, f.novelty);
             } else if f.truth >= 0 && classes.known.contains(&(f.truth as usize)) {
                 self.known_frames += 1;
                 self.close_right += usize::from(self.known_of(f.pred)? == f.truth);
                 self.id_kept += usize::from(!f.novel);
-                self.count_score(false, f.novelty);
+                self.scores.add(false, f.novelty);
             }
             self.online.add(f, classes);
         }
@@ -981,15 +971,14 @@ impl<'a> Evaluator<'a> {
         );
         self.edit_sum += edit_of(&pred, &truth, &self.cfg.segments);
         self.sequences += 1;
-        if seq.frames.iter().any(|f| !f.feat.is_empty()) {
-            self.with_feat.push(seq);
-        }
         Ok(())
     }
 
-    /// The report over every sequence pushed.
-    pub fn finish(self) -> Result<Report> {
-        let (classes, cfg) = (self.classes, self.cfg);
+    /// The report over every sequence pushed; the metrics that cluster features run on those
+    /// of `feature_seqs` that carry features (pushed ones: their novel frames are the
+    /// denominators then).
+    pub fn finish(self, feature_seqs: &[SequenceRecords]) -> Result<Report> {
+        let (classes, cfg) = (&self.classes, &self.cfg);
         let pct = |a: usize, b: usize| (b > 0).then(|| 100.0 * a as f64 / b as f64);
         let acc_open = (self.frames > 0).then(|| pct(self.open_right, self.frames).unwrap_or(0.0));
         let edit = if self.sequences == 0 {
@@ -998,9 +987,6 @@ impl<'a> Evaluator<'a> {
             self.edit_sum / self.sequences as f64
         };
         let auroc_v = if self.known_frames > 0 && self.novel_frames > 0 {
-            if self.nan_score {
-                return Err(Error::Input("NaN score in AUROC input".into()));
-            }
             Some(self.scores.auroc()?)
         } else {
             None
@@ -1009,7 +995,10 @@ impl<'a> Evaluator<'a> {
         let m = cfg.m.unwrap_or(present.len()).max(1);
 
         // The metrics that cluster features, on the sequences that carry them.
-        let fseqs: Vec<&SequenceRecords> = self.with_feat.iter().collect();
+        let fseqs: Vec<&SequenceRecords> = feature_seqs
+            .iter()
+            .filter(|s| s.frames.iter().any(|f| !f.feat.is_empty()))
+            .collect();
         let flabelled = || labelled_frames(&fseqs);
         let (fnovel_frames, fflagged_count) = if fseqs.is_empty() {
             (self.novel_frames, self.flagged)

@@ -510,21 +510,46 @@ fn replay_metadata(rt: &Runtime) -> BTreeMap<String, String> {
     md
 }
 
-/// Replays `bags` in order through one pipeline (see the module docs).
+/// Replays `bags` in order through one pipeline (see the module docs), and collects the
+/// results; with a feature budget only a sample of them keeps its features
+/// ([`FeatureSample`]).
 pub fn replay_bags(
     rt: &Runtime,
     bags: &[PathBuf],
     opts: &ReplayOptions,
 ) -> Result<Vec<SequenceResult>> {
-    let mut session = replay_session(rt)?;
-    let bar = crate::progress::or_quiet(&opts.progress);
-    bar.start(bags.len() as u64, "bags", "replay");
     let mut out = Vec::with_capacity(bags.len());
-    let mut frames = 0usize;
     let mut sample = opts
         .feature_frames
         .filter(|_| opts.keep_features)
         .map(FeatureSample::new);
+    replay_each(rt, bags, opts, |r| {
+        out.push(r);
+        if let Some(s) = sample.as_mut() {
+            s.offer(&mut out);
+        }
+        Ok(())
+    })?;
+    if let Some(s) = sample {
+        s.log();
+    }
+    Ok(out)
+}
+
+/// Replays `bags` in order through one pipeline (see the module docs), handing each bag's
+/// result to `each` as soon as it is done, so that a caller that digests them
+/// ([`crate::report::ReportBuilder`]) holds one bag's frames at a time.
+/// `opts.feature_frames` is the caller's to apply.
+pub fn replay_each(
+    rt: &Runtime,
+    bags: &[PathBuf],
+    opts: &ReplayOptions,
+    mut each: impl FnMut(SequenceResult) -> Result<()>,
+) -> Result<()> {
+    let mut session = replay_session(rt)?;
+    let bar = crate::progress::or_quiet(&opts.progress);
+    bar.start(bags.len() as u64, "bags", "replay");
+    let mut frames = 0usize;
     for bag in bags {
         bar.message(&format!(
             "{frames} frames, {}",
@@ -535,23 +560,11 @@ pub fn replay_bags(
         let r = replay_bag(rt, &mut session, bag, opts)?;
         frames += r.frames.len();
         tracing::debug!(bag = %bag.display(), frames = r.frames.len(), segments = r.segments, "replayed");
-        out.push(r);
-        if let Some(s) = sample.as_mut() {
-            s.offer(&mut out);
-        }
+        each(r)?;
         bar.inc(1);
     }
     bar.finish();
-    if let Some(s) = sample.filter(|s| s.dropped > 0) {
-        tracing::info!(
-            kept = s.kept.len(),
-            dropped = s.dropped,
-            frames = s.total,
-            budget = s.budget,
-            "features kept for a sample of the sequences (feature budget)"
-        );
-    }
-    Ok(out)
+    Ok(())
 }
 
 /// A sample of whole sequences whose features are kept, within a budget of labelled frames.
@@ -564,12 +577,21 @@ pub fn replay_bags(
 #[derive(Debug)]
 pub struct FeatureSample {
     budget: usize,
-    /// (key, index into the results, labelled frames) of the kept sequences.
+    /// (key, caller's id, labelled frames) of the kept sequences.
     kept: Vec<(u64, usize, usize)>,
     /// Smallest key dropped so far: a sequence of larger key can never be kept again.
     min_dropped: Option<u64>,
     total: usize,
     dropped: usize,
+}
+
+/// What [`FeatureSample::offer_id`] decided.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Offered {
+    /// Whether the offered sequence is in the sample.
+    pub kept: bool,
+    /// Ids of earlier sequences that fell out of it (their features are to be freed).
+    pub evicted: Vec<usize>,
 }
 
 impl FeatureSample {
@@ -584,8 +606,37 @@ impl FeatureSample {
         }
     }
 
-    /// Offers the last sequence of `results` to the sample; the features of whatever falls
-    /// out of it (that one, or earlier ones of larger key) are freed.
+    /// Offers the sequence the caller calls `id` (its `name`, `bag`, and `frames` labelled
+    /// frames with features).
+    pub fn offer_id(&mut self, id: usize, name: &str, bag: &Path, frames: usize) -> Offered {
+        let key = sample_key(name, bag);
+        let mut evicted = Vec::new();
+        if self.min_dropped.is_some_and(|d| key >= d) {
+            self.dropped += 1;
+            return Offered {
+                kept: false,
+                evicted,
+            };
+        }
+        self.kept.push((key, id, frames));
+        self.total += frames;
+        while self.total > self.budget {
+            let Some(pos) = (0..self.kept.len()).max_by_key(|&i| self.kept[i].0) else {
+                break;
+            };
+            let (k, i, n) = self.kept.swap_remove(pos);
+            self.total -= n;
+            self.dropped += 1;
+            self.min_dropped = Some(self.min_dropped.map_or(k, |d| d.min(k)));
+            evicted.push(i);
+        }
+        let kept = !evicted.contains(&id);
+        evicted.retain(|&i| i != id);
+        Offered { kept, evicted }
+    }
+
+    /// Offers the last sequence of `results` (its index the id) to the sample; the features
+    /// of whatever falls out of it (that one, or earlier ones of larger key) are freed.
     pub fn offer(&mut self, results: &mut [SequenceResult]) {
         let Some(idx) = results.len().checked_sub(1) else {
             return;
@@ -595,32 +646,31 @@ impl FeatureSample {
             return;
         }
         let n = r.frames.iter().filter(|f| f.truth >= 0).count();
-        let key = sample_key(&r.name, &r.bag);
-        if self.min_dropped.is_some_and(|d| key >= d) {
-            self.drop_features(results, idx, key);
-            return;
+        let o = self.offer_id(idx, &r.name, &r.bag, n);
+        if !o.kept {
+            results[idx].features = Vec::new();
         }
-        self.kept.push((key, idx, n));
-        self.total += n;
-        while self.total > self.budget {
-            let Some(pos) = (0..self.kept.len()).max_by_key(|&i| self.kept[i].0) else {
-                break;
-            };
-            let (k, i, n) = self.kept.swap_remove(pos);
-            self.total -= n;
-            self.drop_features(results, i, k);
+        for i in o.evicted {
+            results[i].features = Vec::new();
         }
-    }
-
-    fn drop_features(&mut self, results: &mut [SequenceResult], idx: usize, key: u64) {
-        results[idx].features = Vec::new();
-        self.dropped += 1;
-        self.min_dropped = Some(self.min_dropped.map_or(key, |d| d.min(key)));
     }
 
     /// Labelled frames whose features are kept.
     pub fn frames(&self) -> usize {
         self.total
+    }
+
+    /// Logs what the budget left out, if anything.
+    pub fn log(&self) {
+        if self.dropped > 0 {
+            tracing::info!(
+                kept = self.kept.len(),
+                dropped = self.dropped,
+                frames = self.total,
+                budget = self.budget,
+                "features kept for a sample of the sequences (feature budget)"
+            );
+        }
     }
 }
 

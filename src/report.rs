@@ -232,16 +232,144 @@ fn open_labels(rt: &Runtime, r: &SequenceResult) -> (Vec<i64>, Vec<i64>) {
         .unzip()
 }
 
-/// Builds the report of a replay (metrics only when some sequence has ground truth).
+/// Builds the report of a replay (metrics only when some sequence has ground truth): a
+/// [`ReportBuilder`] over `results`.
 pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
-    let layout = &rt.layout;
-    let eval = eval_config(rt);
-    let mut totals = Totals {
-        bags: results.len(),
-        ..Totals::default()
-    };
-    let mut sequences = Vec::with_capacity(results.len());
+    let mut b = ReportBuilder::new(rt, None, false);
     for r in results {
+        b.add(r)?;
+    }
+    Ok(b.finish(0)?.0)
+}
+
+/// Novelty scores kept per group for the score histogram, at most (a uniform sample beyond).
+pub const HISTOGRAM_SCORES: usize = 100_000;
+
+/// A prediction column of the confusion counts and the timelines, before the number of
+/// pseudo-class columns is known.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Predicted {
+    /// A model (known) class.
+    Model(usize),
+    /// A pseudo-class id.
+    Pseudo(usize),
+    /// Novel, in no pseudo-class yet (`m: auto`).
+    Ungrouped,
+}
+
+impl Predicted {
+    fn of(f: &crate::replay::FrameRow) -> Self {
+        if f.novel && f.pseudo_class < 0 {
+            Predicted::Ungrouped
+        } else if f.novel {
+            Predicted::Pseudo(f.pseudo_class as usize)
+        } else {
+            Predicted::Model(f.closed_set)
+        }
+    }
+}
+
+/// A uniform sample of at most `cap` values of a stream (Vitter's algorithm R, seeded):
+/// every value while they fit. Hand-written because `rand`'s samplers take the whole
+/// iterator at once.
+#[derive(Debug)]
+struct Reservoir {
+    cap: usize,
+    seen: u64,
+    values: Vec<f32>,
+    rng: rand::rngs::StdRng,
+}
+
+impl Reservoir {
+    fn new(cap: usize, seed: u64) -> Self {
+        Reservoir {
+            cap,
+            seen: 0,
+            values: Vec::new(),
+            rng: rand::rngs::StdRng::seed_from_u64(seed),
+        }
+    }
+
+    fn push(&mut self, v: f32) {
+        use rand::Rng;
+        if self.values.len() < self.cap {
+            self.values.push(v);
+        } else {
+            let j = self.rng.random_range(0..=self.seen);
+            if let Some(slot) = self.values.get_mut(j as usize) {
+                *slot = v;
+            }
+        }
+        self.seen += 1;
+    }
+}
+
+/// One sequence's timeline, labels as [`Predicted`] until the columns are known.
+#[derive(Debug)]
+struct TimelineRuns {
+    name: String,
+    truth: Lane,
+    pred: Vec<(Option<Predicted>, usize)>,
+}
+
+/// The report of a replay, built one sequence at a time: each [`SequenceResult`] is digested
+/// as it comes (its summary, the totals, the streaming metrics of [`metrics::Evaluator`], the
+/// confusion counts and, for the figures, run-length timelines and a bounded sample of
+/// novelty scores), and only the sequences whose features are kept stay whole: all of them
+/// without a feature budget, else the budget's [`crate::replay::FeatureSample`]. With a
+/// budget, memory grows with the number of sequences (their summaries), not with their
+/// frames.
+pub struct ReportBuilder<'a> {
+    rt: &'a Runtime,
+    eval: EvalConfig,
+    evaluator: metrics::Evaluator,
+    totals: Totals,
+    sequences: Vec<SequenceSummary>,
+    any_truth: bool,
+    confusion: std::collections::BTreeMap<(usize, Predicted), u64>,
+    /// Over every frame of the sequences with truth: pseudo-class columns (one more than the
+    /// largest id published) and whether some novel frame had none.
+    pseudo_columns: usize,
+    ungrouped: bool,
+    sample: Option<crate::replay::FeatureSample>,
+    /// Sequences with truth whose features are kept, by arrival index.
+    kept: std::collections::BTreeMap<usize, SequenceResult>,
+    /// Figure data, when figures are wanted.
+    scores: Option<Vec<Reservoir>>,
+    timelines: Vec<TimelineRuns>,
+}
+
+impl<'a> ReportBuilder<'a> {
+    /// A report of no sequence yet. `feature_frames` is the feature budget (`None`: every
+    /// sequence's features are kept); `figures` collects what [`ReportBuilder::finish`] needs
+    /// for the figures.
+    pub fn new(rt: &'a Runtime, feature_frames: Option<usize>, figures: bool) -> Self {
+        let eval = eval_config(rt);
+        ReportBuilder {
+            rt,
+            evaluator: metrics::Evaluator::new(rt.classes.clone(), eval.clone()),
+            eval,
+            totals: Totals::default(),
+            sequences: Vec::new(),
+            any_truth: false,
+            confusion: Default::default(),
+            pseudo_columns: 0,
+            ungrouped: false,
+            sample: feature_frames.map(crate::replay::FeatureSample::new),
+            kept: Default::default(),
+            // ID first, then each novel class.
+            scores: figures.then(|| {
+                (0..=rt.classes.novel.len())
+                    .map(|g| Reservoir::new(HISTOGRAM_SCORES, g as u64))
+                    .collect()
+            }),
+            timelines: Vec::new(),
+        }
+    }
+
+    /// Digests the next sequence of the replay.
+    pub fn add(&mut self, r: &SequenceResult) -> Result<()> {
+        let rt = self.rt;
         let labelled = r.frames.iter().filter(|f| f.truth >= 0).count();
         let flagged = r.frames.iter().filter(|f| f.novel).count();
         let acc_open = if labelled > 0 {
@@ -250,6 +378,8 @@ pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
         } else {
             None
         };
+        let totals = &mut self.totals;
+        totals.bags += 1;
         totals.frames += r.frames.len();
         totals.labelled_frames += labelled;
         totals.flagged_frames += flagged;
@@ -263,7 +393,7 @@ pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
             BagStatus::Salvaged => totals.bags_salvaged += 1,
             BagStatus::Unreadable => totals.bags_unreadable += 1,
         }
-        sequences.push(SequenceSummary {
+        self.sequences.push(SequenceSummary {
             name: r.name.clone(),
             bag: r.bag.display().to_string(),
             output_bag: r
@@ -285,83 +415,199 @@ pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
             bag_status: r.health.clone(),
             cut_short: r.cut_short(),
         });
-    }
-    let with_truth: Vec<&SequenceResult> = results.iter().filter(|r| r.has_truth()).collect();
-    let (metrics, confusion) = if with_truth.is_empty() {
-        (None, None)
-    } else {
+        if !r.has_truth() {
+            return Ok(());
+        }
+        self.any_truth = true;
         let feat_dim = rt.meta.model.feat_dim();
-        // One sequence's records at a time: only those with features stay.
-        let mut ev = metrics::Evaluator::new(&rt.classes, &eval);
-        for r in &with_truth {
-            ev.push(r.records(feat_dim))?;
-        }
-        let report = ev.finish()?;
-        // Confusion: truth classes that occur × model classes, pseudo-classes and, with
-        // `m: auto`, the novel frames of no pseudo-class.
-        let m = pseudo_columns(&with_truth);
-        let ungrouped = with_truth
-            .iter()
-            .any(|r| r.frames.iter().any(|f| f.novel && f.pseudo_class < 0));
-        let k = rt.class_names.len();
-        let mut cols = rt.class_names.clone();
-        cols.extend((0..m).map(|j| format!("novel-{j}")));
-        if ungrouped {
-            cols.push("novel".into());
-        }
-        let mut counts = vec![vec![0u64; cols.len()]; layout.num_classes()];
-        for r in &with_truth {
-            for f in r.frames.iter().filter(|f| f.truth >= 0) {
-                let col = if f.novel && f.pseudo_class < 0 {
-                    k + m
-                } else if f.novel {
-                    k + (f.pseudo_class as usize).min(m.saturating_sub(1))
-                } else {
-                    f.closed_set.min(k.saturating_sub(1))
-                };
-                if let Some(row) = counts.get_mut(f.truth as usize) {
-                    row[col] += 1;
-                }
+        self.evaluator.push(&r.records(feat_dim))?;
+        for f in r.frames.iter().filter(|f| f.novel) {
+            match Predicted::of(f) {
+                Predicted::Pseudo(j) => self.pseudo_columns = self.pseudo_columns.max(j + 1),
+                Predicted::Ungrouped => self.ungrouped = true,
+                Predicted::Model(_) => {}
             }
         }
-        let present: Vec<usize> = (0..layout.num_classes())
-            .filter(|&c| counts[c].iter().any(|&n| n > 0))
-            .collect();
-        let confusion = Confusion {
-            rows: present
-                .iter()
-                .map(|&c| layout.class_names[c].clone())
-                .collect(),
-            cols,
-            counts: present.iter().map(|&c| counts[c].clone()).collect(),
+        for f in r.frames.iter().filter(|f| f.truth >= 0) {
+            *self
+                .confusion
+                .entry((f.truth as usize, Predicted::of(f)))
+                .or_default() += 1;
+        }
+        if let Some(groups) = self.scores.as_mut() {
+            for f in r.frames.iter().filter(|f| f.truth >= 0) {
+                let c = f.truth as usize;
+                let g = if rt.classes.known.contains(&c) {
+                    Some(0)
+                } else {
+                    rt.classes.novel.iter().position(|&n| n == c).map(|i| i + 1)
+                };
+                if let Some(g) = g {
+                    groups[g].push(f.score);
+                }
+            }
+            let mut truth = Lane::new("truth");
+            let mut pred: Vec<(Option<Predicted>, usize)> = Vec::new();
+            for f in &r.frames {
+                truth.push((f.truth >= 0).then_some(f.truth as usize));
+                let p = Some(Predicted::of(f));
+                match pred.last_mut() {
+                    Some((l, n)) if *l == p => *n += 1,
+                    _ => pred.push((p, 1)),
+                }
+            }
+            self.timelines.push(TimelineRuns {
+                name: r.name.clone(),
+                truth,
+                pred,
+            });
+        }
+        if !r.features.is_empty() {
+            let id = self.sequences.len() - 1;
+            let keep = match self.sample.as_mut() {
+                None => true,
+                Some(s) => {
+                    let o = s.offer_id(id, &r.name, &r.bag, labelled);
+                    for i in o.evicted {
+                        self.kept.remove(&i);
+                    }
+                    o.kept
+                }
+            };
+            if keep {
+                self.kept.insert(id, r.clone());
+            }
+        }
+        Ok(())
+    }
+
+    /// The report, and with ground truth and figures asked for at [`ReportBuilder::new`] its
+    /// figures (t-SNE of at most `max_tsne_points` frames of the kept sequences).
+    pub fn finish(self, max_tsne_points: usize) -> Result<(EvalReport, Vec<Figure>)> {
+        let rt = self.rt;
+        let layout = &rt.layout;
+        if let Some(s) = &self.sample {
+            s.log();
+        }
+        let (m, ungrouped) = (self.pseudo_columns, self.ungrouped);
+        let k = rt.class_names.len();
+        let (metrics, confusion) = if !self.any_truth {
+            (None, None)
+        } else {
+            let feat_dim = rt.meta.model.feat_dim();
+            let records: Vec<metrics::SequenceRecords> =
+                self.kept.values().map(|r| r.records(feat_dim)).collect();
+            let report = self.evaluator.finish(&records)?;
+            drop(records);
+            // Confusion: truth classes that occur × model classes, pseudo-classes and, with
+            // `m: auto`, the novel frames of no pseudo-class.
+            let mut cols = rt.class_names.clone();
+            cols.extend((0..m).map(|j| format!("novel-{j}")));
+            if ungrouped {
+                cols.push("novel".into());
+            }
+            let mut counts = vec![vec![0u64; cols.len()]; layout.num_classes()];
+            for (&(truth, p), &n) in &self.confusion {
+                let col = match p {
+                    Predicted::Ungrouped => k + m,
+                    Predicted::Pseudo(j) => k + j.min(m.saturating_sub(1)),
+                    Predicted::Model(c) => c.min(k.saturating_sub(1)),
+                };
+                if let Some(row) = counts.get_mut(truth) {
+                    row[col] += n;
+                }
+            }
+            let present: Vec<usize> = (0..layout.num_classes())
+                .filter(|&c| counts[c].iter().any(|&n| n > 0))
+                .collect();
+            let confusion = Confusion {
+                rows: present
+                    .iter()
+                    .map(|&c| layout.class_names[c].clone())
+                    .collect(),
+                cols,
+                counts: present.iter().map(|&c| counts[c].clone()).collect(),
+            };
+            (Some(report), Some(confusion))
         };
-        (Some(report), Some(confusion))
-    };
-    Ok(EvalReport {
-        tool: concat!("owas ", env!("CARGO_PKG_VERSION")).to_string(),
-        model: ModelInfo {
-            path: rt.model_path.display().to_string(),
-            layout: layout.name.clone(),
-            classes: rt.class_names.clone(),
-            novel_classes: rt
-                .classes
-                .novel
-                .iter()
-                .map(|&c| layout.class_names[c].clone())
-                .collect(),
-            detector: rt.detector.clone(),
-            calibration_recall: rt.meta.calibration_recall,
-        },
-        pipeline: rt.config.pipeline.clone(),
-        cluster: rt.cluster.clone(),
-        eval,
-        sequences,
-        totals,
-        metrics,
-        confusion,
-        protocol: rt.config.protocol,
-        protocols: Vec::new(),
-    })
+        let report = EvalReport {
+            tool: concat!("owas ", env!("CARGO_PKG_VERSION")).to_string(),
+            model: ModelInfo {
+                path: rt.model_path.display().to_string(),
+                layout: layout.name.clone(),
+                classes: rt.class_names.clone(),
+                novel_classes: rt
+                    .classes
+                    .novel
+                    .iter()
+                    .map(|&c| layout.class_names[c].clone())
+                    .collect(),
+                detector: rt.detector.clone(),
+                calibration_recall: rt.meta.calibration_recall,
+            },
+            pipeline: rt.config.pipeline.clone(),
+            cluster: rt.cluster.clone(),
+            eval: self.eval,
+            sequences: self.sequences,
+            totals: self.totals,
+            metrics,
+            confusion,
+            protocol: rt.config.protocol,
+            protocols: Vec::new(),
+        };
+        let figures = match (self.scores, &report.confusion) {
+            (Some(scores), Some(conf)) => {
+                let kept: Vec<&SequenceResult> = self.kept.values().collect();
+                let groups = std::iter::once("ID (known classes)".to_string())
+                    .chain(
+                        rt.classes
+                            .novel
+                            .iter()
+                            .map(|&c| format!("novel: {}", layout.class_names[c])),
+                    )
+                    .zip(scores)
+                    .enumerate()
+                    .filter(|(g, (_, r))| *g == 0 || !r.values.is_empty())
+                    .map(|(_, (name, r))| {
+                        if r.seen > r.values.len() as u64 {
+                            let name =
+                                format!("{name}, a sample of {} of {}", r.values.len(), r.seen);
+                            (name, r.values)
+                        } else {
+                            (name, r.values)
+                        }
+                    })
+                    .collect();
+                let timelines = self
+                    .timelines
+                    .into_iter()
+                    .map(|t| {
+                        let nc = layout.num_classes();
+                        let runs = t
+                            .pred
+                            .into_iter()
+                            .map(|(p, n)| {
+                                let l = p.and_then(|p| match p {
+                                    Predicted::Ungrouped => Some(nc + m.max(1)),
+                                    Predicted::Pseudo(j) => Some(nc + j.min(m.max(1) - 1)),
+                                    Predicted::Model(c) => rt.classes.known.get(c).copied(),
+                                });
+                                (l, n)
+                            })
+                            .collect();
+                        let pred = Lane {
+                            name: "prediction".into(),
+                            runs,
+                        };
+                        (t.name, t.truth, pred)
+                    })
+                    .collect();
+                figures(rt, conf, groups, &kept, timelines, m, max_tsne_points)
+            }
+            _ => Vec::new(),
+        };
+        Ok((report, figures))
+    }
 }
 
 /// Writes `report.json` (pretty, trailing newline).
@@ -811,10 +1057,38 @@ pub const FRAMES_CSV_COLUMNS: [&str; 12] = [
 /// model class, the novel flag (0/1), the novelty score, the known-class confidence and the
 /// pseudo-class (−1 when known). Floats are written in their shortest exact form.
 pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> Result<()> {
-    let e = |x: csv::Error| Error::Other(format!("writing {}: {x}", path.display()));
-    let mut file = crate::fsutil::AtomicFile::create(path)?;
-    let mut w = csv::Writer::from_writer(std::io::BufWriter::new(file.file()));
+    let mut w = FramesCsv::create(path, rt)?;
     for r in results {
+        w.write(r)?;
+    }
+    w.finish()
+}
+
+/// [`write_frames_csv`] one sequence at a time (the file appears when finished).
+pub struct FramesCsv<'a> {
+    rt: &'a Runtime,
+    path: PathBuf,
+    writer: csv::Writer<std::io::BufWriter<std::fs::File>>,
+    file: crate::fsutil::AtomicFile,
+}
+
+impl<'a> FramesCsv<'a> {
+    /// Starts the export at `path` (a temporary file beside it until finished).
+    pub fn create(path: &Path, rt: &'a Runtime) -> Result<Self> {
+        let file = crate::fsutil::AtomicFile::create(path)?;
+        let handle = file.try_clone_file()?;
+        Ok(FramesCsv {
+            rt,
+            path: path.to_path_buf(),
+            writer: csv::Writer::from_writer(std::io::BufWriter::new(handle)),
+            file,
+        })
+    }
+
+    /// Appends one row per decided frame of `r`.
+    pub fn write(&mut self, r: &SequenceResult) -> Result<()> {
+        let (rt, path) = (self.rt, &self.path);
+        let e = |x: csv::Error| Error::Other(format!("writing {}: {x}", path.display()));
         for f in &r.frames {
             let truth_name = if f.truth >= 0 {
                 rt.layout
@@ -832,26 +1106,38 @@ pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -
                     .cloned()
                     .unwrap_or_default()
             };
-            w.serialize(CsvRow {
-                sequence: &r.name,
-                frame: f.frame,
-                stamp_ns: f.stamp_ns,
-                truth: f.truth,
-                truth_name,
-                prediction: f.label_id,
-                prediction_name,
-                closed_set: f.closed_set,
-                novel: u8::from(f.novel),
-                score: f.score,
-                known_confidence: f.known_confidence,
-                pseudo_class: f.pseudo_class,
-            })
-            .map_err(e)?;
+            self.writer
+                .serialize(CsvRow {
+                    sequence: &r.name,
+                    frame: f.frame,
+                    stamp_ns: f.stamp_ns,
+                    truth: f.truth,
+                    truth_name,
+                    prediction: f.label_id,
+                    prediction_name,
+                    closed_set: f.closed_set,
+                    novel: u8::from(f.novel),
+                    score: f.score,
+                    known_confidence: f.known_confidence,
+                    pseudo_class: f.pseudo_class,
+                })
+                .map_err(e)?;
         }
+        Ok(())
     }
-    w.flush().map_err(|x| Error::io(path, x))?;
-    drop(w);
-    file.commit().map(drop)
+
+    /// Flushes the rows and puts the file at its path.
+    pub fn finish(self) -> Result<()> {
+        let FramesCsv {
+            path,
+            mut writer,
+            file,
+            ..
+        } = self;
+        writer.flush().map_err(|x| Error::io(&path, x))?;
+        drop(writer);
+        file.commit().map(drop)
+    }
 }
 
 /// Writes the feature vector of every labelled frame (what the ACC_OOD variants cluster) as
@@ -861,12 +1147,48 @@ pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -
 /// `novelty` (f32). The metadata also names the layout's classes (`classes`) and which of them
 /// the model knows (`known`) and treats as novel (`novel_classes`).
 pub fn write_features(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> Result<()> {
-    use candle_core::{Device, Tensor};
-    let dim = rt.meta.model.feat_dim();
-    let (mut feat, mut seq, mut frame, mut truth) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let (mut novel, mut novelty, mut pseudo) = (Vec::new(), Vec::new(), Vec::new());
-    for (i, r) in results.iter().enumerate() {
+    let mut x = FeaturesExport::new(rt);
+    for r in results {
+        x.add(r)?;
+    }
+    x.write(path)
+}
+
+/// [`write_features`] one sequence at a time: holds the features and their columns, not the
+/// sequences' frames.
+pub struct FeaturesExport<'a> {
+    rt: &'a Runtime,
+    names: Vec<String>,
+    feat: Vec<f32>,
+    seq: Vec<i64>,
+    frame: Vec<i64>,
+    truth: Vec<i64>,
+    novel: Vec<i64>,
+    novelty: Vec<f32>,
+    pseudo: Vec<i64>,
+}
+
+impl<'a> FeaturesExport<'a> {
+    /// An export of no sequence yet.
+    pub fn new(rt: &'a Runtime) -> Self {
+        FeaturesExport {
+            rt,
+            names: Vec::new(),
+            feat: Vec::new(),
+            seq: Vec::new(),
+            frame: Vec::new(),
+            truth: Vec::new(),
+            novel: Vec::new(),
+            novelty: Vec::new(),
+            pseudo: Vec::new(),
+        }
+    }
+
+    /// Adds the labelled frames of the next sequence; errors when their features were not
+    /// kept.
+    pub fn add(&mut self, r: &SequenceResult) -> Result<()> {
+        let dim = self.rt.meta.model.feat_dim();
+        let i = self.names.len();
         let labelled: Vec<&crate::replay::FrameRow> =
             r.frames.iter().filter(|f| f.truth >= 0).collect();
         if r.features.len() != labelled.len() * dim {
@@ -878,62 +1200,59 @@ pub fn write_features(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> 
                 labelled.len()
             )));
         }
-        feat.extend_from_slice(&r.features);
+        self.names.push(r.name.clone());
+        self.feat.extend_from_slice(&r.features);
         for f in labelled {
-            seq.push(i as i64);
-            frame.push(f.frame as i64);
-            truth.push(f.truth);
-            novel.push(i64::from(f.novel));
-            novelty.push(f.score);
-            pseudo.push(i64::from(f.pseudo_class));
+            self.seq.push(i as i64);
+            self.frame.push(f.frame as i64);
+            self.truth.push(f.truth);
+            self.novel.push(i64::from(f.novel));
+            self.novelty.push(f.score);
+            self.pseudo.push(i64::from(f.pseudo_class));
         }
+        Ok(())
     }
-    let n = seq.len();
-    let dev = &Device::Cpu;
-    let t = |v: Vec<i64>| Tensor::from_vec(v, n, dev);
-    let tensors = vec![
-        ("feat", Tensor::from_vec(feat, (n, dim), dev)?),
-        ("sequence", t(seq)?),
-        ("frame", t(frame)?),
-        ("truth", t(truth)?),
-        ("novel", t(novel)?),
-        ("novelty", Tensor::from_vec(novelty, n, dev)?),
-        ("pseudo_class", t(pseudo)?),
-    ];
-    fn json<T: Serialize + ?Sized>(v: &T) -> String {
-        serde_json::to_string(v).unwrap_or_default()
+
+    /// Writes the safetensors file.
+    pub fn write(self, path: &Path) -> Result<()> {
+        use candle_core::{Device, Tensor};
+        let rt = self.rt;
+        let dim = rt.meta.model.feat_dim();
+        let n = self.seq.len();
+        let dev = &Device::Cpu;
+        let t = |v: Vec<i64>| Tensor::from_vec(v, n, dev);
+        let tensors = vec![
+            ("feat", Tensor::from_vec(self.feat, (n, dim), dev)?),
+            ("sequence", t(self.seq)?),
+            ("frame", t(self.frame)?),
+            ("truth", t(self.truth)?),
+            ("novel", t(self.novel)?),
+            ("novelty", Tensor::from_vec(self.novelty, n, dev)?),
+            ("pseudo_class", t(self.pseudo)?),
+        ];
+        fn json<T: Serialize + ?Sized>(v: &T) -> String {
+            serde_json::to_string(v).unwrap_or_default()
+        }
+        let novel: Vec<&str> = rt
+            .classes
+            .novel
+            .iter()
+            .map(|&c| rt.layout.class_names[c].as_str())
+            .collect();
+        let md = std::collections::HashMap::from([
+            ("format".to_string(), "owas-features/1".to_string()),
+            ("sequences".to_string(), json(&self.names)),
+            ("classes".to_string(), json(&rt.layout.class_names)),
+            ("known".to_string(), json(&rt.class_names)),
+            ("novel_classes".to_string(), json(&novel)),
+        ]);
+        let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (*k, v)), Some(md))
+            .map_err(|e| Error::Other(format!("serialising {}: {e}", path.display())))?;
+        crate::fsutil::write_atomic(path, &bytes)
     }
-    let names: Vec<&str> = results.iter().map(|r| r.name.as_str()).collect();
-    let novel: Vec<&str> = rt
-        .classes
-        .novel
-        .iter()
-        .map(|&c| rt.layout.class_names[c].as_str())
-        .collect();
-    let md = std::collections::HashMap::from([
-        ("format".to_string(), "owas-features/1".to_string()),
-        ("sequences".to_string(), json(&names)),
-        ("classes".to_string(), json(&rt.layout.class_names)),
-        ("known".to_string(), json(&rt.class_names)),
-        ("novel_classes".to_string(), json(&novel)),
-    ]);
-    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (*k, v)), Some(md))
-        .map_err(|e| Error::Other(format!("serialising {}: {e}", path.display())))?;
-    crate::fsutil::write_atomic(path, &bytes)
 }
 
 /// A file-name-safe version of a sequence name.
-/// Pseudo-class ids in use: one more than the largest published.
-fn pseudo_columns(results: &[&SequenceResult]) -> usize {
-    results
-        .iter()
-        .flat_map(|r| r.frames.iter())
-        .filter(|f| f.novel && f.pseudo_class >= 0)
-        .map(|f| f.pseudo_class as usize + 1)
-        .max()
-        .unwrap_or(0)
-}
-
 fn file_stem(name: &str) -> String {
     let s: String = name
         .chars()
@@ -955,7 +1274,7 @@ fn file_stem(name: &str) -> String {
 /// Labelled frames with features, stratified by truth class: at most `max_points` in all,
 /// evenly spaced within each class. Returns `(truth, feature)` pairs.
 fn tsne_sample<'a>(
-    results: &'a [SequenceResult],
+    results: &[&'a SequenceResult],
     feat_dim: usize,
     max_points: usize,
 ) -> Vec<(usize, &'a [f32])> {
@@ -1030,19 +1349,19 @@ fn tsne(points: &[&[f32]]) -> Option<Vec<(f64, f64)>> {
     }
 }
 
-/// The figures of a report with ground truth: `plots/confusion.png`, `plots/novelty.png`,
-/// `plots/tsne.png` (when there are enough frames with features) and
-/// `plots/timeline/<sequence>.png`, paths relative to the report's folder. None without
-/// ground truth.
-pub fn figures(
+/// The figures of a report with ground truth: `plots/confusion.png`, `plots/novelty.png`
+/// (score `groups`: ID, then each novel class), `plots/tsne.png` (when the `kept` sequences
+/// have enough frames with features) and `plots/timeline/<sequence>.png` (truth and
+/// prediction lanes, `m` pseudo-class columns), paths relative to the report's folder.
+fn figures(
     rt: &Runtime,
-    results: &[SequenceResult],
-    report: &EvalReport,
+    conf: &Confusion,
+    groups: Vec<(String, Vec<f32>)>,
+    kept: &[&SequenceResult],
+    timelines: Vec<(String, Lane, Lane)>,
+    m: usize,
     max_tsne_points: usize,
 ) -> Vec<Figure> {
-    let Some(conf) = &report.confusion else {
-        return Vec::new();
-    };
     let layout = &rt.layout;
     let mut out = Vec::new();
     let mut figure = |path: String, plot: Plot| {
@@ -1063,29 +1382,6 @@ pub fn figures(
     );
 
     // Novelty score distributions: ID frames against each novel class.
-    let with_truth: Vec<&SequenceResult> = results.iter().filter(|r| r.has_truth()).collect();
-    let frames = || {
-        with_truth
-            .iter()
-            .flat_map(|r| r.frames.iter())
-            .filter(|f| f.truth >= 0)
-    };
-    let mut groups = vec![(
-        "ID (known classes)".to_string(),
-        frames()
-            .filter(|f| rt.classes.known.contains(&(f.truth as usize)))
-            .map(|f| f.score)
-            .collect::<Vec<f32>>(),
-    )];
-    for &c in &rt.classes.novel {
-        let v: Vec<f32> = frames()
-            .filter(|f| f.truth as usize == c)
-            .map(|f| f.score)
-            .collect();
-        if !v.is_empty() {
-            groups.push((format!("novel: {}", layout.class_names[c]), v));
-        }
-    }
     figure(
         "novelty.png".into(),
         Plot::Histograms {
@@ -1099,7 +1395,7 @@ pub fn figures(
 
     // t-SNE of the decoder features, coloured by truth class.
     let feat_dim = rt.meta.model.feat_dim();
-    let sample = tsne_sample(results, feat_dim, max_tsne_points);
+    let sample = tsne_sample(kept, feat_dim, max_tsne_points);
     let pts: Vec<&[f32]> = sample.iter().map(|s| s.1).collect();
     if let Some(y) = tsne(&pts) {
         // The sample comes grouped by class, so each class is one run.
@@ -1138,7 +1434,7 @@ pub fn figures(
     let nc = layout.num_classes();
     let mut names = layout.class_names.clone();
     let mut colours: Vec<Swatch> = (0..nc).map(Swatch::Class).collect();
-    let m = pseudo_columns(&with_truth).max(1);
+    let m = m.max(1);
     for j in 0..m {
         names.push(format!("novel-{j}"));
         colours.push(Swatch::Grey((40 + (j * 160) / m) as u8));
@@ -1147,39 +1443,15 @@ pub fn figures(
     names.push("novel".into());
     colours.push(Swatch::Grey(220));
     let mut used_stems = std::collections::BTreeSet::new();
-    for r in &with_truth {
-        let truth = Lane {
-            name: "truth".into(),
-            labels: r
-                .frames
-                .iter()
-                .map(|f| (f.truth >= 0).then_some(f.truth as usize))
-                .collect(),
-        };
-        let pred = Lane {
-            name: "prediction".into(),
-            labels: r
-                .frames
-                .iter()
-                .map(|f| {
-                    if f.novel && f.pseudo_class < 0 {
-                        Some(nc + m)
-                    } else if f.novel {
-                        Some(nc + (f.pseudo_class as usize).min(m - 1))
-                    } else {
-                        rt.classes.known.get(f.closed_set).copied()
-                    }
-                })
-                .collect(),
-        };
-        let mut stem = file_stem(&r.name);
+    for (name, truth, pred) in timelines {
+        let mut stem = file_stem(&name);
         while !used_stems.insert(stem.clone()) {
             stem.push('_');
         }
         figure(
             format!("timeline/{stem}.png"),
             Plot::Timeline {
-                title: r.name.clone(),
+                title: name,
                 lanes: vec![truth, pred],
                 names: names.clone(),
                 colours: colours.clone(),
@@ -1190,7 +1462,7 @@ pub fn figures(
 }
 
 /// Writes `report.json` and `report.md` into `dir`; returns the report and, with ground
-/// truth, its [`figures`], which `report.md` lists: the caller draws them at their paths under
+/// truth, its figures, which `report.md` lists: the caller draws them at their paths under
 /// `dir` (the `owas` binary does).
 pub fn write_all(
     dir: &Path,
@@ -1199,14 +1471,25 @@ pub fn write_all(
     max_tsne_points: usize,
     others: &[ProtocolMetrics],
 ) -> Result<(EvalReport, Vec<Figure>)> {
+    let mut b = ReportBuilder::new(rt, None, true);
+    for r in results {
+        b.add(r)?;
+    }
+    write_built(dir, b, max_tsne_points, others)
+}
+
+/// Finishes `builder` and writes its `report.json` and `report.md` into `dir` (figures as in
+/// [`write_all`], none unless the builder collected them).
+pub fn write_built(
+    dir: &Path,
+    builder: ReportBuilder<'_>,
+    max_tsne_points: usize,
+    others: &[ProtocolMetrics],
+) -> Result<(EvalReport, Vec<Figure>)> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let report = build(rt, results)?.with_protocols(others);
+    let (report, figures) = builder.finish(max_tsne_points)?;
+    let report = report.with_protocols(others);
     write_json(&dir.join("report.json"), &report)?;
-    let figures = if report.metrics.is_some() {
-        figures(rt, results, &report, max_tsne_points)
-    } else {
-        Vec::new()
-    };
     let plots: Vec<String> = figures
         .iter()
         .map(|f| f.path.display().to_string())

@@ -329,7 +329,7 @@ fn score_counts_stay_within_their_cap_and_keep_the_auroc_close() {
     let exact = auroc(&pos, &score).unwrap();
     let mut c = ScoreCounts::with_max_keys(512);
     for (&p, &s) in pos.iter().zip(&score) {
-        c.add(p, s).unwrap();
+        c.add(p, s);
     }
     let bits = c
         .rounded_to_bits()
@@ -352,7 +352,7 @@ fn score_counts_stay_within_their_cap_and_keep_the_auroc_close() {
     // Under the cap the counts are exact, −0 and +0 one value.
     let mut e = ScoreCounts::default();
     for (&p, &s) in pos.iter().zip(&score).take(1000) {
-        e.add(p, s).unwrap();
+        e.add(p, s);
     }
     assert_eq!(e.rounded_to_bits(), None);
     assert_eq!(
@@ -364,11 +364,12 @@ fn score_counts_stay_within_their_cap_and_keep_the_auroc_close() {
         50.0,
         "signed zeros tie",
     );
-    assert!(c.add(true, f32::NAN).is_err());
+    c.add(true, f32::NAN);
+    assert!(c.auroc().is_err(), "a NaN score fails the AUROC");
 }
 
 #[test]
-fn the_evaluator_keeps_only_the_sequences_with_features_and_agrees_with_evaluate() {
+fn the_evaluator_needs_only_the_sequences_with_features_at_the_end() {
     let classes = ClassSets {
         known: vec![0, 2],
         novel: vec![1, 3],
@@ -389,12 +390,12 @@ fn the_evaluator_keeps_only_the_sequences_with_features_and_agrees_with_evaluate
     };
     let seqs = vec![seq("x", false), seq("y", true), seq("z", false)];
     let cfg = EvalConfig::default();
-    let mut e = Evaluator::new(&classes, &cfg);
+    let mut e = Evaluator::new(classes.clone(), cfg.clone());
     for s in &seqs {
-        e.push(s.clone()).unwrap();
+        e.push(s).unwrap();
     }
-    assert_eq!(e.kept_sequences(), 1, "only y carries features");
-    let streamed = e.finish().unwrap();
+    // Only y carries features: the clustering metrics need it alone.
+    let streamed = e.finish(&seqs[1..2]).unwrap();
     assert_eq!(streamed, evaluate(&seqs, &classes, &cfg).unwrap());
     assert_eq!((streamed.sequences, streamed.feature_sequences), (3, 1));
     assert_eq!((streamed.frames, streamed.novel_frames), (18, 12));

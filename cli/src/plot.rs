@@ -456,15 +456,10 @@ pub fn timeline(
     colours: &[Swatch],
 ) -> Result<()> {
     ensure_font();
-    let len = lanes
-        .iter()
-        .map(|l| l.labels.len())
-        .max()
-        .unwrap_or(0)
-        .max(1);
+    let len = lanes.iter().map(Lane::len).max().unwrap_or(0).max(1);
     let mut used: Vec<usize> = lanes
         .iter()
-        .flat_map(|l| l.labels.iter().flatten().copied())
+        .flat_map(|l| l.runs.iter().filter_map(|r| r.0))
         .collect();
     used.sort_unstable();
     used.dedup();
@@ -492,20 +487,16 @@ pub fn timeline(
         ))
         .map_err(|e| err(path, e))?;
         let mut i = 0;
-        while i < lane.labels.len() {
-            let mut j = i;
-            while j + 1 < lane.labels.len() && lane.labels[j + 1] == lane.labels[i] {
-                j += 1;
-            }
-            if let Some(l) = lane.labels[i] {
+        for &(label, n) in &lane.runs {
+            if let Some(l) = label {
                 let c = colours.get(l).copied().map_or(BLACK, swatch);
                 root.draw(&Rectangle::new(
-                    [(x_of(i), y), (x_of(j + 1), y + lane_h)],
+                    [(x_of(i), y), (x_of(i + n), y + lane_h)],
                     c.filled(),
                 ))
                 .map_err(|e| err(path, e))?;
             }
-            i = j + 1;
+            i += n;
         }
         root.draw(&Rectangle::new(
             [(left, y), (left + plot_w, y + lane_h)],

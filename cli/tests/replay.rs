@@ -139,6 +139,99 @@ fn run_replay(f: &Fixture, out: &Path, csv: &Path) -> String {
 }
 
 #[test]
+fn the_streaming_report_under_a_feature_budget_is_the_report_of_the_sampled_replay() {
+    let f = fixture("stream_report");
+    let cfg = RuntimeConfig::from_file(&f.config).unwrap();
+    let rt = Runtime::load(&cfg, Some(&f.model)).unwrap();
+    let all = replay_bags(
+        &rt,
+        &f.bags,
+        &ReplayOptions {
+            keep_features: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    // A budget one frame short of both takes: the take of smaller key keeps its features. In
+    // one of the two orders that take comes second, and the first is evicted from the
+    // builder.
+    let budget = all
+        .iter()
+        .map(|r| r.frames.iter().filter(|x| x.truth >= 0).count())
+        .sum::<usize>()
+        - 1;
+    let mut evicting_order = Vec::new();
+    for reverse in [false, true] {
+        let mut bags = f.bags.clone();
+        if reverse {
+            bags.reverse();
+        }
+        // (The online clusterer carries over between takes: each order is its own replay.)
+        let results = replay_bags(
+            &rt,
+            &bags,
+            &ReplayOptions {
+                keep_features: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let sampled = replay_bags(
+            &rt,
+            &bags,
+            &ReplayOptions {
+                keep_features: true,
+                feature_frames: Some(budget),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let kept: Vec<bool> = sampled.iter().map(|r| !r.features.is_empty()).collect();
+        assert_eq!(kept.iter().filter(|k| **k).count(), 1, "{kept:?}");
+        if kept[1] {
+            evicting_order = bags.clone();
+        }
+        let want = report::build(&rt, &sampled).unwrap();
+        // The builder digests each take as it comes, with the budget applied as it goes.
+        let mut b = report::ReportBuilder::new(&rt, Some(budget), false);
+        for r in &results {
+            b.add(r).unwrap();
+        }
+        let (got, _) = b.finish(0).unwrap();
+        assert_eq!(got, want, "reverse: {reverse}");
+        let m = got.metrics.as_ref().unwrap();
+        assert_eq!((m.sequences, m.feature_sequences), (2, 1));
+    }
+    assert!(
+        !evicting_order.is_empty(),
+        "one order evicts the first take"
+    );
+    let mut b = report::ReportBuilder::new(&rt, Some(budget), true);
+    for r in &all {
+        b.add(r).unwrap();
+    }
+    let (_, figures) = b.finish(100).unwrap();
+    // Timelines as runs: one per take, as long as the take, truth runs as in its frames.
+    let lanes: Vec<&Vec<owas::figure::Lane>> = figures
+        .iter()
+        .filter_map(|x| match &x.plot {
+            owas::figure::Plot::Timeline { lanes, .. } => Some(lanes),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(lanes.len(), all.len());
+    for (l, r) in lanes.iter().zip(&all) {
+        assert_eq!((l[0].len(), l[1].len()), (r.frames.len(), r.frames.len()));
+        let truth_changes = r
+            .frames
+            .windows(2)
+            .filter(|w| w[0].truth != w[1].truth)
+            .count();
+        assert_eq!(l[0].runs.len(), truth_changes + 1);
+    }
+}
+
+#[test]
 fn replay_exports_the_features_of_labelled_frames() {
     let f = fixture("features");
     let st = f.dir.join("features.safetensors");

@@ -14,9 +14,8 @@ use std::path::PathBuf;
 
 use super::{SetArgs, Shorthands};
 use owas::config::{Protocol, RuntimeConfig};
-use owas::fsutil::write_atomic;
 use owas::metrics::TABLE_HEADER;
-use owas::replay::{replay_bags, test_bags, ReplayOptions};
+use owas::replay::{replay_each, test_bags, ReplayOptions};
 use owas::report;
 use owas::runtime::Runtime;
 use owas::train::find_bags;
@@ -225,7 +224,10 @@ pub fn evaluate(
         progress: crate::progress::Bars::shared(),
         rosbag2: false,
     };
-    let results = replay_bags(&rt, bags, &opts)?;
+    // Each bag's result is digested as it comes: memory holds the sequences' summaries and
+    // the features the budget keeps, not every frame.
+    let mut builder = report::ReportBuilder::new(&rt, feature_frames, points > 0);
+    replay_each(&rt, bags, &opts, |r| builder.add(&r))?;
     // The other protocols over the same bags: their Table I rows join the report.
     let mut others = Vec::new();
     for &p in protocols.iter().skip(1) {
@@ -244,17 +246,13 @@ pub fn evaluate(
         }
         let rt_p = Runtime::load(&c, None)?;
         tracing::info!(protocol = p.name(), "evaluating");
-        let res = replay_bags(&rt_p, bags, &opts)?;
-        others.push(report::build(&rt_p, &res)?.protocol_metrics());
+        let mut b = report::ReportBuilder::new(&rt_p, feature_frames, false);
+        replay_each(&rt_p, bags, &opts, |r| b.add(&r))?;
+        others.push(b.finish(0)?.0.protocol_metrics());
     }
-    Ok(if points == 0 {
-        let r = report::build(&rt, &results)?.with_protocols(&others);
-        report::write_json(&out.join("report.json"), &r)?;
-        write_atomic(&out.join("report.md"), report::markdown(&r, &[]))?;
-        r
-    } else {
-        let (r, figures) = report::write_all(out, &rt, &results, points, &others)?;
+    let (r, figures) = report::write_built(out, builder, points, &others)?;
+    if !figures.is_empty() {
         crate::plot::draw_all(out, &figures)?;
-        r
-    })
+    }
+    Ok(r)
 }

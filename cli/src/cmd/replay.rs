@@ -7,8 +7,7 @@ use anyhow::Context;
 
 use super::{SetArgs, Shorthands};
 use owas::config::RuntimeConfig;
-use owas::fsutil::write_atomic;
-use owas::replay::{replay_bags, ReplayOptions};
+use owas::replay::{replay_each, ReplayOptions};
 use owas::report;
 use owas::runtime::Runtime;
 use owas::train::find_bags;
@@ -81,36 +80,57 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if bags.is_empty() {
         anyhow::bail!("no *.mcap bags in {:?}", args.inputs);
     }
+    // `--export-features` writes every labelled frame's feature, and the report then covers
+    // them all too.
+    let feature_frames =
+        (args.export_features.is_none() && args.feature_frames > 0).then_some(args.feature_frames);
     let opts = ReplayOptions {
         out_dir: Some(args.out.clone()),
         keep_features: true,
         keep_logits: false,
-        // `--export-features` writes every labelled frame's feature.
-        feature_frames: (args.export_features.is_none() && args.feature_frames > 0)
-            .then_some(args.feature_frames),
+        feature_frames,
         progress: crate::progress::Bars::shared(),
         rosbag2: args.rosbag2,
     };
-    let results = replay_bags(&rt, &bags, &opts)?;
-    if let Some(csv) = &args.export_frames {
-        report::write_frames_csv(csv, &rt, &results)
+    // Each bag's result is digested as it comes (report, frame and feature exports), so that
+    // memory does not hold every frame of the run.
+    let mut builder = report::ReportBuilder::new(&rt, feature_frames, !args.no_plots);
+    let mut frames_csv = match &args.export_frames {
+        Some(p) => Some(
+            report::FramesCsv::create(p, &rt)
+                .with_context(|| format!("exporting frames to {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let mut features = args
+        .export_features
+        .as_ref()
+        .map(|_| report::FeaturesExport::new(&rt));
+    let mut output_bags = Vec::new();
+    replay_each(&rt, &bags, &opts, |r| {
+        builder.add(&r)?;
+        if let Some(w) = frames_csv.as_mut() {
+            w.write(&r)?;
+        }
+        if let Some(x) = features.as_mut() {
+            x.add(&r)?;
+        }
+        output_bags.extend(r.output_bag.clone());
+        Ok(())
+    })?;
+    if let (Some(w), Some(csv)) = (frames_csv, &args.export_frames) {
+        w.finish()
             .with_context(|| format!("exporting frames to {}", csv.display()))?;
     }
-    if let Some(path) = &args.export_features {
-        report::write_features(path, &rt, &results)
+    if let (Some(x), Some(path)) = (features, &args.export_features) {
+        x.write(path)
             .with_context(|| format!("exporting features to {}", path.display()))?;
     }
     let points = if args.no_plots { 0 } else { args.tsne_points };
-    let rep = if args.no_plots {
-        let r = report::build(&rt, &results)?;
-        report::write_json(&args.out.join("report.json"), &r)?;
-        write_atomic(&args.out.join("report.md"), report::markdown(&r, &[]))?;
-        r
-    } else {
-        let (r, figures) = report::write_all(&args.out, &rt, &results, points, &[])?;
+    let (rep, figures) = report::write_built(&args.out, builder, points, &[])?;
+    if !figures.is_empty() {
         crate::plot::draw_all(&args.out, &figures)?;
-        r
-    };
+    }
     print!("{}", report::summary(&rep));
     println!("outputs in {}", args.out.display());
     if args.publish {
@@ -118,7 +138,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             speed: args.speed,
             ..Default::default()
         };
-        for bag in results.iter().filter_map(|r| r.output_bag.as_ref()) {
+        for bag in &output_bags {
             let st = owas::ros::publish::publish_bag(bag, &cfg.node, &opts)
                 .with_context(|| format!("publishing {}", bag.display()))?;
             println!(
