@@ -12,8 +12,9 @@
 //! * F1 sums TP/FP/FN over all sequences before computing F1; the edit score is averaged over
 //!   sequences.
 //!
-//! [`evaluate`] is the entry point of the replay and `owas eval`: it takes per-sequence,
-//! per-frame [`FrameRecord`]s and the [`ClassSets`], and returns a serialisable [`Report`].
+//! [`Evaluator`] is the entry point of the replay and `owas eval`: it takes per-sequence,
+//! per-frame [`FrameRecord`]s one sequence at a time, with the [`ClassSets`], and returns a
+//! serialisable [`Report`]; [`evaluate`] runs it over sequences in memory.
 
 use serde::{Deserialize, Serialize};
 
@@ -1146,7 +1147,7 @@ impl Evaluator {
             id_recall: pct(self.id_kept, self.known_frames),
             novel_recall: pct(self.novel_flagged, self.novel_frames),
             auroc: auroc_v,
-            auroc_rounded_to_bits: self.scores.rounded_to_bits(),
+            auroc_rounded_to_bits: auroc_v.and(self.scores.rounded_to_bits()),
             clusters: m,
             acc_ood,
             acc_ood_mapping,

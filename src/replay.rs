@@ -68,7 +68,7 @@ pub fn replay_session(rt: &Runtime) -> Result<Session> {
     })
 }
 
-/// Options of [`replay_bags`].
+/// Options of [`replay_bags`] and [`replay_each`].
 #[derive(Debug, Clone, Default)]
 pub struct ReplayOptions {
     /// Folder for the output bags; `None` = no output bags (evaluation only).
@@ -78,10 +78,10 @@ pub struct ReplayOptions {
     pub keep_features: bool,
     /// Keep each labelled frame's logits (for calibration).
     pub keep_logits: bool,
-    /// With `keep_features`: keep them for at most this many labelled frames, over a sample of
-    /// whole sequences (see [`FeatureSample`]); the other sequences' features are dropped as
-    /// soon as their bag is done, so memory for features stays bounded whatever the corpus.
-    /// `None` keeps every sequence's.
+    /// With `keep_features`, in [`replay_bags`]: keep them for at most this many labelled
+    /// frames, over a sample of whole sequences (see [`FeatureSample`]); the other sequences'
+    /// features are dropped as soon as their bag is done. `None` keeps every sequence's.
+    /// [`replay_each`] leaves this to its caller (e.g. [`crate::report::ReportBuilder::new`]).
     pub feature_frames: Option<usize>,
     /// Where to report the bags replayed; `None` reports nothing.
     pub progress: Option<Arc<dyn Progress>>,

@@ -1,9 +1,9 @@
 //! Evaluation reports of a replay (or `owas eval`): `report.json`, `report.md`, the figures
 //! (as data, for the caller to draw) and the per-frame export `frames.csv`.
 //!
-//! Every number in the report comes from [`crate::metrics::Evaluator`] (the streaming [`crate::metrics::evaluate`]) over the replayed
-//! frames, with ACC_OOD's K-means using M = the number of novel classes the model was trained
-//! without (the paper's protocol). `report.json` holds only deterministic values (no times, no
+//! Every number in the report comes from [`crate::metrics::Evaluator`] over the replayed
+//! frames, one sequence at a time ([`ReportBuilder`]), with ACC_OOD's K-means using M = the
+//! number of novel classes the model was trained without (the paper's protocol). `report.json` holds only deterministic values (no times, no
 //! output paths), so two runs over the same input give the same bytes; there are figures only
 //! when ground truth is present.
 
@@ -237,7 +237,7 @@ fn open_labels(rt: &Runtime, r: &SequenceResult) -> (Vec<i64>, Vec<i64>) {
 pub fn build(rt: &Runtime, results: &[SequenceResult]) -> Result<EvalReport> {
     let mut b = ReportBuilder::new(rt, None, false);
     for r in results {
-        b.add(r)?;
+        b.add(r.clone())?;
     }
     Ok(b.finish(0)?.0)
 }
@@ -367,13 +367,14 @@ impl<'a> ReportBuilder<'a> {
         }
     }
 
-    /// Digests the next sequence of the replay.
-    pub fn add(&mut self, r: &SequenceResult) -> Result<()> {
+    /// Digests the next sequence of the replay; it is kept (frames and features) only if its
+    /// features are.
+    pub fn add(&mut self, r: SequenceResult) -> Result<()> {
         let rt = self.rt;
         let labelled = r.frames.iter().filter(|f| f.truth >= 0).count();
         let flagged = r.frames.iter().filter(|f| f.novel).count();
         let acc_open = if labelled > 0 {
-            let (t, p) = open_labels(rt, r);
+            let (t, p) = open_labels(rt, &r);
             Some(metrics::frame_accuracy(&[p], &[t])?)
         } else {
             None
@@ -475,7 +476,7 @@ impl<'a> ReportBuilder<'a> {
                 }
             };
             if keep {
-                self.kept.insert(id, r.clone());
+                self.kept.insert(id, r);
             }
         }
         Ok(())
@@ -1473,7 +1474,7 @@ pub fn write_all(
 ) -> Result<(EvalReport, Vec<Figure>)> {
     let mut b = ReportBuilder::new(rt, None, true);
     for r in results {
-        b.add(r)?;
+        b.add(r.clone())?;
     }
     write_built(dir, b, max_tsne_points, others)
 }

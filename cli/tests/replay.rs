@@ -195,7 +195,7 @@ fn the_streaming_report_under_a_feature_budget_is_the_report_of_the_sampled_repl
         // The builder digests each take as it comes, with the budget applied as it goes.
         let mut b = report::ReportBuilder::new(&rt, Some(budget), false);
         for r in &results {
-            b.add(r).unwrap();
+            b.add(r.clone()).unwrap();
         }
         let (got, _) = b.finish(0).unwrap();
         assert_eq!(got, want, "reverse: {reverse}");
@@ -208,7 +208,7 @@ fn the_streaming_report_under_a_feature_budget_is_the_report_of_the_sampled_repl
     );
     let mut b = report::ReportBuilder::new(&rt, Some(budget), true);
     for r in &all {
-        b.add(r).unwrap();
+        b.add(r.clone()).unwrap();
     }
     let (_, figures) = b.finish(100).unwrap();
     // Timelines as runs: one per take, as long as the take, truth runs as in its frames.

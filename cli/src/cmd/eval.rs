@@ -220,14 +220,15 @@ pub fn evaluate(
         out_dir: None,
         keep_features: true,
         keep_logits: false,
-        feature_frames,
+        // The report builder applies the budget.
+        feature_frames: None,
         progress: crate::progress::Bars::shared(),
         rosbag2: false,
     };
     // Each bag's result is digested as it comes: memory holds the sequences' summaries and
     // the features the budget keeps, not every frame.
     let mut builder = report::ReportBuilder::new(&rt, feature_frames, points > 0);
-    replay_each(&rt, bags, &opts, |r| builder.add(&r))?;
+    replay_each(&rt, bags, &opts, |r| builder.add(r))?;
     // The other protocols over the same bags: their Table I rows join the report.
     let mut others = Vec::new();
     for &p in protocols.iter().skip(1) {
@@ -247,7 +248,7 @@ pub fn evaluate(
         let rt_p = Runtime::load(&c, None)?;
         tracing::info!(protocol = p.name(), "evaluating");
         let mut b = report::ReportBuilder::new(&rt_p, feature_frames, false);
-        replay_each(&rt_p, bags, &opts, |r| b.add(&r))?;
+        replay_each(&rt_p, bags, &opts, |r| b.add(r))?;
         others.push(b.finish(0)?.0.protocol_metrics());
     }
     let (r, figures) = report::write_built(out, builder, points, &others)?;

@@ -88,7 +88,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out_dir: Some(args.out.clone()),
         keep_features: true,
         keep_logits: false,
-        feature_frames,
+        // The report builder applies the budget.
+        feature_frames: None,
         progress: crate::progress::Bars::shared(),
         rosbag2: args.rosbag2,
     };
@@ -108,7 +109,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map(|_| report::FeaturesExport::new(&rt));
     let mut output_bags = Vec::new();
     replay_each(&rt, &bags, &opts, |r| {
-        builder.add(&r)?;
         if let Some(w) = frames_csv.as_mut() {
             w.write(&r)?;
         }
@@ -116,7 +116,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             x.add(&r)?;
         }
         output_bags.extend(r.output_bag.clone());
-        Ok(())
+        builder.add(r)
     })?;
     if let (Some(w), Some(csv)) = (frames_csv, &args.export_frames) {
         w.finish()
