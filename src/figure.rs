@@ -36,6 +36,14 @@ pub struct Lane {
     pub runs: Vec<(Option<usize>, usize)>,
 }
 
+/// Appends one item to run-length `runs`: extends the last run when it holds the same value.
+pub fn push_run<T: PartialEq>(runs: &mut Vec<(T, usize)>, value: T) {
+    match runs.last_mut() {
+        Some((v, n)) if *v == value => *n += 1,
+        _ => runs.push((value, 1)),
+    }
+}
+
 impl Lane {
     /// A lane of no frame yet.
     pub fn new(name: impl Into<String>) -> Self {
@@ -47,10 +55,7 @@ impl Lane {
 
     /// Appends one frame's label.
     pub fn push(&mut self, label: Option<usize>) {
-        match self.runs.last_mut() {
-            Some((l, n)) if *l == label => *n += 1,
-            _ => self.runs.push((label, 1)),
-        }
+        push_run(&mut self.runs, label);
     }
 
     /// Frames in the lane.

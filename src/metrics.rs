@@ -981,7 +981,7 @@ impl Evaluator {
     pub fn finish(self, feature_seqs: &[SequenceRecords]) -> Result<Report> {
         let (classes, cfg) = (&self.classes, &self.cfg);
         let pct = |a: usize, b: usize| (b > 0).then(|| 100.0 * a as f64 / b as f64);
-        let acc_open = (self.frames > 0).then(|| pct(self.open_right, self.frames).unwrap_or(0.0));
+        let acc_open = pct(self.open_right, self.frames);
         let edit = if self.sequences == 0 {
             0.0
         } else {

@@ -3,9 +3,9 @@
 //!
 //! Every number in the report comes from [`crate::metrics::Evaluator`] over the replayed
 //! frames, one sequence at a time ([`ReportBuilder`]), with ACC_OOD's K-means using M = the
-//! number of novel classes the model was trained without (the paper's protocol). `report.json` holds only deterministic values (no times, no
-//! output paths), so two runs over the same input give the same bytes; there are figures only
-//! when ground truth is present.
+//! number of novel classes the model was trained without (the paper's protocol).
+//! `report.json` holds only deterministic values (no times, no output paths), so two runs over
+//! the same input give the same bytes; there are figures only when ground truth is present.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -118,6 +118,30 @@ pub struct Totals {
 }
 
 impl Totals {
+    /// The sums over the sequences' summaries.
+    pub fn of(sequences: &[SequenceSummary]) -> Self {
+        let mut t = Totals {
+            bags: sequences.len(),
+            ..Totals::default()
+        };
+        for q in sequences {
+            t.frames += q.frames;
+            t.labelled_frames += q.labelled_frames;
+            t.flagged_frames += q.flagged_frames;
+            t.segments += q.segments;
+            t.action_messages += q.action_messages;
+            t.rejects.add(&q.rejects);
+            t.undecodable_messages += q.undecodable_messages;
+            t.other_messages += q.other_messages;
+            match q.bag_status.status {
+                BagStatus::Ok => t.bags_ok += 1,
+                BagStatus::Salvaged => t.bags_salvaged += 1,
+                BagStatus::Unreadable => t.bags_unreadable += 1,
+            }
+        }
+        t
+    }
+
     /// `3 ok, 1 salvaged, 0 unreadable`.
     pub fn bag_counts(&self) -> String {
         format!(
@@ -309,11 +333,11 @@ impl Reservoir {
 struct TimelineRuns {
     name: String,
     truth: Lane,
-    pred: Vec<(Option<Predicted>, usize)>,
+    pred: Vec<(Predicted, usize)>,
 }
 
 /// The report of a replay, built one sequence at a time: each [`SequenceResult`] is digested
-/// as it comes (its summary, the totals, the streaming metrics of [`metrics::Evaluator`], the
+/// as it comes (its summary, the streaming metrics of [`metrics::Evaluator`], the
 /// confusion counts and, for the figures, run-length timelines and a bounded sample of
 /// novelty scores), and only the sequences whose features are kept stay whole: all of them
 /// without a feature budget, else the budget's [`crate::replay::FeatureSample`]. With a
@@ -323,7 +347,6 @@ pub struct ReportBuilder<'a> {
     rt: &'a Runtime,
     eval: EvalConfig,
     evaluator: metrics::Evaluator,
-    totals: Totals,
     sequences: Vec<SequenceSummary>,
     any_truth: bool,
     confusion: std::collections::BTreeMap<(usize, Predicted), u64>,
@@ -349,7 +372,6 @@ impl<'a> ReportBuilder<'a> {
             rt,
             evaluator: metrics::Evaluator::new(rt.classes.clone(), eval.clone()),
             eval,
-            totals: Totals::default(),
             sequences: Vec::new(),
             any_truth: false,
             confusion: Default::default(),
@@ -379,21 +401,6 @@ impl<'a> ReportBuilder<'a> {
         } else {
             None
         };
-        let totals = &mut self.totals;
-        totals.bags += 1;
-        totals.frames += r.frames.len();
-        totals.labelled_frames += labelled;
-        totals.flagged_frames += flagged;
-        totals.segments += r.segments;
-        totals.action_messages += r.action_messages;
-        totals.rejects.add(&r.rejects);
-        totals.undecodable_messages += r.undecodable_messages;
-        totals.other_messages += r.other_messages;
-        match r.health.status {
-            BagStatus::Ok => totals.bags_ok += 1,
-            BagStatus::Salvaged => totals.bags_salvaged += 1,
-            BagStatus::Unreadable => totals.bags_unreadable += 1,
-        }
         self.sequences.push(SequenceSummary {
             name: r.name.clone(),
             bag: r.bag.display().to_string(),
@@ -448,14 +455,10 @@ impl<'a> ReportBuilder<'a> {
                 }
             }
             let mut truth = Lane::new("truth");
-            let mut pred: Vec<(Option<Predicted>, usize)> = Vec::new();
+            let mut pred = Vec::new();
             for f in &r.frames {
                 truth.push((f.truth >= 0).then_some(f.truth as usize));
-                let p = Some(Predicted::of(f));
-                match pred.last_mut() {
-                    Some((l, n)) if *l == p => *n += 1,
-                    _ => pred.push((p, 1)),
-                }
+                crate::figure::push_run(&mut pred, Predicted::of(f));
             }
             self.timelines.push(TimelineRuns {
                 name: r.name.clone(),
@@ -531,6 +534,7 @@ impl<'a> ReportBuilder<'a> {
             };
             (Some(report), Some(confusion))
         };
+        let totals = Totals::of(&self.sequences);
         let report = EvalReport {
             tool: concat!("owas ", env!("CARGO_PKG_VERSION")).to_string(),
             model: ModelInfo {
@@ -550,7 +554,7 @@ impl<'a> ReportBuilder<'a> {
             cluster: rt.cluster.clone(),
             eval: self.eval,
             sequences: self.sequences,
-            totals: self.totals,
+            totals,
             metrics,
             confusion,
             protocol: rt.config.protocol,
@@ -570,13 +574,12 @@ impl<'a> ReportBuilder<'a> {
                     .enumerate()
                     .filter(|(g, (_, r))| *g == 0 || !r.values.is_empty())
                     .map(|(_, (name, r))| {
-                        if r.seen > r.values.len() as u64 {
-                            let name =
-                                format!("{name}, a sample of {} of {}", r.values.len(), r.seen);
-                            (name, r.values)
+                        let name = if r.seen > r.values.len() as u64 {
+                            format!("{name}, a sample of {} of {}", r.values.len(), r.seen)
                         } else {
-                            (name, r.values)
-                        }
+                            name
+                        };
+                        (name, r.values)
                     })
                     .collect();
                 let timelines = self
@@ -588,11 +591,11 @@ impl<'a> ReportBuilder<'a> {
                             .pred
                             .into_iter()
                             .map(|(p, n)| {
-                                let l = p.and_then(|p| match p {
+                                let l = match p {
                                     Predicted::Ungrouped => Some(nc + m.max(1)),
                                     Predicted::Pseudo(j) => Some(nc + j.min(m.max(1) - 1)),
                                     Predicted::Model(c) => rt.classes.known.get(c).copied(),
-                                });
+                                };
                                 (l, n)
                             })
                             .collect();
@@ -1052,20 +1055,12 @@ pub const FRAMES_CSV_COLUMNS: [&str; 12] = [
     "pseudo_class",
 ];
 
-/// Writes one row per decided frame: sequence, frame (0-based within the sequence), stamp in
-/// ns, truth (layout class id, −1 = none) and its name, the published prediction (label id:
-/// model class, or `C_known + pseudo_class` when novel) and its name, the closed-set arg-max
-/// model class, the novel flag (0/1), the novelty score, the known-class confidence and the
-/// pseudo-class (−1 when known). Floats are written in their shortest exact form.
-pub fn write_frames_csv(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> Result<()> {
-    let mut w = FramesCsv::create(path, rt)?;
-    for r in results {
-        w.write(r)?;
-    }
-    w.finish()
-}
-
-/// [`write_frames_csv`] one sequence at a time (the file appears when finished).
+/// `frames.csv`, written one sequence at a time (the file appears when finished): one row per
+/// decided frame: sequence, frame (0-based within the sequence), stamp in ns, truth (layout
+/// class id, −1 = none) and its name, the published prediction (label id: model class, or
+/// `C_known + pseudo_class` when novel) and its name, the closed-set arg-max model class, the
+/// novel flag (0/1), the novelty score, the known-class confidence and the pseudo-class (−1
+/// when known). Floats are written in their shortest exact form.
 pub struct FramesCsv<'a> {
     rt: &'a Runtime,
     path: PathBuf,
@@ -1141,22 +1136,13 @@ impl<'a> FramesCsv<'a> {
     }
 }
 
-/// Writes the feature vector of every labelled frame (what the ACC_OOD variants cluster) as
-/// safetensors, for analysis in numpy or PyTorch: `feat` `[n, feat_dim]` f32, and per row
-/// `sequence` (index into the `sequences` metadata list), `frame`, `truth` (layout class id),
-/// `novel` (0/1), `novelty` (score) and `pseudo_class` (−1 when known), all i64 except
+/// The feature vector of every labelled frame (what the ACC_OOD variants cluster) as
+/// safetensors, for analysis in numpy or PyTorch, gathered one sequence at a time (it holds the
+/// features and their columns, not the sequences' frames): `feat` `[n, feat_dim]` f32, and per
+/// row `sequence` (index into the `sequences` metadata list), `frame`, `truth` (layout class
+/// id), `novel` (0/1), `novelty` (score) and `pseudo_class` (−1 when known), all i64 except
 /// `novelty` (f32). The metadata also names the layout's classes (`classes`) and which of them
 /// the model knows (`known`) and treats as novel (`novel_classes`).
-pub fn write_features(path: &Path, rt: &Runtime, results: &[SequenceResult]) -> Result<()> {
-    let mut x = FeaturesExport::new(rt);
-    for r in results {
-        x.add(r)?;
-    }
-    x.write(path)
-}
-
-/// [`write_features`] one sequence at a time: holds the features and their columns, not the
-/// sequences' frames.
 pub struct FeaturesExport<'a> {
     rt: &'a Runtime,
     names: Vec<String>,

@@ -200,13 +200,17 @@ fn rec(
     }
 }
 
-#[test]
-fn evaluate_a_hand_worked_protocol() {
-    // known layout ids [0, 2] (model classes 0, 1), novel [1, 3]
-    let classes = ClassSets {
+/// Layout ids 0 and 2 known (model classes 0, 1), 1 and 3 novel.
+fn two_known_two_novel() -> ClassSets {
+    ClassSets {
         known: vec![0, 2],
         novel: vec![1, 3],
-    };
+    }
+}
+
+#[test]
+fn evaluate_a_hand_worked_protocol() {
+    let classes = two_known_two_novel();
     let a = vec![0.0, 0.0];
     let b = vec![10.0, 0.0];
     let frames = vec![
@@ -251,10 +255,7 @@ fn evaluate_a_hand_worked_protocol() {
 
 #[test]
 fn with_features_for_a_sample_of_sequences_the_clustering_metrics_cover_that_sample() {
-    let classes = ClassSets {
-        known: vec![0, 2],
-        novel: vec![1, 3],
-    };
+    let classes = two_known_two_novel();
     let (a, b) = (vec![0.0, 0.0], vec![10.0, 0.0]);
     // Sequence one: the two novel classes in two blobs, all flagged.
     let one = SequenceRecords {
@@ -370,10 +371,7 @@ fn score_counts_stay_within_their_cap_and_keep_the_auroc_close() {
 
 #[test]
 fn the_evaluator_needs_only_the_sequences_with_features_at_the_end() {
-    let classes = ClassSets {
-        known: vec![0, 2],
-        novel: vec![1, 3],
-    };
+    let classes = two_known_two_novel();
     let (a, b) = (vec![0.0, 0.0], vec![10.0, 0.0]);
     let feats = |on: bool, v: &Vec<f32>| if on { v.clone() } else { vec![] };
     let seq = |name: &str, on: bool| SequenceRecords {
