@@ -26,6 +26,8 @@ pub fn labelled_frames(rt: &Runtime, bags: &[PathBuf]) -> Result<Frames> {
         feature_frames: None,
         progress: None,
         rosbag2: false,
+        // The same frames for any number of threads.
+        jobs: crate::replay::jobs_or_cores(0),
     };
     let k = rt.class_names.len();
     let dim = rt.meta.model.feat_dim();

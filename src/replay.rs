@@ -42,8 +42,10 @@ use crate::metrics::{FrameRecord, SequenceRecords};
 use crate::progress::Progress;
 use crate::runtime::Runtime;
 use crate::stream::{
-    DecidedFrame, Event, Input, MarkersConfig, RejectCounts, Session, SessionConfig,
+    DecidedFrame, Event, Input, MarkersConfig, RejectCounts, Session, SessionConfig, WindowModel,
 };
+
+mod ahead;
 use crate::take::Split;
 
 /// Labelled frames whose features `owas eval` keeps by default (about two hours of 30 fps
@@ -57,15 +59,23 @@ pub const REORDER_WINDOW: usize = 4096;
 /// stamp-reset rule (so a bag replays as the node would see it played), log-time reordering
 /// within [`REORDER_WINDOW`] messages, no markers.
 pub fn replay_session(rt: &Runtime) -> Result<Session> {
-    rt.session(SessionConfig {
-        frame_id: rt.config.frame_id.clone(),
-        reorder_window: REORDER_WINDOW,
-        stamp_reset_ns: Some(rt.config.node.stamp_reset_ns()),
-        markers: MarkersConfig {
-            enabled: false,
-            ..MarkersConfig::default()
+    replay_session_on(rt, rt.window_model())
+}
+
+/// [`replay_session`] around another model of the runtime's network (parallel replay).
+fn replay_session_on(rt: &Runtime, model: Box<dyn WindowModel + Send>) -> Result<Session> {
+    rt.session_on(
+        model,
+        SessionConfig {
+            frame_id: rt.config.frame_id.clone(),
+            reorder_window: REORDER_WINDOW,
+            stamp_reset_ns: Some(rt.config.node.stamp_reset_ns()),
+            markers: MarkersConfig {
+                enabled: false,
+                ..MarkersConfig::default()
+            },
         },
-    })
+    )
 }
 
 /// Options of [`replay_bags`] and [`replay_each`].
@@ -88,6 +98,10 @@ pub struct ReplayOptions {
     /// Write each output bag as a rosbag2 directory (`NAME/NAME_0.mcap` and
     /// `metadata.yaml`) instead of a bare `.mcap` file.
     pub rosbag2: bool,
+    /// Worker threads that compute the model's windows ahead of the in-order replay, each on
+    /// whole bags (0 or 1: none, all in one thread). The results are the same for any number;
+    /// see the `ahead` module.
+    pub jobs: usize,
 }
 
 /// One decided frame of a replayed sequence, with its ground truth.
@@ -510,6 +524,15 @@ fn replay_metadata(rt: &Runtime) -> BTreeMap<String, String> {
     md
 }
 
+/// `jobs` for [`ReplayOptions::jobs`], 0 meaning one per core.
+pub fn jobs_or_cores(jobs: usize) -> usize {
+    if jobs > 0 {
+        jobs
+    } else {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    }
+}
+
 /// Replays `bags` in order through one pipeline (see the module docs), and collects the
 /// results; with a feature budget only a sample of them keeps its features
 /// ([`FeatureSample`]).
@@ -546,6 +569,9 @@ pub fn replay_each(
     opts: &ReplayOptions,
     mut each: impl FnMut(SequenceResult) -> Result<()>,
 ) -> Result<()> {
+    if opts.jobs > 1 && bags.len() > 1 {
+        return ahead::replay_each_parallel(rt, bags, opts, opts.jobs.min(bags.len()), &mut each);
+    }
     let mut session = replay_session(rt)?;
     let bar = crate::progress::or_quiet(&opts.progress);
     bar.start(bags.len() as u64, "bags", "replay");

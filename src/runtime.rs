@@ -163,12 +163,21 @@ impl Runtime {
 
     /// The model as a [`WindowModel`] for the configured engine (weights shared, not copied).
     pub fn window_model(&self) -> Box<dyn WindowModel + Send> {
-        match &self.fast {
-            Some(net) => Box::new(FastRunner::new(net.clone())),
-            None => Box::new(CandleRunner {
-                net: self.net.clone(),
-                device: self.device.clone(),
-            }),
+        WorkerModels {
+            fast: self.fast.clone(),
+            net: self.net.clone(),
+            device: self.device.clone(),
+        }
+        .model()
+    }
+
+    /// Window models for a worker thread: one copy of the weights with a workspace of its
+    /// own, each model computing with one GEMM thread (parallel replay).
+    pub fn worker_models(&self) -> WorkerModels {
+        WorkerModels {
+            fast: self.fast.as_ref().map(|f| Arc::new(f.fork(1))),
+            net: self.net.clone(),
+            device: self.device.clone(),
         }
     }
 
@@ -180,9 +189,19 @@ impl Runtime {
     /// A fresh pipeline around this model with other window, hop or sync settings (the
     /// latency benchmark's sweep).
     pub fn pipeline_with(&self, cfg: &PipelineConfig) -> Result<Pipeline> {
+        self.pipeline_on(self.window_model(), cfg)
+    }
+
+    /// A fresh pipeline with `cfg` that runs `model` (a [`WindowModel`] over this runtime's
+    /// network).
+    fn pipeline_on(
+        &self,
+        model: Box<dyn WindowModel + Send>,
+        cfg: &PipelineConfig,
+    ) -> Result<Pipeline> {
         Pipeline::with_novelty(
             &self.layout,
-            self.window_model(),
+            model,
             self.class_names.clone(),
             Novelty::new(self.detector.clone(), self.stats.clone())?,
             &self.cluster,
@@ -192,7 +211,38 @@ impl Runtime {
 
     /// A session around a fresh pipeline.
     pub fn session(&self, cfg: SessionConfig) -> Result<Session> {
-        Ok(Session::new(&self.layout, self.pipeline()?, cfg))
+        self.session_on(self.window_model(), cfg)
+    }
+
+    /// A session around a fresh pipeline with the configured settings that runs `model`
+    /// (a [`WindowModel`] wrapping this runtime's network, as parallel replay's).
+    pub fn session_on(
+        &self,
+        model: Box<dyn WindowModel + Send>,
+        cfg: SessionConfig,
+    ) -> Result<Session> {
+        let pipeline = self.pipeline_on(model, &self.config.pipeline)?;
+        Ok(Session::new(&self.layout, pipeline, cfg))
+    }
+}
+
+/// Window models over one copy of a runtime's weights (see [`Runtime::worker_models`]).
+pub struct WorkerModels {
+    fast: Option<Arc<FastEpgcn>>,
+    net: Epgcn,
+    device: Device,
+}
+
+impl WorkerModels {
+    /// A window model over these weights.
+    pub fn model(&self) -> Box<dyn WindowModel + Send> {
+        match &self.fast {
+            Some(net) => Box::new(FastRunner::new(net.clone())),
+            None => Box::new(CandleRunner {
+                net: self.net.clone(),
+                device: self.device.clone(),
+            }),
+        }
     }
 }
 

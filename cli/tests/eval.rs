@@ -496,6 +496,9 @@ fn bench_replay_runs_each_corpus_multiple_in_its_own_eval() {
         "--scales".as_ref(),
         "1".as_ref(),
         "3".as_ref(),
+        "--jobs".as_ref(),
+        "1".as_ref(),
+        "2".as_ref(),
         "--json".as_ref(),
         json.as_os_str(),
     ]);
@@ -509,8 +512,20 @@ fn bench_replay_runs_each_corpus_multiple_in_its_own_eval() {
     assert!(stdout.contains("| ×3 |"), "{stdout}");
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    let runs = j["owas"]["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 2);
+    let all_runs = j["owas"]["runs"].as_array().unwrap();
+    // Each scale at 1 and at 2 threads, scale by scale; both count the same work.
+    assert_eq!(all_runs.len(), 4);
+    let jobs: Vec<u64> = all_runs
+        .iter()
+        .map(|r| r["jobs"].as_u64().unwrap())
+        .collect();
+    assert_eq!(jobs, [1, 2, 1, 2]);
+    for pair in all_runs.chunks(2) {
+        for key in ["scale", "bags", "frames", "windows"] {
+            assert_eq!(pair[0][key], pair[1][key], "{key}");
+        }
+    }
+    let runs: Vec<&serde_json::Value> = all_runs.iter().step_by(2).collect();
     let test_bags = bags.iter().filter(|(s, _)| *s == Split::Test).count() as u64;
     assert_eq!(runs[0]["bags"].as_u64(), Some(test_bags));
     assert_eq!(runs[1]["bags"].as_u64(), Some(3 * test_bags));
@@ -524,7 +539,7 @@ fn bench_replay_runs_each_corpus_multiple_in_its_own_eval() {
     );
     // hop 16 in this config: at least one window per 16 frames.
     assert!(runs[0]["windows"].as_u64().unwrap() * 16 >= f1);
-    for r in runs {
+    for r in all_runs {
         assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0, "{r}");
         assert!(r["wall_s"].as_f64().unwrap() > 0.0);
     }

@@ -1051,3 +1051,86 @@ fn rosbag2_directories_in_and_out() {
         .unwrap();
     assert!(!o.status.success());
 }
+
+/// `jobs` workers computing the model ahead give the sequential replay's results, bag for
+/// bag and byte for byte in the output bags, with the online clusterer carrying over from bag
+/// to bag, over more bags than workers, one of them truncated.
+#[test]
+fn a_parallel_replay_decides_as_the_sequential_one() {
+    let f = fixture("parallel_replay");
+    let corpus = f.dir.join("parallel_corpus");
+    std::fs::create_dir_all(&corpus).unwrap();
+    // Small chunks, so that a cut leaves whole chunks in front of it.
+    let opts = bag::BagWriteOptions {
+        chunk_size: 16 << 10,
+        zstd: true,
+    };
+    let mut bags = Vec::new();
+    for i in 0..7 {
+        let mut t = f.takes[i % 2].clone();
+        t.name = format!("take{i}");
+        let p = corpus.join(format!("take{i}.mcap"));
+        bag::write_take_with(&p, &t, &opts).unwrap();
+        bags.push(p);
+    }
+    // One bag cut short in the middle of the file: workers and the in-order replay salvage it
+    // alike.
+    let bytes = std::fs::read(&bags[3]).unwrap();
+    std::fs::write(&bags[3], &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let cfg = RuntimeConfig::from_file(&f.config).unwrap();
+    let rt = Runtime::load(&cfg, Some(&f.model)).unwrap();
+    let run = |jobs: usize| {
+        let out = f.dir.join(format!("parallel_out_{jobs}"));
+        let res = replay_bags(
+            &rt,
+            &bags,
+            &ReplayOptions {
+                out_dir: Some(out),
+                keep_features: true,
+                keep_logits: true,
+                jobs,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        res.into_iter()
+            .map(|r| {
+                let written = r
+                    .output_bag
+                    .as_ref()
+                    .map(|p| std::fs::read(p).unwrap())
+                    .unwrap_or_default();
+                let summary = format!(
+                    "{} {:?} segments {} messages {} {:?} {:?}",
+                    r.name, r.split, r.segments, r.action_messages, r.rejects, r.health
+                );
+                (summary, r.frames, r.features, r.logits, written)
+            })
+            .collect::<Vec<_>>()
+    };
+    let sequential = run(1);
+    assert_eq!(sequential.len(), bags.len());
+    assert!(
+        sequential.iter().any(|s| s.1.iter().any(|x| x.novel)),
+        "no frame was flagged: the clusterer is not exercised"
+    );
+    assert!(
+        sequential[3].0.contains("Salvaged"),
+        "the cut bag: {}",
+        sequential[3].0
+    );
+    for jobs in [2, 3] {
+        let parallel = run(jobs);
+        assert_eq!(parallel.len(), sequential.len());
+        for (i, (p, s)) in parallel.iter().zip(&sequential).enumerate() {
+            assert_eq!(p.0, s.0, "jobs {jobs}, bag {i}");
+            assert!(
+                p.1 == s.1,
+                "jobs {jobs}, bag {i}: the decided frames differ"
+            );
+            assert!(p.2 == s.2, "jobs {jobs}, bag {i}: the features differ");
+            assert!(p.3 == s.3, "jobs {jobs}, bag {i}: the logits differ");
+            assert!(p.4 == s.4, "jobs {jobs}, bag {i}: the output bags differ");
+        }
+    }
+}

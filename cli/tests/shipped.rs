@@ -112,6 +112,7 @@ fn no_pseudo_class_opens_on_sequences_of_known_actions_only() {
         feature_frames: None,
         progress: None,
         rosbag2: false,
+        jobs: 0,
     };
     let results = owas::replay::replay_bags(&rt, &bags, &opts).unwrap();
     let frames: Vec<&owas::replay::FrameRow> = results.iter().flat_map(|r| &r.frames).collect();

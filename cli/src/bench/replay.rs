@@ -27,6 +27,8 @@ pub struct ReplayOptions {
     pub scales: Vec<usize>,
     /// `owas eval --feature-frames` of every run (`None`: its default).
     pub feature_frames: Option<usize>,
+    /// `owas eval --jobs` values to run at each scale (0 = one per core).
+    pub jobs: Vec<usize>,
 }
 
 /// One `owas eval` run.
@@ -34,6 +36,8 @@ pub struct ReplayOptions {
 pub struct ReplayRun {
     /// Copies of the corpus.
     pub scale: usize,
+    /// Threads computing the model (`owas eval --jobs`, resolved).
+    pub jobs: usize,
     /// Bags evaluated (test split).
     pub bags: u64,
     /// Frames decided.
@@ -64,7 +68,8 @@ pub struct ReplayReport {
     pub hop: u64,
     /// One row per scale.
     pub runs: Vec<ReplayRun>,
-    /// Growth of peak RSS per added frame between the smallest and the largest corpus, KB.
+    /// Growth of peak RSS per added frame between the smallest and the largest corpus, KB,
+    /// at the first `jobs` value.
     pub rss_kb_per_frame: Option<f64>,
 }
 
@@ -79,9 +84,17 @@ pub fn run(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     if bags.is_empty() {
         bail!("no bags (*.mcap) under {}", opts.data.display());
     }
+    if opts.jobs.is_empty() {
+        bail!("--jobs needs at least one value, e.g. 1 0");
+    }
     let mut runs = Vec::new();
     let mut meta: Option<(String, u64, u64)> = None;
-    for &scale in &opts.scales {
+    let cases = opts.scales.iter().flat_map(|&s| {
+        opts.jobs
+            .iter()
+            .map(move |&j| (s, owas::replay::jobs_or_cores(j)))
+    });
+    for (scale, jobs) in cases {
         let dir = tempfile::Builder::new()
             .prefix("owas-bench-replay-")
             .tempdir()
@@ -97,6 +110,8 @@ pub fn run(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
             .arg(&opts.config)
             .args(["--protocol", "online", "--no-plots", "--out"])
             .arg(&out)
+            .arg("--jobs")
+            .arg(jobs.to_string())
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::inherit());
@@ -130,6 +145,7 @@ pub fn run(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
             .map_or((0, 0), |m| (m.sequences as u64, m.feature_sequences as u64));
         runs.push(ReplayRun {
             scale,
+            jobs,
             bags: rep.totals.bags as u64,
             frames,
             windows,
@@ -140,7 +156,9 @@ pub fn run(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
             feature_sequences,
         });
     }
-    let rss_kb_per_frame = match (runs.first(), runs.last()) {
+    let first_jobs = runs.first().map(|r| r.jobs);
+    let same: Vec<&ReplayRun> = runs.iter().filter(|r| Some(r.jobs) == first_jobs).collect();
+    let rss_kb_per_frame = match (same.first(), same.last()) {
         (Some(a), Some(b)) if b.frames > a.frames => {
             Some((b.peak_rss_mb - a.peak_rss_mb) * 1024.0 / (b.frames - a.frames) as f64)
         }
@@ -193,20 +211,25 @@ fn wait_rusage(pid: u32) -> anyhow::Result<(bool, i64)> {
     Ok((ok, ru.ru_maxrss))
 }
 
+fn threads(n: usize) -> String {
+    format!("{n} thread{}", if n == 1 { "" } else { "s" })
+}
+
 /// The report as Markdown; `torch` is the reference's figures for the smallest corpus, when
 /// measured: (batch, seconds, windows).
 pub fn markdown(r: &ReplayReport, torch: &[(usize, f64, u64)]) -> String {
     let mut s = format!(
         "owas eval (online protocol, no plots), model {}, window {}, hop {}: each run is one \
          process; wall time includes start-up, bag decoding, metrics and the report\n\n\
-         | corpus | bags | frames | windows | wall s | frames/s | peak RSS MB | features kept (sequences) |\n\
-         |---|---|---|---|---|---|---|---|\n",
+         | corpus | threads | bags | frames | windows | wall s | frames/s | peak RSS MB | features kept (sequences) |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
         r.model, r.window, r.hop
     );
     for x in &r.runs {
         s += &format!(
-            "| ×{} | {} | {} | {} | {:.2} | {:.0} | {:.1} | {} of {} |\n",
+            "| ×{} | {} | {} | {} | {} | {:.2} | {:.0} | {:.1} | {} of {} |\n",
             x.scale,
+            x.jobs,
             x.bags,
             x.frames,
             x.windows,
@@ -219,21 +242,34 @@ pub fn markdown(r: &ReplayReport, torch: &[(usize, f64, u64)]) -> String {
     }
     if let Some(g) = r.rss_kb_per_frame {
         s += &format!(
-            "\npeak RSS grows by {g:.2} KB per added frame from ×{} to ×{} (0 would be a \
-             memory bound independent of the corpus)\n",
+            "\npeak RSS grows by {g:.2} KB per added frame from ×{} to ×{} with {} (0 would \
+             be a memory bound independent of the corpus)\n",
             r.runs.first().map_or(0, |x| x.scale),
-            r.runs.last().map_or(0, |x| x.scale)
+            r.runs.last().map_or(0, |x| x.scale),
+            threads(r.runs.first().map_or(1, |x| x.jobs))
         );
     }
     if let Some(first) = r.runs.first() {
+        // Every thread count at the smallest corpus, against the reference on its windows.
+        let at_first: Vec<&ReplayRun> = r.runs.iter().filter(|x| x.scale == first.scale).collect();
         for &(batch, secs, windows) in torch {
             let fps = first.frames as f64 / secs.max(1e-9);
+            let ratios: Vec<String> = at_first
+                .iter()
+                .map(|x| {
+                    format!(
+                        "{:.2}× with {}",
+                        x.frames_per_s / fps.max(1e-9),
+                        threads(x.jobs)
+                    )
+                })
+                .collect();
             s += &format!(
                 "\nPyTorch reference, the same widths, {windows} windows of {} frames in \
                  batches of {batch} (model only, eval + no_grad): {secs:.2} s, {fps:.0} \
-                 frames/s; owas end to end runs at {:.2}× these frames/s\n",
+                 frames/s; owas end to end runs at {} these frames/s\n",
                 r.window,
-                first.frames_per_s / fps.max(1e-9)
+                ratios.join(", ")
             );
         }
     }

@@ -96,6 +96,9 @@ pub struct ReplayArgs {
     /// `owas eval --feature-frames` for every run [default: eval's].
     #[arg(long, value_name = "N")]
     pub feature_frames: Option<usize>,
+    /// `owas eval --jobs` values, each run at every scale (0 = one per core).
+    #[arg(long, num_args = 1.., default_values_t = [1usize, 0])]
+    pub jobs: Vec<usize>,
 }
 
 /// Runs `owas bench replay`: prints the Markdown report, and the figures as JSON with `--json`.
@@ -106,6 +109,7 @@ fn replay_bench(ra: &ReplayArgs, args: &Args) -> anyhow::Result<()> {
         data: ra.data.clone(),
         scales: ra.scales.clone(),
         feature_frames: ra.feature_frames,
+        jobs: ra.jobs.clone(),
     };
     println!("machine: {}; load average {}", cpu_name(), loadavg());
     let r = crate::bench::replay::run(&opts)?;

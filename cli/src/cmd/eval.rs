@@ -67,6 +67,10 @@ pub struct Args {
     /// or unreadable bag makes the command fail after all outputs are written.
     #[arg(long)]
     pub allow_damaged: bool,
+    /// Threads that compute the model ahead of the in-order replay (0 = one per core). The
+    /// results are the same for any number.
+    #[arg(long, short = 'j', value_name = "N", default_value_t = 0)]
+    pub jobs: usize,
     /// Table I: evaluate the system of each of these training configs (its
     /// `<output>/best.safetensors`, trained first when missing) on `--data` (whose `train/`
     /// and `val/` folders, when present, are the training data) and write `table.md` and
@@ -147,6 +151,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             protocols,
             out: &args.out,
             feature_frames,
+            jobs: args.jobs,
         })?;
         return Ok(());
     }
@@ -155,7 +160,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         report::DEFAULT_TSNE_POINTS
     };
-    let rep = evaluate(&cfg, protocols, &bags, &args.out, points, feature_frames)?;
+    let rep = evaluate(
+        &cfg,
+        protocols,
+        &bags,
+        &args.out,
+        points,
+        feature_frames,
+        args.jobs,
+    )?;
     let verdict = report::damage_verdict(&rep, args.allow_damaged);
     let Some(m) = &rep.metrics else {
         if let Some(msg) = verdict {
@@ -203,7 +216,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 /// Evaluates `bags` under `protocols` (the first one's report, plots when `points > 0`, the
-/// others' Table I rows beside it) and writes report.json and report.md to `out`.
+/// others' Table I rows beside it) and writes report.json and report.md to `out`; `jobs` as
+/// `--jobs`.
 pub fn evaluate(
     cfg: &RuntimeConfig,
     protocols: &[Protocol],
@@ -211,6 +225,7 @@ pub fn evaluate(
     out: &std::path::Path,
     points: usize,
     feature_frames: Option<usize>,
+    jobs: usize,
 ) -> anyhow::Result<report::EvalReport> {
     let mut cfg = cfg.clone();
     cfg.protocol = protocols.first().copied().unwrap_or(Protocol::Online);
@@ -224,6 +239,7 @@ pub fn evaluate(
         feature_frames: None,
         progress: crate::progress::Bars::shared(),
         rosbag2: false,
+        jobs: owas::replay::jobs_or_cores(jobs),
     };
     // Each bag's result is digested as it comes: memory holds the sequences' summaries and
     // the features the budget keeps, not every frame.

@@ -67,6 +67,10 @@ pub struct Args {
     /// or unreadable bag makes the command fail after all outputs are written.
     #[arg(long)]
     pub allow_damaged: bool,
+    /// Threads that compute the model ahead of the in-order replay (0 = one per core). The
+    /// results are the same for any number.
+    #[arg(long, short = 'j', value_name = "N", default_value_t = 0)]
+    pub jobs: usize,
 }
 
 /// Runs `owas replay`.
@@ -92,6 +96,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         feature_frames: None,
         progress: crate::progress::Bars::shared(),
         rosbag2: args.rosbag2,
+        jobs: owas::replay::jobs_or_cores(args.jobs),
     };
     // Each bag's result is digested as it comes (report, frame and feature exports), so that
     // memory does not hold every frame of the run.

@@ -144,6 +144,8 @@ pub struct TableRequest<'a> {
     pub out: &'a Path,
     /// Feature budget of each system's evaluation (`owas eval --feature-frames`).
     pub feature_frames: Option<usize>,
+    /// As `owas eval --jobs`.
+    pub jobs: usize,
 }
 
 /// A `key=[path]` override (the path as a JSON string, which YAML reads verbatim).
@@ -220,6 +222,7 @@ pub fn run(req: &TableRequest<'_>) -> anyhow::Result<Table> {
             &req.out.join(&system),
             0,
             req.feature_frames,
+            req.jobs,
         )?;
         let loaded = owas::checkpoint::load(&model, &candle_core::Device::Cpu)?;
         let mc = loaded.model.net.config().clone();

@@ -272,6 +272,23 @@ impl FastEpgcn {
         self
     }
 
+    /// A copy of the same weights with a workspace of its own and `threads` GEMM threads, so
+    /// that it runs beside this one instead of waiting for its workspace (parallel replay's
+    /// workers).
+    pub fn fork(&self, threads: usize) -> Self {
+        Self {
+            cfg: self.cfg.clone(),
+            v: self.v,
+            data_bn: self.data_bn.clone(),
+            blocks: self.blocks.clone(),
+            dec: self.dec.clone(),
+            tpp: self.tpp.clone(),
+            cls: self.cls.clone(),
+            threads: threads.max(1),
+            ws: Mutex::new(Workspace::default()),
+        }
+    }
+
     /// The model's configuration.
     pub fn config(&self) -> &Config {
         &self.cfg

@@ -1,0 +1,327 @@
+//! Parallel replay: the model's windows computed ahead in worker threads, the decisions made
+//! in order.
+//!
+//! Everything a replay decides after the model (fusion, novelty, smoothing, the online
+//! clusterer whose state carries from bag to bag) depends on the bags' order, but the windows
+//! the model sees depend only on each bag's own messages. So each worker replays whole bags
+//! through a session of its own, with a copy of the weights (its own workspace, one GEMM
+//! thread), and hands every window's input and output, in order, to a bounded channel for
+//! that bag. The main thread replays the bags in order through the one session of the run,
+//! exactly as the sequential replay does, except that its model ([`Served`]) takes each
+//! window's output from that channel when the window's input is the same, bit for bit, and
+//! computes it itself otherwise. The results are therefore those of the sequential replay;
+//! only the model's work is spread over the cores.
+//!
+//! A worker's decisions are thrown away: that duplicates the cheap part of the replay (bag
+//! decoding, assembly, decisions), not the model. Memory is bounded by `jobs × AHEAD`
+//! windows; a bag longer than `AHEAD` windows keeps one worker busy ahead of the main thread
+//! at most that far.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Arc, Condvar, Mutex};
+
+use crate::error::{Error, Result};
+use crate::runtime::Runtime;
+use crate::stream::{WindowModel, WindowOutput};
+
+use super::{replay_bag, replay_session_on, ReplayOptions};
+
+/// Windows a worker may compute ahead of the main thread, per bag.
+pub const AHEAD: usize = 256;
+
+/// One window as a worker's pipeline asked for it, and the model's answer.
+struct Computed {
+    t: usize,
+    coords: Vec<f32>,
+    out: WindowOutput,
+}
+
+/// A worker's model: computes, and sends each window with its output to the bag's channel.
+struct Sending {
+    inner: Box<dyn WindowModel + Send>,
+    tx: Option<SyncSender<Computed>>,
+}
+
+impl WindowModel for Sending {
+    fn infer(&mut self, coords: &[f32], t: usize) -> Result<WindowOutput> {
+        // Once the main thread has stopped listening, the rest of the bag is not computed.
+        let Some(tx) = &self.tx else {
+            return Err(Error::Other("parallel replay stopped".into()));
+        };
+        let out = self.inner.infer(coords, t)?;
+        let sent = tx.send(Computed {
+            t,
+            coords: coords.to_vec(),
+            out: out.clone(),
+        });
+        if sent.is_err() {
+            self.tx = None;
+        }
+        Ok(out)
+    }
+
+    fn num_classes(&self) -> usize {
+        self.inner.num_classes()
+    }
+
+    fn feat_dim(&self) -> usize {
+        self.inner.feat_dim()
+    }
+}
+
+/// The receiving end of the current bag's channel, set by the main loop before each bag.
+type Slot = Arc<Mutex<Option<Receiver<Computed>>>>;
+
+/// The main thread's model: the worker's output for a window whose input matches, else its
+/// own computation (counted; after one mismatch the bag's channel is no longer read).
+pub(super) struct Served {
+    inner: Box<dyn WindowModel + Send>,
+    slot: Slot,
+    counts: Arc<ServedCounts>,
+}
+
+/// How the main thread's windows were served.
+#[derive(Debug, Default)]
+pub(super) struct ServedCounts {
+    /// Windows taken from a worker.
+    pub taken: AtomicUsize,
+    /// Windows computed by the main thread (a worker had none, or another input).
+    pub computed: AtomicUsize,
+}
+
+impl WindowModel for Served {
+    fn infer(&mut self, coords: &[f32], t: usize) -> Result<WindowOutput> {
+        let mut slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(rx) = slot.as_ref() {
+            match rx.recv() {
+                Ok(c) if c.t == t && c.coords == coords => {
+                    self.counts.taken.fetch_add(1, Ordering::Relaxed);
+                    return Ok(c.out);
+                }
+                Ok(_) => {
+                    tracing::warn!(
+                        "a worker of the parallel replay saw other windows than the replay; \
+                         computing the rest of this bag here"
+                    );
+                    *slot = None;
+                }
+                // The worker is done with the bag (or failed): compute what is left.
+                Err(_) => *slot = None,
+            }
+        }
+        drop(slot);
+        self.counts.computed.fetch_add(1, Ordering::Relaxed);
+        self.inner.infer(coords, t)
+    }
+
+    fn num_classes(&self) -> usize {
+        self.inner.num_classes()
+    }
+
+    fn feat_dim(&self) -> usize {
+        self.inner.feat_dim()
+    }
+}
+
+/// Receivers of the bags the workers have taken, by bag index.
+#[derive(Default)]
+struct Board {
+    /// The receivers posted and not yet taken, and whether the main loop has stopped.
+    ready: Mutex<(HashMap<usize, Receiver<Computed>>, bool)>,
+    posted: Condvar,
+}
+
+impl Board {
+    fn post(&self, i: usize, rx: Receiver<Computed>) {
+        let mut ready = self.ready.lock().unwrap_or_else(|e| e.into_inner());
+        // After the main loop stopped, dropping the receiver makes the worker's sends fail
+        // instead of filling the channel and waiting for ever.
+        if !ready.1 {
+            ready.0.insert(i, rx);
+        }
+        self.posted.notify_all();
+    }
+
+    fn take(&self, i: usize) -> Receiver<Computed> {
+        let mut ready = self.ready.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if let Some(rx) = ready.0.remove(&i) {
+                return rx;
+            }
+            ready = self.posted.wait(ready).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+
+    /// Drops every receiver not taken, and every one posted from now on.
+    fn close(&self) {
+        let mut ready = self.ready.lock().unwrap_or_else(|e| e.into_inner());
+        ready.1 = true;
+        ready.0.clear();
+    }
+}
+
+/// [`super::replay_each`] with `jobs` workers computing the model ahead (see the module docs).
+pub(super) fn replay_each_parallel(
+    rt: &Runtime,
+    bags: &[PathBuf],
+    opts: &ReplayOptions,
+    jobs: usize,
+    each: &mut dyn FnMut(super::SequenceResult) -> Result<()>,
+) -> Result<()> {
+    let slot: Slot = Arc::new(Mutex::new(None));
+    let counts = Arc::new(ServedCounts::default());
+    let served = Served {
+        inner: rt.window_model(),
+        slot: slot.clone(),
+        counts: counts.clone(),
+    };
+    let mut session = replay_session_on(rt, Box::new(served))?;
+    let board = Board::default();
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    // Workers only compute: they write no bags and keep nothing.
+    let quiet = ReplayOptions::default();
+    let bar = crate::progress::or_quiet(&opts.progress);
+    bar.start(bags.len() as u64, "bags", "replay");
+    let result = std::thread::scope(|s| {
+        for _ in 0..jobs {
+            // A worker's messages (damage, labels, rejects) would repeat the in-order replay's
+            // of the same bag: it logs nothing.
+            s.spawn(|| {
+                tracing::subscriber::with_default(
+                    tracing::subscriber::NoSubscriber::default(),
+                    || {
+                        let models = rt.worker_models();
+                        while !stop.load(Ordering::Relaxed) {
+                            let i = next.fetch_add(1, Ordering::Relaxed);
+                            let Some(bag) = bags.get(i) else { break };
+                            let (tx, rx) = sync_channel(AHEAD);
+                            board.post(i, rx);
+                            let model = Sending {
+                                inner: models.model(),
+                                tx: Some(tx),
+                            };
+                            // A failure here leaves the bag's channel short: the main thread then
+                            // computes the rest itself.
+                            let done = replay_session_on(rt, Box::new(model))
+                                .and_then(|mut ws| replay_bag(rt, &mut ws, bag, &quiet));
+                            // An error here is met again, and reported, by the in-order replay.
+                            drop(done);
+                        }
+                    },
+                )
+            });
+        }
+        let mut frames = 0usize;
+        let mut run = || -> Result<()> {
+            for (i, bag) in bags.iter().enumerate() {
+                bar.message(&format!(
+                    "{frames} frames, {}",
+                    bag.file_name()
+                        .map(|s| s.to_string_lossy())
+                        .unwrap_or_default()
+                ));
+                *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(board.take(i));
+                let r = replay_bag(rt, &mut session, bag, opts);
+                // Whatever the worker still holds for this bag is not needed any more.
+                *slot.lock().unwrap_or_else(|e| e.into_inner()) = None;
+                let r = r?;
+                frames += r.frames.len();
+                tracing::debug!(bag = %bag.display(), frames = r.frames.len(), segments = r.segments, "replayed");
+                each(r)?;
+                bar.inc(1);
+            }
+            Ok(())
+        };
+        let result = run();
+        stop.store(true, Ordering::Relaxed);
+        // Bags taken but never reached (after an error) must not keep their workers waiting.
+        board.close();
+        result
+    });
+    bar.finish();
+    tracing::debug!(
+        jobs,
+        taken = counts.taken.load(Ordering::Relaxed),
+        computed = counts.computed.load(Ordering::Relaxed),
+        "parallel replay: windows from the workers / computed in order"
+    );
+    result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A model whose every output is its call count, so that who computed a window shows.
+    struct Counting {
+        calls: usize,
+    }
+
+    impl WindowModel for Counting {
+        fn infer(&mut self, _coords: &[f32], t: usize) -> Result<WindowOutput> {
+            self.calls += 1;
+            Ok(WindowOutput {
+                logits: vec![self.calls as f32; 2 * t],
+                feat: vec![0.0; t],
+            })
+        }
+        fn num_classes(&self) -> usize {
+            2
+        }
+        fn feat_dim(&self) -> usize {
+            1
+        }
+    }
+
+    fn computed(coords: &[f32], t: usize, mark: f32) -> Computed {
+        Computed {
+            t,
+            coords: coords.to_vec(),
+            out: WindowOutput {
+                logits: vec![mark; 2 * t],
+                feat: vec![0.0; t],
+            },
+        }
+    }
+
+    /// Served takes a worker's window only when its input is the same; after a mismatch it
+    /// computes the rest of the bag itself, and when the worker is done, too.
+    #[test]
+    fn served_windows_are_the_workers_only_for_the_same_input() {
+        let (tx, rx) = sync_channel(8);
+        let a = [1.0f32, 2.0, 3.0, 4.0];
+        let b = [1.0f32, 2.0, 3.0, 5.0];
+        tx.send(computed(&a, 4, -1.0)).unwrap();
+        tx.send(computed(&a, 4, -2.0)).unwrap();
+        // A window of another input, then one that would match again.
+        tx.send(computed(&b, 4, -3.0)).unwrap();
+        tx.send(computed(&a, 4, -4.0)).unwrap();
+        let counts = Arc::new(ServedCounts::default());
+        let slot: Slot = Arc::new(Mutex::new(Some(rx)));
+        let mut m = Served {
+            inner: Box::new(Counting { calls: 0 }),
+            slot: slot.clone(),
+            counts: counts.clone(),
+        };
+        assert_eq!(m.infer(&a, 4).unwrap().logits[0], -1.0);
+        // Same input, other length: not the same window.
+        assert_eq!(m.infer(&a, 2).unwrap().logits[0], 1.0);
+        assert!(slot.lock().unwrap().is_none());
+        assert_eq!(m.infer(&a, 4).unwrap().logits[0], 2.0);
+        assert_eq!(counts.taken.load(Ordering::Relaxed), 1);
+        assert_eq!(counts.computed.load(Ordering::Relaxed), 2);
+
+        // A worker that finished early: what it did not send is computed.
+        let (tx, rx) = sync_channel(8);
+        tx.send(computed(&a, 4, -5.0)).unwrap();
+        drop(tx);
+        *slot.lock().unwrap() = Some(rx);
+        assert_eq!(m.infer(&a, 4).unwrap().logits[0], -5.0);
+        assert_eq!(m.infer(&b, 4).unwrap().logits[0], 3.0);
+        assert_eq!(counts.taken.load(Ordering::Relaxed), 2);
+    }
+}
