@@ -1134,3 +1134,38 @@ fn a_parallel_replay_decides_as_the_sequential_one() {
         }
     }
 }
+
+/// A parallel replay whose consumer fails part-way stops with that error, at that bag, and
+/// returns (its workers joined).
+#[test]
+fn a_parallel_replay_stops_at_its_consumers_error() {
+    let f = fixture("parallel_stop");
+    let mut bags = Vec::new();
+    for i in 0..6 {
+        let p = f.dir.join(format!("stop{i}.mcap"));
+        std::fs::copy(&f.bags[i % 2], &p).unwrap();
+        bags.push(p);
+    }
+    let cfg = RuntimeConfig::from_file(&f.config).unwrap();
+    let rt = Runtime::load(&cfg, Some(&f.model)).unwrap();
+    let mut seen = 0;
+    let r = owas::replay::replay_each(
+        &rt,
+        &bags,
+        &ReplayOptions {
+            jobs: 3,
+            ..Default::default()
+        },
+        |_| {
+            seen += 1;
+            if seen == 2 {
+                Err(owas::Error::Other("consumer gave up".into()))
+            } else {
+                Ok(())
+            }
+        },
+    );
+    let e = r.err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(e.contains("consumer gave up"), "{e}");
+    assert_eq!(seen, 2);
+}

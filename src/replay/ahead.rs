@@ -163,6 +163,47 @@ impl Board {
     }
 }
 
+/// Stops the workers when the in-order loop ends, however it ends.
+struct Release<'a> {
+    board: &'a Board,
+    stop: &'a AtomicBool,
+    slot: &'a Slot,
+}
+
+impl Drop for Release<'_> {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        *self.slot.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        self.board.close();
+    }
+}
+
+/// One worker: takes the next bag not yet taken, posts its channel, and replays it through a
+/// session of its own, until the bags run out or the main loop stops.
+fn work(rt: &Runtime, bags: &[PathBuf], board: &Board, next: &AtomicUsize, stop: &AtomicBool) {
+    // Its messages (damage, labels, rejects) would repeat the in-order replay's of the same
+    // bag: a worker logs nothing.
+    tracing::subscriber::with_default(tracing::subscriber::NoSubscriber::default(), || {
+        let models = rt.worker_models();
+        // It only computes: it writes no bags and keeps nothing.
+        let quiet = ReplayOptions::default();
+        while !stop.load(Ordering::Relaxed) {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            let Some(bag) = bags.get(i) else { break };
+            let (tx, rx) = sync_channel(AHEAD);
+            board.post(i, rx);
+            let model = Sending {
+                inner: models.model(),
+                tx: Some(tx),
+            };
+            // An error leaves the bag's channel short: the in-order replay computes the rest
+            // itself, and meets the error, and reports it, itself.
+            let _ = replay_session_on(rt, Box::new(model))
+                .and_then(|mut ws| replay_bag(rt, &mut ws, bag, &quiet));
+        }
+    })
+}
+
 /// [`super::replay_each`] with `jobs` workers computing the model ahead (see the module docs).
 pub(super) fn replay_each_parallel(
     rt: &Runtime,
@@ -182,65 +223,38 @@ pub(super) fn replay_each_parallel(
     let board = Board::default();
     let next = AtomicUsize::new(0);
     let stop = AtomicBool::new(false);
-    // Workers only compute: they write no bags and keep nothing.
-    let quiet = ReplayOptions::default();
     let bar = crate::progress::or_quiet(&opts.progress);
     bar.start(bags.len() as u64, "bags", "replay");
     let result = std::thread::scope(|s| {
         for _ in 0..jobs {
-            // A worker's messages (damage, labels, rejects) would repeat the in-order replay's
-            // of the same bag: it logs nothing.
-            s.spawn(|| {
-                tracing::subscriber::with_default(
-                    tracing::subscriber::NoSubscriber::default(),
-                    || {
-                        let models = rt.worker_models();
-                        while !stop.load(Ordering::Relaxed) {
-                            let i = next.fetch_add(1, Ordering::Relaxed);
-                            let Some(bag) = bags.get(i) else { break };
-                            let (tx, rx) = sync_channel(AHEAD);
-                            board.post(i, rx);
-                            let model = Sending {
-                                inner: models.model(),
-                                tx: Some(tx),
-                            };
-                            // A failure here leaves the bag's channel short: the main thread then
-                            // computes the rest itself.
-                            let done = replay_session_on(rt, Box::new(model))
-                                .and_then(|mut ws| replay_bag(rt, &mut ws, bag, &quiet));
-                            // An error here is met again, and reported, by the in-order replay.
-                            drop(done);
-                        }
-                    },
-                )
-            });
+            s.spawn(|| work(rt, bags, &board, &next, &stop));
         }
-        let mut frames = 0usize;
-        let mut run = || -> Result<()> {
-            for (i, bag) in bags.iter().enumerate() {
-                bar.message(&format!(
-                    "{frames} frames, {}",
-                    bag.file_name()
-                        .map(|s| s.to_string_lossy())
-                        .unwrap_or_default()
-                ));
-                *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(board.take(i));
-                let r = replay_bag(rt, &mut session, bag, opts);
-                // Whatever the worker still holds for this bag is not needed any more.
-                *slot.lock().unwrap_or_else(|e| e.into_inner()) = None;
-                let r = r?;
-                frames += r.frames.len();
-                tracing::debug!(bag = %bag.display(), frames = r.frames.len(), segments = r.segments, "replayed");
-                each(r)?;
-                bar.inc(1);
-            }
-            Ok(())
+        // However the loop below ends (an error, a panic), the workers stop and none is left
+        // waiting on a channel that nobody reads.
+        let _release = Release {
+            board: &board,
+            stop: &stop,
+            slot: &slot,
         };
-        let result = run();
-        stop.store(true, Ordering::Relaxed);
-        // Bags taken but never reached (after an error) must not keep their workers waiting.
-        board.close();
-        result
+        let mut frames = 0usize;
+        for (i, bag) in bags.iter().enumerate() {
+            bar.message(&format!(
+                "{frames} frames, {}",
+                bag.file_name()
+                    .map(|s| s.to_string_lossy())
+                    .unwrap_or_default()
+            ));
+            *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(board.take(i));
+            let r = replay_bag(rt, &mut session, bag, opts);
+            // Whatever the worker still holds for this bag is not needed any more.
+            *slot.lock().unwrap_or_else(|e| e.into_inner()) = None;
+            let r = r?;
+            frames += r.frames.len();
+            tracing::debug!(bag = %bag.display(), frames = r.frames.len(), segments = r.segments, "replayed");
+            each(r)?;
+            bar.inc(1);
+        }
+        Ok(())
     });
     bar.finish();
     tracing::debug!(
