@@ -171,11 +171,12 @@ impl Runtime {
         .model()
     }
 
-    /// Window models for a worker thread: one copy of the weights with a workspace of its
-    /// own, each model computing with one GEMM thread (parallel replay).
-    pub fn worker_models(&self) -> WorkerModels {
+    /// Window models for a worker thread (parallel replay): the fast engine's weights copied
+    /// with a workspace of their own and `threads` GEMM threads; the candle engine's shared
+    /// as they are.
+    pub fn worker_models(&self, threads: usize) -> WorkerModels {
         WorkerModels {
-            fast: self.fast.as_ref().map(|f| Arc::new(f.fork(1))),
+            fast: self.fast.as_ref().map(|f| Arc::new(f.fork(threads))),
             net: self.net.clone(),
             device: self.device.clone(),
         }

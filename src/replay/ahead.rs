@@ -4,22 +4,23 @@
 //! Everything a replay decides after the model (fusion, novelty, smoothing, the online
 //! clusterer whose state carries from bag to bag) depends on the bags' order, but the windows
 //! the model sees depend only on each bag's own messages. So each worker replays whole bags
-//! through a session of its own, with a copy of the weights (its own workspace, one GEMM
-//! thread), and hands every window's input and output, in order, to a bounded channel for
-//! that bag. The main thread replays the bags in order through the one session of the run,
+//! through a session of its own, with a copy of the weights (the fast engine's: its own
+//! workspace, the cores shared out among the workers), and hands every window's input and
+//! output, in order, to a bounded channel for that bag. The main thread replays the bags in order through the one session of the run,
 //! exactly as the sequential replay does, except that its model ([`Served`]) takes each
 //! window's output from that channel when the window's input is the same, bit for bit, and
 //! computes it itself otherwise. The results are therefore those of the sequential replay;
 //! only the model's work is spread over the cores.
 //!
 //! A worker's decisions are thrown away: that duplicates the cheap part of the replay (bag
-//! decoding, assembly, decisions), not the model. Memory is bounded by `jobs × AHEAD`
-//! windows; a bag longer than `AHEAD` windows keeps one worker busy ahead of the main thread
-//! at most that far.
+//! decoding, assembly, decisions), not the model. Workers take bags at most `2 × jobs` ahead
+//! of the one the main thread is on, so memory is bounded by `2 × jobs × AHEAD` windows; a
+//! bag longer than `AHEAD` windows keeps its worker at most that far ahead. If the workers
+//! are gone (a panic), the main thread computes what is left itself.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::{Arc, Condvar, Mutex};
 
@@ -97,7 +98,7 @@ impl WindowModel for Served {
         let mut slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(rx) = slot.as_ref() {
             match rx.recv() {
-                Ok(c) if c.t == t && c.coords == coords => {
+                Ok(c) if c.t == t && same_bits(&c.coords, coords) => {
                     self.counts.taken.fetch_add(1, Ordering::Relaxed);
                     return Ok(c.out);
                 }
@@ -126,72 +127,137 @@ impl WindowModel for Served {
     }
 }
 
-/// Receivers of the bags the workers have taken, by bag index.
-#[derive(Default)]
+/// Whether two inputs are the same bit for bit (`==` on floats would match −0 with 0).
+fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// Who replays which bag: the bags handed out, their channels not yet read, and where the
+/// main thread is.
 struct Board {
-    /// The receivers posted and not yet taken, and whether the main loop has stopped.
-    ready: Mutex<(HashMap<usize, Receiver<Computed>>, bool)>,
-    posted: Condvar,
+    state: Mutex<BoardState>,
+    changed: Condvar,
+    bags: usize,
+    /// Bags a worker may take ahead of the one the main thread is on.
+    lead: usize,
+}
+
+struct BoardState {
+    /// Receivers of the bags handed out and not yet taken by the main thread.
+    ready: HashMap<usize, Receiver<Computed>>,
+    /// The next bag to hand out.
+    next: usize,
+    /// The bag the main thread is on.
+    reading: usize,
+    /// Workers still running.
+    alive: usize,
+    /// The main loop has ended: nothing more is handed out or kept.
+    closed: bool,
 }
 
 impl Board {
-    fn post(&self, i: usize, rx: Receiver<Computed>) {
-        let mut ready = self.ready.lock().unwrap_or_else(|e| e.into_inner());
-        // After the main loop stopped, dropping the receiver makes the worker's sends fail
-        // instead of filling the channel and waiting for ever.
-        if !ready.1 {
-            ready.0.insert(i, rx);
+    fn new(bags: usize, workers: usize) -> Self {
+        Board {
+            state: Mutex::new(BoardState {
+                ready: HashMap::new(),
+                next: 0,
+                reading: 0,
+                alive: workers,
+                closed: false,
+            }),
+            changed: Condvar::new(),
+            bags,
+            lead: 2 * workers.max(1),
         }
-        self.posted.notify_all();
     }
 
-    fn take(&self, i: usize) -> Receiver<Computed> {
-        let mut ready = self.ready.lock().unwrap_or_else(|e| e.into_inner());
+    fn lock(&self) -> std::sync::MutexGuard<'_, BoardState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// A worker's next bag and the sender of its channel, once it is within the lead of the
+    /// main thread; `None` when the bags are all handed out or the main loop has ended.
+    fn claim(&self) -> Option<(usize, SyncSender<Computed>)> {
+        let mut st = self.lock();
         loop {
-            if let Some(rx) = ready.0.remove(&i) {
-                return rx;
+            if st.closed || st.next >= self.bags {
+                return None;
             }
-            ready = self.posted.wait(ready).unwrap_or_else(|e| e.into_inner());
+            if st.next < st.reading + self.lead {
+                let i = st.next;
+                st.next += 1;
+                let (tx, rx) = sync_channel(AHEAD);
+                st.ready.insert(i, rx);
+                self.changed.notify_all();
+                return Some((i, tx));
+            }
+            st = self.changed.wait(st).unwrap_or_else(|e| e.into_inner());
         }
     }
 
-    /// Drops every receiver not taken, and every one posted from now on.
+    /// The channel of bag `i`, for the main thread; `None` when no worker is left to replay
+    /// it.
+    fn take(&self, i: usize) -> Option<Receiver<Computed>> {
+        let mut st = self.lock();
+        st.reading = i;
+        self.changed.notify_all();
+        loop {
+            if let Some(rx) = st.ready.remove(&i) {
+                return Some(rx);
+            }
+            if st.alive == 0 || st.closed {
+                return None;
+            }
+            st = self.changed.wait(st).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+
+    /// Ends the handing out and drops every channel not read, so that no sender waits.
     fn close(&self) {
-        let mut ready = self.ready.lock().unwrap_or_else(|e| e.into_inner());
-        ready.1 = true;
-        ready.0.clear();
+        let mut st = self.lock();
+        st.closed = true;
+        st.ready.clear();
+        self.changed.notify_all();
     }
 }
 
-/// Stops the workers when the in-order loop ends, however it ends.
+/// Ends the handing out when the in-order loop ends, however it ends (an error, a panic).
 struct Release<'a> {
     board: &'a Board,
-    stop: &'a AtomicBool,
     slot: &'a Slot,
 }
 
 impl Drop for Release<'_> {
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
         *self.slot.lock().unwrap_or_else(|e| e.into_inner()) = None;
         self.board.close();
     }
 }
 
-/// One worker: takes the next bag not yet taken, posts its channel, and replays it through a
-/// session of its own, until the bags run out or the main loop stops.
-fn work(rt: &Runtime, bags: &[PathBuf], board: &Board, next: &AtomicUsize, stop: &AtomicBool) {
+/// Counts a worker out when it ends, however it ends, so that the main thread does not wait
+/// for a bag nobody will replay.
+struct Alive<'a>(&'a Board);
+
+impl Drop for Alive<'_> {
+    fn drop(&mut self) {
+        let mut st = self.0.lock();
+        st.alive = st.alive.saturating_sub(1);
+        self.0.changed.notify_all();
+    }
+}
+
+/// One worker: replays the bags the board hands it, each through a session of its own, until
+/// none is left or the main loop has ended.
+fn work(rt: &Runtime, board: &Board, bags: &[PathBuf], threads: usize) {
+    let _alive = Alive(board);
     // Its messages (damage, labels, rejects) would repeat the in-order replay's of the same
     // bag: a worker logs nothing.
     tracing::subscriber::with_default(tracing::subscriber::NoSubscriber::default(), || {
-        let models = rt.worker_models();
+        let models = rt.worker_models(threads);
         // It only computes: it writes no bags and keeps nothing.
         let quiet = ReplayOptions::default();
-        while !stop.load(Ordering::Relaxed) {
-            let i = next.fetch_add(1, Ordering::Relaxed);
+        while let Some((i, tx)) = board.claim() {
             let Some(bag) = bags.get(i) else { break };
-            let (tx, rx) = sync_channel(AHEAD);
-            board.post(i, rx);
             let model = Sending {
                 inner: models.model(),
                 tx: Some(tx),
@@ -220,22 +286,22 @@ pub(super) fn replay_each_parallel(
         counts: counts.clone(),
     };
     let mut session = replay_session_on(rt, Box::new(served))?;
-    let board = Board::default();
-    let next = AtomicUsize::new(0);
-    let stop = AtomicBool::new(false);
+    let board = Board::new(bags.len(), jobs);
+    // The cores shared out among the workers (all of them, when there are fewer bags).
+    let cores = super::jobs_or_cores(0);
+    let threads = (cores / jobs).max(1);
     let bar = crate::progress::or_quiet(&opts.progress);
     bar.start(bags.len() as u64, "bags", "replay");
     let result = std::thread::scope(|s| {
-        for _ in 0..jobs {
-            s.spawn(|| work(rt, bags, &board, &next, &stop));
-        }
-        // However the loop below ends (an error, a panic), the workers stop and none is left
-        // waiting on a channel that nobody reads.
+        // Before any worker runs: however the loop below ends, the handing out ends too and
+        // no worker is left waiting on a channel that nobody reads.
         let _release = Release {
             board: &board,
-            stop: &stop,
             slot: &slot,
         };
+        for _ in 0..jobs {
+            s.spawn(|| work(rt, &board, bags, threads));
+        }
         let mut frames = 0usize;
         for (i, bag) in bags.iter().enumerate() {
             bar.message(&format!(
@@ -244,7 +310,8 @@ pub(super) fn replay_each_parallel(
                     .map(|s| s.to_string_lossy())
                     .unwrap_or_default()
             ));
-            *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(board.take(i));
+            // No channel (the workers are gone): the model runs here.
+            *slot.lock().unwrap_or_else(|e| e.into_inner()) = board.take(i);
             let r = replay_bag(rt, &mut session, bag, opts);
             // Whatever the worker still holds for this bag is not needed any more.
             *slot.lock().unwrap_or_else(|e| e.into_inner()) = None;
@@ -289,6 +356,41 @@ mod tests {
         fn feat_dim(&self) -> usize {
             1
         }
+    }
+
+    /// Bags are handed out at most the lead ahead of the main thread; once no worker is left,
+    /// the main thread is told so instead of waiting; after the close nothing is handed out.
+    #[test]
+    fn the_board_keeps_the_workers_within_the_lead_and_frees_the_main_thread() {
+        let board = Board::new(10, 1);
+        assert_eq!(board.lead, 2);
+        let (a, _ta) = board.claim().unwrap();
+        let (b, _tb) = board.claim().unwrap();
+        assert_eq!((a, b), (0, 1));
+        std::thread::scope(|s| {
+            let third = s.spawn(|| board.claim().map(|c| c.0));
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            assert!(!third.is_finished(), "a bag was handed out beyond the lead");
+            assert!(board.take(0).is_some());
+            assert!(board.take(1).is_some());
+            assert_eq!(third.join().unwrap(), Some(2));
+        });
+        drop(Alive(&board));
+        assert!(board.take(2).is_some(), "a bag handed out stays readable");
+        assert!(
+            board.take(3).is_none(),
+            "waited for a bag nobody will replay"
+        );
+        board.close();
+        assert!(board.claim().is_none());
+    }
+
+    /// Inputs differ when their bits do, as −0 and 0 do.
+    #[test]
+    fn inputs_are_compared_bit_for_bit() {
+        assert!(same_bits(&[0.0, 1.5], &[0.0, 1.5]));
+        assert!(!same_bits(&[0.0], &[-0.0]));
+        assert!(!same_bits(&[0.0], &[0.0, 0.0]));
     }
 
     fn computed(coords: &[f32], t: usize, mark: f32) -> Computed {
