@@ -44,9 +44,9 @@ use crate::runtime::Runtime;
 use crate::stream::{
     DecidedFrame, Event, Input, MarkersConfig, RejectCounts, Session, SessionConfig, WindowModel,
 };
+use crate::take::Split;
 
 mod ahead;
-use crate::take::Split;
 
 /// Labelled frames whose features `owas eval` keeps by default (about two hours of 30 fps
 /// frames); beyond it the clustering metrics run on a sample of whole sequences.
@@ -573,17 +573,34 @@ pub fn replay_each(
         return ahead::replay_each_parallel(rt, bags, opts, opts.jobs.min(bags.len()), &mut each);
     }
     let mut session = replay_session(rt)?;
+    replay_in_order(rt, &mut session, bags, opts, &mut each, &mut |_| {})
+}
+
+/// The in-order replay both [`replay_each`] paths run: each bag through `session`, its result
+/// to `each`; `serve(Some(i))` before bag `i` and `serve(None)` after it, also when it fails
+/// (the parallel replay connects the bag's precomputed windows there).
+fn replay_in_order(
+    rt: &Runtime,
+    session: &mut Session,
+    bags: &[PathBuf],
+    opts: &ReplayOptions,
+    each: &mut dyn FnMut(SequenceResult) -> Result<()>,
+    serve: &mut dyn FnMut(Option<usize>),
+) -> Result<()> {
     let bar = crate::progress::or_quiet(&opts.progress);
     bar.start(bags.len() as u64, "bags", "replay");
     let mut frames = 0usize;
-    for bag in bags {
+    for (i, bag) in bags.iter().enumerate() {
         bar.message(&format!(
             "{frames} frames, {}",
             bag.file_name()
                 .map(|s| s.to_string_lossy())
                 .unwrap_or_default()
         ));
-        let r = replay_bag(rt, &mut session, bag, opts)?;
+        serve(Some(i));
+        let r = replay_bag(rt, session, bag, opts);
+        serve(None);
+        let r = r?;
         frames += r.frames.len();
         tracing::debug!(bag = %bag.display(), frames = r.frames.len(), segments = r.segments, "replayed");
         each(r)?;

@@ -28,7 +28,7 @@ use crate::error::{Error, Result};
 use crate::runtime::Runtime;
 use crate::stream::{WindowModel, WindowOutput};
 
-use super::{replay_bag, replay_session_on, ReplayOptions};
+use super::{replay_bag, replay_in_order, replay_session_on, ReplayOptions};
 
 /// Windows a worker may compute ahead of the main thread, per bag.
 pub const AHEAD: usize = 256;
@@ -290,8 +290,6 @@ pub(super) fn replay_each_parallel(
     // The cores shared out among the workers (all of them, when there are fewer bags).
     let cores = super::jobs_or_cores(0);
     let threads = (cores / jobs).max(1);
-    let bar = crate::progress::or_quiet(&opts.progress);
-    bar.start(bags.len() as u64, "bags", "replay");
     let result = std::thread::scope(|s| {
         // Before any worker runs: however the loop below ends, the handing out ends too and
         // no worker is left waiting on a channel that nobody reads.
@@ -302,28 +300,13 @@ pub(super) fn replay_each_parallel(
         for _ in 0..jobs {
             s.spawn(|| work(rt, &board, bags, threads));
         }
-        let mut frames = 0usize;
-        for (i, bag) in bags.iter().enumerate() {
-            bar.message(&format!(
-                "{frames} frames, {}",
-                bag.file_name()
-                    .map(|s| s.to_string_lossy())
-                    .unwrap_or_default()
-            ));
-            // No channel (the workers are gone): the model runs here.
-            *slot.lock().unwrap_or_else(|e| e.into_inner()) = board.take(i);
-            let r = replay_bag(rt, &mut session, bag, opts);
-            // Whatever the worker still holds for this bag is not needed any more.
-            *slot.lock().unwrap_or_else(|e| e.into_inner()) = None;
-            let r = r?;
-            frames += r.frames.len();
-            tracing::debug!(bag = %bag.display(), frames = r.frames.len(), segments = r.segments, "replayed");
-            each(r)?;
-            bar.inc(1);
-        }
-        Ok(())
+        // Bag i's channel while it is replayed (none when the workers are gone: the model
+        // runs here); afterwards whatever the worker still holds is not needed.
+        let mut serve = |bag: Option<usize>| {
+            *slot.lock().unwrap_or_else(|e| e.into_inner()) = bag.and_then(|i| board.take(i));
+        };
+        replay_in_order(rt, &mut session, bags, opts, each, &mut serve)
     });
-    bar.finish();
     tracing::debug!(
         jobs,
         taken = counts.taken.load(Ordering::Relaxed),
