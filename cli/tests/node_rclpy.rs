@@ -11,8 +11,9 @@
 
 mod common;
 
+use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use owas::bag::{self, BagReader, Decoded};
@@ -165,6 +166,43 @@ fn wait_exit(c: &mut Kill, timeout: Duration) -> Option<std::process::ExitStatus
     None
 }
 
+/// How long a harness script (publisher, parameter client, `ros2 param`) may take.
+const SCRIPT_LIMIT: Duration = Duration::from_secs(120);
+
+/// Runs a harness script to its end, its output going to the test's; past `limit` the script
+/// is killed and the test fails. A script stuck in its middleware's shutdown must fail this
+/// test, not stall the whole suite.
+fn status_within(cmd: &mut Command, what: &str, limit: Duration) -> ExitStatus {
+    let mut child = Kill(cmd.spawn().unwrap());
+    wait_exit(&mut child, limit).unwrap_or_else(|| panic!("{what} still running after {limit:?}"))
+}
+
+/// As [`status_within`], with the script's stdout and stderr captured.
+fn output_within(cmd: &mut Command, what: &str, limit: Duration) -> Output {
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let drain = |mut r: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut v = Vec::new();
+            let _ = r.read_to_end(&mut v);
+            v
+        })
+    };
+    let stdout = drain(Box::new(child.stdout.take().unwrap()));
+    let stderr = drain(Box::new(child.stderr.take().unwrap()));
+    let mut child = Kill(child);
+    let status = wait_exit(&mut child, limit)
+        .unwrap_or_else(|| panic!("{what} still running after {limit:?}"));
+    Output {
+        status,
+        stdout: stdout.join().unwrap(),
+        stderr: stderr.join().unwrap(),
+    }
+}
+
 fn jsonl(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
         .unwrap_or_default()
@@ -302,25 +340,27 @@ fn rclpy_publisher_to_node_matches_replay() {
         domain,
     );
     let mut node = start_node(&cfg, &model, &[], &dir.join("node.log"), Some("info"));
-    let st = Command::new(venv.join("bin/python"))
-        .arg(common::root().join("tests/ros/publish_bag.py"))
-        .arg(&bag_path)
-        .args(["--fps", "60", "--wait", "30"])
-        .args([
-            "--wait-topic",
-            "/owas/actions",
-            "--wait-topic",
-            "/owas/markers",
-        ])
-        .args([
-            "--wait-topic",
-            "/owas/segments",
-            "--wait-topic",
-            "/diagnostics",
-        ])
-        .env("ROS_DOMAIN_ID", domain.to_string())
-        .status()
-        .unwrap();
+    let st = status_within(
+        Command::new(venv.join("bin/python"))
+            .arg(common::root().join("tests/ros/publish_bag.py"))
+            .arg(&bag_path)
+            .args(["--fps", "60", "--wait", "30"])
+            .args([
+                "--wait-topic",
+                "/owas/actions",
+                "--wait-topic",
+                "/owas/markers",
+            ])
+            .args([
+                "--wait-topic",
+                "/owas/segments",
+                "--wait-topic",
+                "/diagnostics",
+            ])
+            .env("ROS_DOMAIN_ID", domain.to_string()),
+        "publish_bag.py",
+        SCRIPT_LIMIT,
+    );
     assert!(st.success(), "publisher failed");
 
     // The last frames are decided when the stream ends: no input for stream_gap_s.
@@ -418,18 +458,20 @@ fn rclpy_parameter_client_lists_gets_and_sets() {
         None,
     );
     let node_log_text = || std::fs::read_to_string(dir.join("node.log")).unwrap_or_default();
-    let out = Command::new(venv.join("bin/python"))
-        .arg(common::root().join("tests/ros/params.py"))
-        .arg("/owas_test")
-        .args(["--timeout", "40"])
-        .args(["--set", "novelty.threshold=-1.0"])
-        .args(["--set", "pipeline.window=60"])
-        .args(["--set", "pipeline.smoothing.novel_enter=0"])
-        .args(["--set", "node.backpressure.policy=drop_oldest"])
-        .args(["--set", "use_sim_time=true"])
-        .env("ROS_DOMAIN_ID", domain.to_string())
-        .output()
-        .unwrap();
+    let out = output_within(
+        Command::new(venv.join("bin/python"))
+            .arg(common::root().join("tests/ros/params.py"))
+            .arg("/owas_test")
+            .args(["--timeout", "40"])
+            .args(["--set", "novelty.threshold=-1.0"])
+            .args(["--set", "pipeline.window=60"])
+            .args(["--set", "pipeline.smoothing.novel_enter=0"])
+            .args(["--set", "node.backpressure.policy=drop_oldest"])
+            .args(["--set", "use_sim_time=true"])
+            .env("ROS_DOMAIN_ID", domain.to_string()),
+        "params.py",
+        SCRIPT_LIMIT,
+    );
     assert!(
         out.status.success(),
         "parameter client failed: {}\nnode log:\n{}",
@@ -526,19 +568,21 @@ fn rclpy_parameter_client_lists_gets_and_sets() {
         &["--quiet"],
         domain,
     );
-    let st = Command::new(venv.join("bin/python"))
-        .arg(common::root().join("tests/ros/publish_bag.py"))
-        .arg(&bag_path)
-        .args(["--fps", "60", "--wait", "30"])
-        .args([
-            "--wait-topic",
-            "/owas/actions",
-            "--wait-topic",
-            "/diagnostics",
-        ])
-        .env("ROS_DOMAIN_ID", domain.to_string())
-        .status()
-        .unwrap();
+    let st = status_within(
+        Command::new(venv.join("bin/python"))
+            .arg(common::root().join("tests/ros/publish_bag.py"))
+            .arg(&bag_path)
+            .args(["--fps", "60", "--wait", "30"])
+            .args([
+                "--wait-topic",
+                "/owas/actions",
+                "--wait-topic",
+                "/diagnostics",
+            ])
+            .env("ROS_DOMAIN_ID", domain.to_string()),
+        "publish_bag.py",
+        SCRIPT_LIMIT,
+    );
     assert!(st.success(), "publisher failed");
     let st =
         wait_exit(&mut actions, Duration::from_secs(60)).expect("echo of /owas/actions timed out");
@@ -610,13 +654,15 @@ fn ros2_param_cli_sets_and_dump_restarts_the_node_as_it_was() {
     let cfg = write_config(&dir, 0.5, domain);
     let start = |extra: &[&str], log: &str| start_node(&cfg, &model, extra, &dir.join(log), None);
     let ros2_cmd = |args: &[&str]| -> String {
-        let out = Command::new(&ros2)
-            .args(["param"])
-            .args(args)
-            .arg("--no-daemon")
-            .env("ROS_DOMAIN_ID", domain.to_string())
-            .output()
-            .unwrap();
+        let out = output_within(
+            Command::new(&ros2)
+                .args(["param"])
+                .args(args)
+                .arg("--no-daemon")
+                .env("ROS_DOMAIN_ID", domain.to_string()),
+            "ros2 param",
+            SCRIPT_LIMIT,
+        );
         format!(
             "{}{}",
             String::from_utf8_lossy(&out.stdout),
@@ -827,7 +873,7 @@ fn tracker_sources_decide_as_the_same_frames_in_owas_msgs() {
             publish.args(["--objects-form", "poses", "--labels", &labels]);
         }
         assert!(
-            publish.status().unwrap().success(),
+            status_within(&mut publish, "publish_bag.py", SCRIPT_LIMIT).success(),
             "{form}: publisher failed"
         );
         let node_log_text = || std::fs::read_to_string(&log).unwrap_or_default();

@@ -8,6 +8,8 @@ import argparse
 import time
 
 import rclpy
+
+from finish import finish
 from rosgraph_msgs.msg import Clock
 
 
@@ -29,8 +31,7 @@ def main():
         pub.publish(m)
         n += 1
         time.sleep(1.0 / a.rate)
-    node.destroy_node()
-    rclpy.shutdown()
+    finish(node, 0)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,8 @@ import sys
 import time
 
 import rclpy
+
+from finish import finish
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy
 
@@ -105,7 +107,7 @@ def main():
         if type_name is None:
             if expired():
                 print(f"echo: topic {a.topic} not found", file=sys.stderr)
-                return 2
+                finish(node, 2)
             rclpy.spin_once(node, timeout_sec=0.1)
     cls = msg_class(type_name)
 
@@ -148,9 +150,7 @@ def main():
         pass
     if sink:
         sink.close()
-    node.destroy_node()
-    rclpy.try_shutdown()
-    return code
+    finish(node, code)
 
 
 if __name__ == "__main__":

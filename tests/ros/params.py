@@ -14,6 +14,8 @@ import json
 import sys
 
 import rclpy
+
+from finish import finish
 import yaml
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
@@ -39,7 +41,7 @@ def main():
     client = AsyncParameterClient(node, a.target)
     if not client.wait_for_services(timeout_sec=a.timeout):
         print(f"parameter services of {a.target} did not appear", file=sys.stderr)
-        return 2
+        finish(node, 2)
 
     names = list(wait(node, client.list_parameters(), a.timeout).result.names)
     values = wait(node, client.get_parameters(names), a.timeout).values
@@ -76,9 +78,7 @@ def main():
     after = wait(node, client.get_parameters(names), a.timeout).values
     out["after"] = {n: parameter_value_to_python(v) for n, v in zip(names, after)}
     print(json.dumps(out))
-    node.destroy_node()
-    rclpy.shutdown()
-    return 0
+    finish(node, 0)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,8 @@ import sys
 import time
 
 import rclpy
+
+from finish import finish
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy
 from rclpy.serialization import deserialize_message
@@ -204,13 +206,13 @@ def main():
     while any(p.get_subscription_count() == 0 for p in pubs.values()):
         if time.monotonic() > end:
             print("publish_bag: no subscriber matched", file=sys.stderr)
-            return 2
+            finish(node, 2)
         rclpy.spin_once(node, timeout_sec=0.05)
     for t in a.wait_topic:
         while node.count_publishers(t) == 0 or node.count_subscribers(t) == 0:
             if time.monotonic() > end:
                 print(f"publish_bag: {t} has no publisher or subscriber", file=sys.stderr)
-                return 2
+                finish(node, 2)
             rclpy.spin_once(node, timeout_sec=0.05)
     if a.wait_topic:
         # The graph shows both ends; give their endpoints a moment to match each other.
@@ -240,9 +242,7 @@ def main():
         rclpy.spin_once(node, timeout_sec=0.05)
     print(f"publish_bag: sent {sent['/owas/skeleton']} skeleton and {sent['/owas/objects']} objects messages",
           file=sys.stderr)
-    node.destroy_node()
-    rclpy.try_shutdown()
-    return 0
+    finish(node, 0)
 
 
 if __name__ == "__main__":
