@@ -95,3 +95,7 @@ calibration:
   # the calibration frames: the deployment's, so that the thresholds hold where the model
   # runs. null = the built-in runtime defaults. Its sync settings are data.sync's.
   runtime: config/bimacs.yaml
+  # Normalise every score per predicted class (minus the mean, over the spread, of the
+  # validation known frames the model gave that class) before the threshold is set, so that
+  # naturally uncertain classes do not flag their own frames. Applies with feature_stats.
+  class_norm: true

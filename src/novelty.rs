@@ -9,6 +9,13 @@
 //! [`Novelty`] is the one scoring rule every consumer (node, replay, evaluation) goes through:
 //! a [`NoveltyDetector`] (score kind and threshold) plus the statistics the kind needs.
 //!
+//! Scores can be normalised per predicted class ([`ScoreNorm`]): a frame's score minus the mean
+//! of that score over the validation known frames the model gave the same class, divided by
+//! their standard deviation. Some known classes are uncertain by nature (short transitions such
+//! as lift and place), others confident; one global threshold then flags the former's own
+//! frames and misses novel frames that land in the latter. Normalised, every class keeps about
+//! the same share of its frames known at one threshold.
+//!
 //! [`calibrate`] fits the statistics on training frames, calibrates a threshold for every score
 //! on validation in-distribution frames, and picks the default score on validation. Validation
 //! has no novel classes, so the choice uses *held-out known classes*: for each known class h,
@@ -46,6 +53,11 @@ const MEANS: &str = "novelty.means";
 const WHITEN: &str = "novelty.whiten";
 const BANK: &str = "novelty.bank";
 const SPREAD: &str = "novelty.spread";
+/// Prefix of the per-class score normalisation tensors, `[2, K]` (mean, scale) per score.
+const CLASS_NORM: &str = "novelty.class_norm.";
+/// Prior weight, in frames, of the global mean and variance in a class's normalisation: a
+/// class the model predicted on few validation frames is normalised mostly like all frames.
+pub const CLASS_NORM_PRIOR_FRAMES: f64 = 50.0;
 /// Quantile of the known frames' whitened distance to their class mean that
 /// [`FeatureStats::spread`] measures.
 pub const SPREAD_QUANTILE: f64 = 0.9;
@@ -70,6 +82,78 @@ pub struct FeatureStats {
     knn_k: usize,
     /// Measured [`FeatureStats::spread`]; `None` in model files calibrated before it existed.
     spread: Option<f32>,
+    /// Per-class normalisation of the scores that have one.
+    norms: Vec<ScoreNorm>,
+}
+
+/// The normalisation of one score per predicted class (see the module docs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScoreNorm {
+    pub kind: ScoreKind,
+    /// Per model class: the score's mean over the validation known frames predicted as it.
+    pub mean: Vec<f32>,
+    /// Per model class: their standard deviation (shrunk toward the pooled within-class one).
+    pub scale: Vec<f32>,
+}
+
+impl ScoreNorm {
+    /// Fits the normalisation of `kind` on `(predicted class, raw score)` pairs of known
+    /// frames, over `k` classes. Each class's mean is shrunk toward the global mean and its
+    /// variance toward the pooled within-class variance, with [`CLASS_NORM_PRIOR_FRAMES`] of
+    /// weight. `None` without a finite score.
+    pub fn fit(kind: ScoreKind, k: usize, scored: &[(usize, f32)]) -> Option<Self> {
+        let finite: Vec<(usize, f64)> = scored
+            .iter()
+            .filter(|(c, s)| s.is_finite() && *c < k)
+            .map(|&(c, s)| (c, s as f64))
+            .collect();
+        if finite.is_empty() {
+            return None;
+        }
+        let n = finite.len() as f64;
+        let mu = finite.iter().map(|p| p.1).sum::<f64>() / n;
+        let var = finite.iter().map(|p| (p.1 - mu).powi(2)).sum::<f64>() / n;
+        // A floor keeps a constant score (a dead model) from dividing by zero.
+        let floor = (var * 1e-6).max(1e-12);
+        let (mut cnt, mut sum) = (vec![0f64; k], vec![0f64; k]);
+        for &(c, v) in &finite {
+            cnt[c] += 1.0;
+            sum[c] += v;
+        }
+        // The prior of a class's spread is the pooled within-class one: the global variance
+        // also holds the spread between the class means, which is what is normalised away.
+        let raw_mean: Vec<f64> = (0..k).map(|c| sum[c] / cnt[c].max(1.0)).collect();
+        let within = finite
+            .iter()
+            .map(|&(c, v)| (v - raw_mean[c]).powi(2))
+            .sum::<f64>()
+            / n;
+        let p = CLASS_NORM_PRIOR_FRAMES;
+        let mean: Vec<f64> = (0..k).map(|c| (sum[c] + p * mu) / (cnt[c] + p)).collect();
+        let mut sq = vec![0f64; k];
+        for &(c, v) in &finite {
+            sq[c] += (v - mean[c]).powi(2);
+        }
+        let scale = (0..k)
+            .map(|c| {
+                let v = (sq[c] + p * within) / (cnt[c] + p);
+                v.max(floor).sqrt() as f32
+            })
+            .collect();
+        Some(ScoreNorm {
+            kind,
+            mean: mean.into_iter().map(|m| m as f32).collect(),
+            scale,
+        })
+    }
+
+    /// The normalised score of a frame predicted as `class`; unchanged past the classes.
+    pub fn apply(&self, class: usize, score: f32) -> f32 {
+        match (self.mean.get(class), self.scale.get(class)) {
+            (Some(m), Some(s)) => (score - m) / s,
+            _ => score,
+        }
+    }
 }
 
 impl FeatureStats {
@@ -112,6 +196,22 @@ impl FeatureStats {
     /// Whether [`FeatureStats::spread`] was measured (rather than assumed Gaussian).
     pub fn spread_measured(&self) -> bool {
         self.spread.is_some()
+    }
+
+    /// The per-class normalisation of `kind`, when the statistics have one.
+    pub fn norm(&self, kind: ScoreKind) -> Option<&ScoreNorm> {
+        self.norms.iter().find(|n| n.kind == kind)
+    }
+
+    /// The scores normalised per predicted class.
+    pub fn normalised_scores(&self) -> Vec<ScoreKind> {
+        self.norms.iter().map(|n| n.kind).collect()
+    }
+
+    /// Normalises `kind` per predicted class with `norm` from now on (replacing any earlier).
+    pub fn set_norm(&mut self, norm: ScoreNorm) {
+        self.norms.retain(|n| n.kind != norm.kind);
+        self.norms.push(norm);
     }
 
     /// The feature in the space where the shared covariance is the identity (`L⁻¹ x`), where
@@ -187,8 +287,18 @@ impl FeatureStats {
             .spread
             .map(|s| Tensor::from_vec(vec![s], 1, &dev).map(|t| (SPREAD.to_string(), t)))
             .transpose()?;
+        let norms = self
+            .norms
+            .iter()
+            .map(|n| {
+                let v: Vec<f32> = n.mean.iter().chain(&n.scale).copied().collect();
+                let t = Tensor::from_vec(v, (2, n.mean.len()), &dev)?;
+                Ok((format!("{CLASS_NORM}{}", n.kind.name()), t))
+            })
+            .collect::<Result<Vec<_>>>()?;
         Ok(spread
             .into_iter()
+            .chain(norms)
             .chain([
                 (
                     MEANS.into(),
@@ -251,6 +361,28 @@ impl FeatureStats {
                 }
             }
         }
+        for kind in ScoreKind::ALL {
+            let name = format!("{CLASS_NORM}{}", kind.name());
+            let Some(t) = tensors.get(&name) else {
+                continue;
+            };
+            let dims = t.dims().to_vec();
+            let v = flat(t.clone())?;
+            let ok = dims == [2, k]
+                && v.iter().all(|x| x.is_finite())
+                && v[k..].iter().all(|&x| x > 0.0);
+            if !ok {
+                return Err(Error::Input(format!(
+                    "feature statistics: `{name}` must be [2, {k}] (finite means, positive \
+                     scales), got {dims:?}"
+                )));
+            }
+            s.norms.push(ScoreNorm {
+                kind,
+                mean: v[..k].to_vec(),
+                scale: v[k..].to_vec(),
+            });
+        }
         Ok(s)
     }
 
@@ -269,6 +401,7 @@ impl FeatureStats {
             bank,
             knn_k: knn_k.max(1),
             spread: None,
+            norms: Vec::new(),
         };
         s.wmeans = s
             .means
@@ -426,7 +559,8 @@ impl Novelty {
     }
 }
 
-/// Scores one frame under `kind`; a feature score without statistics gives NaN novelty.
+/// Scores one frame under `kind`, normalised per predicted class when `stats` carry a
+/// normalisation of `kind`; a feature score without statistics gives NaN novelty.
 pub fn score_with(
     kind: ScoreKind,
     logits: &[f32],
@@ -438,6 +572,9 @@ pub fn score_with(
         (ScoreKind::Mahalanobis, Some(st)) => s.novelty = st.mahalanobis(feat),
         (ScoreKind::Knn, Some(st)) => s.novelty = st.knn(feat),
         _ => {}
+    }
+    if let Some(norm) = stats.and_then(|st| st.norm(kind)) {
+        s.novelty = norm.apply(s.class, s.novelty);
     }
     s
 }
@@ -499,6 +636,8 @@ pub struct CalibrationOptions {
     pub knn_k: usize,
     /// Covariance ridge (relative).
     pub ridge: f64,
+    /// Normalise every score per predicted class ([`ScoreNorm`]) before its threshold is set.
+    pub class_norm: bool,
 }
 
 impl Default for CalibrationOptions {
@@ -509,6 +648,7 @@ impl Default for CalibrationOptions {
             bank: DEFAULT_BANK_SIZE,
             knn_k: DEFAULT_KNN_K,
             ridge: DEFAULT_RIDGE,
+            class_norm: true,
         }
     }
 }
@@ -646,6 +786,24 @@ pub fn calibrate(
     // Measured on validation, not on the frames the means came from, as the novel frames the
     // clusterer will see were not fitted either.
     stats.spread = measure_spread(&stats, val, dim, &present);
+    if opts.class_norm {
+        for kind in ScoreKind::ALL {
+            let scored: Vec<(usize, f32)> = (0..val.len())
+                .map(|i| {
+                    let s = score_with(
+                        kind,
+                        &val.logits[i * k..(i + 1) * k],
+                        &val.feats[i * dim..(i + 1) * dim],
+                        Some(&stats),
+                    );
+                    (s.class, s.novelty)
+                })
+                .collect();
+            if let Some(norm) = ScoreNorm::fit(kind, k, &scored) {
+                stats.set_norm(norm);
+            }
+        }
+    }
 
     // Thresholds on every validation ID frame, full statistics.
     let thresholds = thresholds_on(&stats, val, k, opts.target_id_recall)?;
@@ -740,12 +898,33 @@ fn select(
         let stats = FeatureStats::assemble(dim, means, whiten, b.concat(), opts.knn_k);
         let logit_keep: Vec<usize> = (0..k).filter(|&c| c != h).collect();
         for (s, kind) in ScoreKind::ALL.into_iter().enumerate() {
-            let scores: Vec<f32> = rows
+            let raw: Vec<FrameScore> = rows
                 .iter()
                 .map(|&i| {
                     let row = &val.logits[i * k..(i + 1) * k];
                     let lg: Vec<f32> = logit_keep.iter().map(|&c| row[c]).collect();
-                    score_with(kind, &lg, &val.feats[i * dim..(i + 1) * dim], Some(&stats)).novelty
+                    score_with(kind, &lg, &val.feats[i * dim..(i + 1) * dim], Some(&stats))
+                })
+                .collect();
+            // Normalised as calibration will normalise it, from the kept classes' frames
+            // only: the held-out class is as unknown to the normalisation as to the score.
+            let norm = opts
+                .class_norm
+                .then(|| {
+                    let known: Vec<(usize, f32)> = raw
+                        .iter()
+                        .zip(&pos)
+                        .filter(|(_, &p)| !p)
+                        .map(|(f, _)| (f.class, f.novelty))
+                        .collect();
+                    ScoreNorm::fit(kind, k - 1, &known)
+                })
+                .flatten();
+            let scores: Vec<f32> = raw
+                .iter()
+                .map(|f| {
+                    norm.as_ref()
+                        .map_or(f.novelty, |n| n.apply(f.class, f.novelty))
                 })
                 .collect();
             sums[s] += crate::metrics::auroc(&pos, &scores)?;
@@ -843,6 +1022,106 @@ mod tests {
         let back = FeatureStats::from_tensors(&t, s.knn_k()).unwrap();
         assert_eq!(&back, s);
         assert!(s.mahalanobis(&[1.0]).is_nan());
+    }
+
+    #[test]
+    fn class_norm_equalises_what_each_predicted_class_keeps_known() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        // Class 0 is confident (scores near -6), class 1 uncertain (near -3, wider); class 2
+        // is predicted on 5 frames only.
+        let g = Normal::new(0.0f32, 1.0).unwrap();
+        let mut scored: Vec<(usize, f32)> = Vec::new();
+        for i in 0..4000 {
+            let c = i % 2;
+            let s = if c == 0 {
+                -6.0 + 0.3 * g.sample(&mut rng)
+            } else {
+                -3.0 + 0.9 * g.sample(&mut rng)
+            };
+            scored.push((c, s));
+        }
+        scored.extend((0..5).map(|_| (2, 10.0)));
+        let norm = ScoreNorm::fit(ScoreKind::Energy, 3, &scored).unwrap();
+        assert!((norm.mean[0] + 6.0).abs() < 0.05 && (norm.mean[1] + 3.0).abs() < 0.1);
+        assert!((norm.scale[0] - 0.3).abs() < 0.05 && (norm.scale[1] - 0.9).abs() < 0.1);
+        // Five frames weigh against 50 of prior: the rare class stays near the global moments.
+        let all: Vec<f32> = scored.iter().map(|p| p.1).collect();
+        let mu = all.iter().sum::<f32>() / all.len() as f32;
+        assert!((norm.mean[2] - mu).abs() < 1.5, "{} vs {mu}", norm.mean[2]);
+        // One threshold on the normalised score keeps ~95 % of each class known; on the raw
+        // score it keeps every frame of class 0 and about 90 % of class 1's.
+        let kept = |c: usize, t: f32, f: &dyn Fn(usize, f32) -> f32| {
+            let v: Vec<f32> = scored
+                .iter()
+                .filter(|p| p.0 == c)
+                .map(|p| f(p.0, p.1))
+                .collect();
+            v.iter().filter(|&&x| x <= t).count() as f64 / v.len() as f64
+        };
+        let zt = 1.645;
+        for c in 0..2 {
+            let k = kept(c, zt, &|c, s| norm.apply(c, s));
+            assert!((k - 0.95).abs() < 0.02, "class {c} keeps {k}");
+        }
+        let mut raw = all.clone();
+        raw.sort_by(f32::total_cmp);
+        let t = raw[(raw.len() as f64 * 0.95) as usize];
+        assert_eq!(kept(0, t, &|_, s| s), 1.0);
+        assert!(kept(1, t, &|_, s| s) < 0.92);
+        // Out of range classes pass unchanged; no finite score, no normalisation.
+        assert_eq!(norm.apply(7, 1.5), 1.5);
+        assert!(ScoreNorm::fit(ScoreKind::Energy, 2, &[(0, f32::NAN)]).is_none());
+    }
+
+    #[test]
+    fn calibration_stores_the_class_norms_and_thresholds_apply_to_normalised_scores() {
+        let train = frames(400, 1);
+        let val = frames(200, 2);
+        let on = calibrate(&train, &val, 3, 2, &CalibrationOptions::default()).unwrap();
+        let off = CalibrationOptions {
+            class_norm: false,
+            ..CalibrationOptions::default()
+        };
+        let off = calibrate(&train, &val, 3, 2, &off).unwrap();
+        assert_eq!(on.stats.normalised_scores(), ScoreKind::ALL.to_vec());
+        assert!(off.stats.normalised_scores().is_empty());
+        // Normalised scores of the validation frames have mean ~0: so do the thresholds' sides.
+        let d = on
+            .thresholds
+            .iter()
+            .find(|d| d.kind == ScoreKind::Mahalanobis)
+            .unwrap();
+        assert!(d.threshold > 0.5 && d.threshold < 4.0, "{}", d.threshold);
+        let t: HashMap<String, Tensor> = on.stats.tensors().unwrap().into_iter().collect();
+        assert!(t.contains_key("novelty.class_norm.energy"));
+        let back = FeatureStats::from_tensors(&t, on.stats.knn_k()).unwrap();
+        assert_eq!(&back, &on.stats);
+        let raw = score_with(
+            ScoreKind::Energy,
+            &[3.0, -3.0],
+            &[5.0, 0.0, 0.0],
+            Some(&off.stats),
+        );
+        let n = score_with(
+            ScoreKind::Energy,
+            &[3.0, -3.0],
+            &[5.0, 0.0, 0.0],
+            Some(&on.stats),
+        );
+        let norm = on.stats.norm(ScoreKind::Energy).unwrap();
+        assert_eq!(n.novelty, norm.apply(0, raw.novelty));
+        // A damaged normalisation tensor is refused with its name.
+        let mut bad = t.clone();
+        bad.insert(
+            "novelty.class_norm.energy".into(),
+            Tensor::from_vec(vec![0f32, 0.0, 1.0, -1.0], (2, 2), &Device::Cpu).unwrap(),
+        );
+        let e = FeatureStats::from_tensors(&bad, 10)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("novelty.class_norm.energy"), "{e}");
     }
 
     #[test]

@@ -86,3 +86,7 @@ calibration:
   # online pipeline on the training bags (class means, shared covariance, k-NN bank),
   # calibrate a threshold for every score and choose the default one on validation.
   feature_stats: true
+  # Normalise every score per predicted class (minus the mean, over the spread, of the
+  # validation known frames the model gave that class) before the threshold is set, so that
+  # naturally uncertain classes do not flag their own frames. Applies with feature_stats.
+  class_norm: true

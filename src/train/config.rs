@@ -167,6 +167,10 @@ pub struct CalibrationConfig {
     /// defaults. Its sync settings are replaced by `data.sync`.
     #[serde(default)]
     pub runtime: Option<PathBuf>,
+    /// Normalise every score per predicted class before its threshold is set
+    /// ([`crate::novelty::ScoreNorm`]); applies with `feature_stats`.
+    #[serde(default = "d_true")]
+    pub class_norm: bool,
 }
 
 fn d_true() -> bool {
@@ -180,6 +184,7 @@ impl Default for CalibrationConfig {
             target_id_recall: 0.95,
             feature_stats: true,
             runtime: None,
+            class_norm: true,
         }
     }
 }

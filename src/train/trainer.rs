@@ -669,6 +669,7 @@ fn calibrate(
         let opts = crate::novelty::CalibrationOptions {
             target_id_recall: cfg.calibration.target_id_recall,
             fallback: cfg.calibration.score,
+            class_norm: cfg.calibration.class_norm,
             ..Default::default()
         };
         let cal = crate::calibrate::calibrate_model_file(

@@ -42,6 +42,9 @@ pub struct Args {
     /// Default score unless another separates held-out classes clearly better.
     #[arg(long, default_value = "max_softmax", value_parser = parse_score)]
     pub fallback: ScoreKind,
+    /// One threshold on the raw scores, without the per-predicted-class normalisation.
+    #[arg(long)]
+    pub no_class_norm: bool,
 }
 
 fn parse_score(s: &str) -> Result<ScoreKind, String> {
@@ -86,6 +89,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let opts = CalibrationOptions {
         target_id_recall: args.target_id_recall,
         fallback: args.fallback,
+        class_norm: !args.no_class_norm,
         ..CalibrationOptions::default()
     };
     let out = args.out.clone().unwrap_or_else(|| args.model.clone());

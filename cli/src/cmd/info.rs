@@ -135,6 +135,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "pseudo-classes: cluster.m auto needs feature statistics; without them M is the novel classes' number"
         ),
     }
+    if let Some(st) = &stats {
+        let kinds = st.normalised_scores();
+        if kinds.is_empty() {
+            println!("class norm:    none (one threshold for every predicted class)");
+        } else {
+            println!(
+                "class norm:    {} normalised per predicted class (mean and spread of the \
+                 validation known frames given that class)",
+                kinds
+                    .iter()
+                    .map(|k| k.name())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+    }
     if let Some(sel) = &meta.score_selection {
         println!(
             "score choice:  {} on validation, {} held-out classes: {}",
