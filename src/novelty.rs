@@ -366,21 +366,26 @@ impl FeatureStats {
             let Some(t) = tensors.get(&name) else {
                 continue;
             };
+            // One column per model class (classes without training frames included, which
+            // the means leave out).
             let dims = t.dims().to_vec();
             let v = flat(t.clone())?;
-            let ok = dims == [2, k]
+            let n = v.len() / 2;
+            let ok = dims.len() == 2
+                && dims[0] == 2
+                && n > 0
                 && v.iter().all(|x| x.is_finite())
-                && v[k..].iter().all(|&x| x > 0.0);
+                && v[n..].iter().all(|&x| x > 0.0);
             if !ok {
                 return Err(Error::Input(format!(
-                    "feature statistics: `{name}` must be [2, {k}] (finite means, positive \
+                    "feature statistics: `{name}` must be [2, classes] (finite means, positive \
                      scales), got {dims:?}"
                 )));
             }
             s.norms.push(ScoreNorm {
                 kind,
-                mean: v[..k].to_vec(),
-                scale: v[k..].to_vec(),
+                mean: v[..n].to_vec(),
+                scale: v[n..].to_vec(),
             });
         }
         Ok(s)

@@ -70,12 +70,26 @@ fn tiny_run_learns_drops_novel_windows_and_calibrates() {
     assert_eq!(meta.model.classes.len(), 11);
     assert_eq!(meta.novel_classes, vec!["screw", "drink", "wipe"]);
     let det = meta.novelty.clone().expect("threshold calibrated");
-    // The default score is chosen on validation; max_softmax's threshold is a probability
-    // gap, the others are unbounded but finite.
+    // The default score is chosen on validation. Every score is normalised per predicted
+    // class (the recipe's calibration.class_norm), so each threshold is in spreads of the
+    // validation known frames above their class's mean: the 95 % quantile of a mean-zero,
+    // unit-spread score lies a little above 0.
+    let stats = checkpoint::load(&s.best, &Device::Cpu)
+        .unwrap()
+        .stats
+        .expect("feature statistics");
+    assert_eq!(
+        stats.normalised_scores(),
+        owas::openworld::ScoreKind::ALL.to_vec()
+    );
     let softmax = meta
         .detector_for(owas::openworld::ScoreKind::MaxSoftmax)
         .expect("max_softmax threshold");
-    assert!(softmax.threshold > 0.0 && softmax.threshold < 1.0);
+    assert!(
+        softmax.threshold > 0.0 && softmax.threshold < 6.0,
+        "{}",
+        softmax.threshold
+    );
     assert!(det.threshold.is_finite());
     assert_eq!(Some(det.kind), meta.score_selection.map(|s| s.chosen));
     // The hook saw every epoch, each after its line was logged.
