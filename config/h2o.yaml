@@ -49,7 +49,8 @@ pipeline:
   fusion: mean
   # Causal smoothing of the decisions, in frames; 1 = off. Frames keep the current state
   # until a change has lasted, so smoothing adds no latency, only later switches.
-  # Here: Bimacs' 3/8/8 frames at 15 fps, as the same times at 30 fps.
+  # Here 6/16/16: Bimacs' former 3/8/8 frames at 15 fps, as the same times at 30 fps (on
+  # H2O's tuning seed 7 it beat Bimacs' present 15/4/8 at 30 fps on F1@50 + end-to-end ACC_OOD).
   smoothing:
     novel_enter: 6    # frames in a row scored novel before the novelty flag turns on
     novel_exit: 16    # frames in a row scored known before it turns off

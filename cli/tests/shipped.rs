@@ -80,7 +80,8 @@ fn no_pseudo_class_opens_on_sequences_of_known_actions_only() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut cfg = SynthConfig::for_layout("bimacs").unwrap();
     cfg.seed = 11;
-    cfg.takes_per_task = 1;
+    // Two takes per task: the shipped smoothing leaves under 100 false alarms on one.
+    cfg.takes_per_task = 2;
     // The tasks whose test-subject version has no novel step.
     cfg.tasks = [
         "cooking",
@@ -100,7 +101,7 @@ fn no_pseudo_class_opens_on_sequences_of_known_actions_only() {
         .into_iter()
         .map(|(_, p)| p)
         .collect();
-    assert_eq!(bags.len(), 10);
+    assert_eq!(bags.len(), 20);
     let rc: owas::config::RuntimeConfig =
         owas::config::load(Some(&root.join("config/bimacs.yaml")), &[]).unwrap();
     assert_eq!(rc.cluster.m, owas::openworld::ClusterM::Auto);
@@ -134,6 +135,10 @@ fn no_pseudo_class_opens_on_sequences_of_known_actions_only() {
     assert!(
         opened.is_empty(),
         "pseudo-classes {opened:?} opened on {flagged} false alarms of {} frames",
+        frames.len()
+    );
+    eprintln!(
+        "{flagged} of {} frames flagged, no pseudo-class opened",
         frames.len()
     );
     let _ = std::fs::remove_dir_all(&dir);
