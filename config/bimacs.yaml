@@ -50,6 +50,13 @@ pipeline:
   # A frame is covered by every inference until it is decided (lookahead / hop + 1 of
   # them): mean (average their logits and features) or last (the deciding one only).
   fusion: mean
+  # Novelty over the action: a frame's novelty score is the mean raw score of the last this
+  # many frames of its run of the same predicted class, up to the newest frame decided or in
+  # the lookahead (no added latency); 0 or 1 = each frame's own score. The thresholds must be
+  # calibrated at the same value (the shipped model's are: `owas info`). 60 frames = 4 s,
+  # chosen on the tuning seed 7 among 0, 30, 60 and 120 (README, "Decisions from all the
+  # evidence").
+  novelty_pool: 60
   # Causal smoothing of the decisions, in frames; 1 = off. Frames keep the current state
   # until a change has lasted, so smoothing adds no latency, only later switches.
   # Counted with the later frames already seen within the lookahead, so with enough
@@ -58,7 +65,8 @@ pipeline:
   # best F1@50 + end-to-end ACC_OOD over novel_enter 3-30, novel_exit 4-15, min_frames 4-15,
   # with the shipped model's per-class normalised scores (README, "Decisions from all the
   # evidence"). A novelty flag needs 1 s of novel-scored frames, most of them within the
-  # lookahead, so short bursts of false alarms no longer cut known segments.
+  # lookahead, so short bursts of false alarms no longer cut known segments. With
+  # novelty_pool 60 it stayed the best of 1/1/8, 3/8/8 and 15/4/8.
   smoothing:
     novel_enter: 15   # frames in a row scored novel before the novelty flag turns on
     novel_exit: 4     # frames in a row scored known before it turns off

@@ -47,6 +47,12 @@ pipeline:
   # A frame is covered by every inference until it is decided (lookahead / hop + 1 of
   # them): mean (average their logits and features) or last (the deciding one only).
   fusion: mean
+  # Novelty over the action: a frame's novelty score is the mean raw score of the last this
+  # many frames of its run of the same predicted class, up to the newest frame decided or in
+  # the lookahead (no added latency); 0 or 1 = each frame's own score. The thresholds must be
+  # calibrated at the same value (the shipped model's are: `owas info`). 120 frames = 4 s at
+  # 30 fps, as Bimacs' 60 at 15 fps; on H2O's tuning seed 7 it beat 0 and 60.
+  novelty_pool: 120
   # Causal smoothing of the decisions, in frames; 1 = off. Frames keep the current state
   # until a change has lasted, so smoothing adds no latency, only later switches.
   # Here 6/16/16: Bimacs' former 3/8/8 frames at 15 fps, as the same times at 30 fps (on

@@ -11,6 +11,7 @@ use crate::checkpoint;
 use crate::config::{Protocol, RuntimeConfig};
 use crate::error::Result;
 use crate::novelty::{calibrate, thresholds_on, Calibration, CalibrationOptions, Frames};
+use crate::openworld::NoveltyDetector;
 use crate::openworld::ScoreKind;
 use crate::replay::{replay_bags, ReplayOptions};
 use crate::runtime::Runtime;
@@ -47,6 +48,27 @@ pub fn labelled_frames(rt: &Runtime, bags: &[PathBuf]) -> Result<Frames> {
     Ok(out)
 }
 
+/// The published novelty scores of the known frames of `bags`, as the runtime's pipeline
+/// decides them (pooled when it pools).
+fn known_scores(rt: &Runtime, bags: &[PathBuf]) -> Result<Vec<f32>> {
+    let opts = ReplayOptions {
+        out_dir: None,
+        keep_features: false,
+        keep_logits: false,
+        feature_frames: None,
+        progress: None,
+        rosbag2: false,
+        jobs: crate::replay::jobs_or_cores(0),
+    };
+    let known = |t: i64| rt.classes.known.iter().any(|&c| c as i64 == t);
+    Ok(replay_bags(rt, bags, &opts)?
+        .iter()
+        .flat_map(|r| &r.frames)
+        .filter(|f| f.truth >= 0 && known(f.truth))
+        .map(|f| f.score)
+        .collect())
+}
+
 /// Adds feature statistics, per-score thresholds and the chosen default score to the model
 /// at `model`, measured through the pipeline of `config` on `train` and `val` bags, and writes
 /// the result to `out` (which may be `model`). The weights are not changed.
@@ -59,9 +81,9 @@ pub fn calibrate_model_file(
     opts: &CalibrationOptions,
 ) -> Result<Calibration> {
     let mut cfg = config.clone();
-    // Collection flags nothing novel: 1 − max softmax never exceeds 1.
+    // Collection flags nothing novel (a model already normalised may score above 1).
     cfg.novelty.score = Some(ScoreKind::MaxSoftmax);
-    cfg.novelty.threshold = Some(1.0);
+    cfg.novelty.threshold = Some(f32::MAX);
     let rt = Runtime::load(&cfg, Some(model))?;
     let train_frames = labelled_frames(&rt, train)?;
     let val_frames = labelled_frames(&rt, val)?;
@@ -76,11 +98,12 @@ pub fn calibrate_model_file(
     cal.info.window = cfg.pipeline.window;
     cal.info.hop = cfg.pipeline.hop;
     cal.info.lookahead = cfg.pipeline.lookahead;
+    cal.info.novelty_pool = cfg.pipeline.novelty_pool;
     // The offline protocol's scores have their own distribution (every frame sees its whole
     // sequence), so its thresholds are measured on the same validation bags decided offline.
     let mut off_cfg = cfg.clone();
     off_cfg.protocol = Protocol::Offline;
-    off_cfg.novelty.threshold = Some(1.0);
+    off_cfg.novelty.threshold = Some(f32::MAX);
     let off_rt = Runtime::load(&off_cfg, Some(model))?;
     let off_val = labelled_frames(&off_rt, val)?;
     let mut offline = thresholds_on(&cal.stats, &off_val, k, opts.target_id_recall)?;
@@ -96,5 +119,30 @@ pub fn calibrate_model_file(
     meta.offline_thresholds = offline;
     let extra: Vec<(String, Tensor)> = loaded.extra.into_iter().collect();
     checkpoint::save_with_stats(out, &loaded.model, &meta, Some(&cal.stats), &extra)?;
+    if cfg.pipeline.novelty_pool > 1 {
+        // Pooled scores depend on the order of the frames, so their thresholds come from the
+        // validation bags replayed through the pipeline with the statistics just written.
+        let mut pooled = Vec::with_capacity(cal.thresholds.len());
+        for d in &cal.thresholds {
+            let mut kc = cfg.clone();
+            kc.novelty.score = Some(d.kind);
+            kc.novelty.threshold = Some(f32::MAX);
+            let scores = known_scores(&Runtime::load(&kc, Some(out))?, val)?;
+            pooled.push(NoveltyDetector::calibrate(
+                d.kind,
+                &scores,
+                opts.target_id_recall,
+            )?);
+        }
+        cal.default = pooled
+            .iter()
+            .find(|d| d.kind == cal.default.kind)
+            .cloned()
+            .unwrap_or(cal.default);
+        cal.thresholds = pooled;
+        meta.thresholds = cal.thresholds.clone();
+        meta.novelty = Some(cal.default.clone());
+        checkpoint::save_with_stats(out, &loaded.model, &meta, Some(&cal.stats), &extra)?;
+    }
     Ok(cal)
 }

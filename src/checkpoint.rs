@@ -23,8 +23,10 @@ use crate::openworld::{NoveltyDetector, ScoreKind};
 /// Value of the `format` metadata key of every owas model file.
 pub const FORMAT: &str = "owas-model";
 /// Version of the metadata schema (2 added the feature statistics, the per-score thresholds
-/// and the score selection; version-1 files read as files without them).
-pub const VERSION: u32 = 2;
+/// and the score selection; 3 the per-class score normalisation, whose thresholds an older
+/// reader would apply to raw scores, so it must refuse the file; earlier files read as files
+/// without what came later).
+pub const VERSION: u32 = 3;
 
 /// Everything about a model that is not a weight.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -278,6 +280,22 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
                     meta.model.num_classes()
                 ),
             ));
+        }
+        // A normalisation with fewer columns would leave some predicted classes' raw scores
+        // against a threshold on normalised ones.
+        for kind in s.normalised_scores() {
+            let cols = s.norm(kind).map_or(0, |n| n.mean.len());
+            if cols != meta.model.num_classes() {
+                return Err(not_a_model(
+                    path,
+                    format!(
+                        "feature statistics: `novelty.class_norm.{}` has {cols} classes for a \
+                         model with {}",
+                        kind.name(),
+                        meta.model.num_classes()
+                    ),
+                ));
+            }
         }
     }
     for (name, t) in tensors {

@@ -703,9 +703,10 @@ mod tests {
         };
         // The deployment the shipped model was calibrated for (marked in the file).
         d.pipeline.lookahead = 15;
+        d.pipeline.novelty_pool = 60;
         d.pipeline.smoothing = crate::stream::SmoothingConfig {
-            novel_enter: 3,
-            novel_exit: 8,
+            novel_enter: 15,
+            novel_exit: 4,
             min_frames: 8,
         };
         assert_eq!(b, d);
@@ -723,6 +724,7 @@ mod tests {
         d.pipeline.sync.slop_ns = 12_000_000;
         // The Bimacs deployment's times at 30 fps (marked in the file).
         d.pipeline.lookahead = 30;
+        d.pipeline.novelty_pool = 120;
         d.pipeline.smoothing = crate::stream::SmoothingConfig {
             novel_enter: 6,
             novel_exit: 16,

@@ -369,18 +369,19 @@ impl FeatureStats {
             // One column per model class (classes without training frames included, which
             // the means leave out).
             let dims = t.dims().to_vec();
-            let v = flat(t.clone())?;
-            let n = v.len() / 2;
-            let ok = dims.len() == 2
-                && dims[0] == 2
-                && n > 0
-                && v.iter().all(|x| x.is_finite())
-                && v[n..].iter().all(|&x| x > 0.0);
-            if !ok {
-                return Err(Error::Input(format!(
-                    "feature statistics: `{name}` must be [2, classes] (finite means, positive \
-                     scales), got {dims:?}"
+            let bad = |why: String| Error::Input(format!("feature statistics: `{name}` {why}"));
+            if dims.len() != 2 || dims[0] != 2 || dims[1] == 0 {
+                return Err(bad(format!(
+                    "must be [2, classes] (means, scales), got {dims:?}"
                 )));
+            }
+            let v = flat(t.clone()).map_err(|e| bad(format!("is unreadable: {e}")))?;
+            let n = v.len() / 2;
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(bad("holds a non-finite value".into()));
+            }
+            if v[n..].iter().any(|&x| x <= 0.0) {
+                return Err(bad("holds a scale that is not positive".into()));
             }
             s.norms.push(ScoreNorm {
                 kind,
@@ -483,6 +484,9 @@ pub struct FeatureStatsInfo {
     pub window: usize,
     pub hop: usize,
     pub lookahead: usize,
+    /// The pipeline's `novelty_pool` the thresholds were measured at (0 = frame scores).
+    #[serde(default)]
+    pub novelty_pool: usize,
 }
 
 /// Held-out-class validation figure of one score.
@@ -579,7 +583,13 @@ pub fn score_with(
         _ => {}
     }
     if let Some(norm) = stats.and_then(|st| st.norm(kind)) {
-        s.novelty = norm.apply(s.class, s.novelty);
+        // A frame without a finite logit (confidence 0, see `score_frame`) must stay novel
+        // whatever the threshold: its sentinel score means nothing in normalised units.
+        s.novelty = if s.known_confidence == 0.0 {
+            f32::INFINITY
+        } else {
+            norm.apply(s.class, s.novelty)
+        };
     }
     s
 }
@@ -828,6 +838,7 @@ pub fn calibrate(
         window: 0,
         hop: 0,
         lookahead: 0,
+        novelty_pool: 0,
     };
     Ok(Calibration {
         stats,

@@ -119,19 +119,23 @@ impl Runtime {
             config.pipeline = config.pipeline.offline();
         } else if let Some(f) = &meta.feature_stats {
             let p = &config.pipeline;
+            // 0 and 1 both mean frame scores.
+            let (fp, pp) = (f.novelty_pool.max(1), p.novelty_pool.max(1));
             if config.novelty.threshold.is_none()
-                && (f.window, f.hop, f.lookahead) != (p.window, p.hop, p.lookahead)
+                && (f.window, f.hop, f.lookahead, fp) != (p.window, p.hop, p.lookahead, pp)
             {
                 tracing::warn!(
-                    "the model's thresholds were calibrated at window {}, hop {}, lookahead {}; \
-                     this pipeline runs at {}, {}, {}: ID recall may miss its target (`owas \
-                     calibrate` with this config measures them again)",
+                    "the model's thresholds were calibrated at window {}, hop {}, lookahead {}, \
+                     novelty_pool {}; this pipeline runs at {}, {}, {}, {}: ID recall may miss \
+                     its target (`owas calibrate` with this config measures them again)",
                     f.window,
                     f.hop,
                     f.lookahead,
+                    fp,
                     p.window,
                     p.hop,
-                    p.lookahead
+                    p.lookahead,
+                    pp
                 );
             }
         }

@@ -304,3 +304,56 @@ fn calibrate_adds_the_statistics_to_a_file_without_them() {
     assert_eq!(c.meta.novelty, l.meta.novelty);
     assert_eq!(c.meta.thresholds, l.meta.thresholds);
 }
+
+#[test]
+fn pooled_thresholds_keep_the_target_share_known_under_the_pooling_pipeline() {
+    // With `novelty_pool` the published score is a mean over the class run, whose spread is
+    // not the frames' own: calibration measures the thresholds on the pooled scores of the
+    // validation bags replayed through that pipeline.
+    let tr = trained();
+    let mut cfg = RuntimeConfig::default();
+    cfg.pipeline.lookahead = 8;
+    cfg.pipeline.novelty_pool = 20;
+    let dir = tempdir("robust-pooled");
+    let out = dir.join("pooled.safetensors");
+    let train_bags = find_bags(&[tr.dir.join("train")]).unwrap();
+    calibrate_model_file(
+        &tr.model,
+        &out,
+        &train_bags,
+        &val_bags(),
+        &cfg,
+        &CalibrationOptions::default(),
+    )
+    .unwrap();
+    let meta = checkpoint::read_meta(&out).unwrap();
+    let info = meta.feature_stats.as_ref().unwrap();
+    assert_eq!((info.lookahead, info.novelty_pool), (8, 20));
+    let target = meta.calibration_recall.unwrap();
+    let frame_meta = checkpoint::read_meta(&tr.model).unwrap();
+    let mut moved = 0;
+    for kind in ScoreKind::ALL {
+        let mut c = cfg.clone();
+        c.novelty.score = Some(kind);
+        let rt = Runtime::load(&c, Some(&out)).unwrap();
+        let res = replay_bags(&rt, &val_bags(), &ReplayOptions::default()).unwrap();
+        let frames: Vec<_> = res
+            .iter()
+            .flat_map(|r| r.frames.iter())
+            .filter(|f| f.truth >= 0 && rt.classes.known.contains(&(f.truth as usize)))
+            .collect();
+        let known = frames.iter().filter(|f| !f.novel).count() as f64 / frames.len() as f64;
+        // Frames of one run share a pooled score, so the quantile steps are coarser.
+        assert!(
+            known >= target && known <= target + 0.03,
+            "{kind:?}: {known:.4} of validation frames known, target {target}"
+        );
+        let pooled = meta.detector_for(kind).unwrap().threshold;
+        let framewise = frame_meta.detector_for(kind).unwrap().threshold;
+        if (pooled - framewise).abs() > 1e-4 * framewise.abs().max(1.0) {
+            moved += 1;
+        }
+    }
+    // The pooled thresholds are not the frame thresholds (a mean over a run has less spread).
+    assert!(moved >= 4, "only {moved} thresholds moved");
+}

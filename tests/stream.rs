@@ -717,6 +717,71 @@ fn the_offline_pipeline_decides_each_sequence_from_one_inference_over_all_of_it(
 }
 
 #[test]
+fn pooled_novelty_is_the_mean_over_the_current_class_run() {
+    // Class 0 (known, novelty ~0) with a one-frame blip the model calls class 0 but scores
+    // 2/3 (x = 7), then six such frames, then class 1. Pooled over 4 frames of the run, the
+    // blip stays known and the novel run turns novel once 4 frames of it are in; the change
+    // to class 1 starts a new run at once.
+    let xs = [
+        0., 0., 0., 0., 0., 0., 7., 0., 0., 0., 7., 7., 7., 7., 7., 7., 1., 1., 1.,
+    ];
+    let run = |pool: usize, lookahead: usize, threshold: f32| {
+        let (mut p, _) = pipeline_with(PipelineConfig {
+            window: 8,
+            hop: 1,
+            lookahead,
+            novelty_pool: pool,
+            sync: cfg(),
+            ..PipelineConfig::default()
+        });
+        p.set_threshold(threshold).unwrap();
+        decide_frames(&mut p, &xs).0
+    };
+    let novel = |out: &[DecidedFrame]| -> Vec<usize> {
+        out.iter()
+            .filter(|d| d.action.novel)
+            .map(|d| d.index as usize)
+            .collect()
+    };
+    // Known frames score ~1e-4, not 0: thresholds sit clear of the pooled means 1/2 and 1/3.
+    let frame = run(0, 0, 0.55);
+    assert_eq!(novel(&frame), vec![6, 10, 11, 12, 13, 14, 15]);
+    let pooled = run(4, 0, 0.55);
+    assert_eq!(novel(&pooled), vec![13, 14, 15]);
+    let raw = |i: usize| frame[i].action.novelty_score;
+    for (i, d) in pooled.iter().enumerate() {
+        // The published score is the pooled one: the mean raw score of the run's last 4
+        // frames up to this one (no lookahead).
+        let class = |j: usize| xs[j] == 1.;
+        let start = (0..=i)
+            .rev()
+            .take_while(|&j| class(j) == class(i))
+            .last()
+            .unwrap();
+        let lo = start.max(i.saturating_sub(3));
+        let mean = (lo..=i).map(raw).sum::<f32>() / (i + 1 - lo) as f32;
+        assert!(
+            (d.action.novelty_score - mean).abs() < 1e-6,
+            "frame {i}: {} vs {mean}",
+            d.action.novelty_score
+        );
+    }
+    assert!(
+        pooled[16].action.novelty_score < 0.01,
+        "class 1 starts afresh"
+    );
+    // With a lookahead of 2 the run's last 4 frames reach 2 frames past the decided one: the
+    // novel run is flagged from its first frame (0, 2/3, 2/3, 2/3: mean 1/2), the blip still
+    // not (0, 2/3, 0, 0).
+    let ahead = run(4, 2, 0.4);
+    assert_eq!(novel(&ahead), vec![10, 11, 12, 13, 14, 15]);
+    assert!((ahead[10].action.novelty_score - 0.5).abs() < 1e-3);
+    assert!((ahead[6].action.novelty_score - 1.0 / 6.0).abs() < 1e-3);
+    // 0 and 1 both mean each frame's own score.
+    assert_eq!(novel(&run(1, 0, 0.55)), novel(&frame));
+}
+
+#[test]
 fn smoothing_holds_off_short_novel_bursts_and_label_flickers() {
     // Class 0 with a one-frame flicker to class 1, then a one-frame novel blip (x = 7), then
     // a run of novel frames, then class 2.

@@ -87,6 +87,7 @@ fn description(name: &str) -> Option<&'static str> {
         "pipeline.lookahead" => "Later frames a frame waits for before it is decided (lookahead / fps seconds of latency)",
         "pipeline.start" => "While a stream is younger than one window: pad (copies of the first frame in front), wait or short",
         "pipeline.fusion" => "How the inferences covering a frame before its decision combine: mean (average) or last",
+        "pipeline.novelty_pool" => "Frames of the current predicted-class run whose mean novelty score is thresholded (0 or 1 = each frame's own; the thresholds must be calibrated at the same value)",
         "pipeline.smoothing.novel_enter" => "Frames in a row scored novel before the novelty flag turns on (1 = no smoothing)",
         "pipeline.smoothing.novel_exit" => "Frames in a row scored known before the novelty flag turns off (1 = no smoothing)",
         "pipeline.smoothing.min_frames" => "Frames in a row of a new known class before the published label changes (1 = no smoothing)",

@@ -27,6 +27,14 @@
 //! is the paper's protocol in the same code: one window as long as the sequence, decided at
 //! its end.
 //!
+//! With `novelty_pool` = P > 1 a frame's novelty score is pooled over the action it belongs
+//! to: the mean raw score over the last P frames of its run of the same arg-max class, up to
+//! the newest frame the pipeline has outputs for (the lookahead's frames included, no frame
+//! waits for more). A novel action is novel over its whole extent while a false alarm is a
+//! few frames' excursion, so the mean separates them better than any one frame's score; the
+//! run stops at a change of predicted class, so the action before does not dilute a novel one
+//! the model calls differently. Frames of one run that are undecided share one pooled score.
+//!
 //! [`SmoothingConfig`] then filters the decisions causally: the novelty flag changes after a
 //! run of frames on the other side of the threshold (hysteresis in time), a known label after
 //! a run of the new class.
@@ -48,7 +56,7 @@ use crate::error::{Error, Result};
 use crate::layout::Layout;
 use crate::msg::{ActionSegmentation, FrameAction, Header, Objects, Skeleton};
 use crate::novelty::Novelty;
-use crate::openworld::{ClusterConfig, Clusterer, NoveltyDetector};
+use crate::openworld::{ClusterConfig, Clusterer, FrameScore, NoveltyDetector};
 
 use super::sync::{Frame, FrameAssembler, RejectCounts, StreamInput, SyncConfig};
 
@@ -117,6 +125,10 @@ pub struct PipelineConfig {
     pub fusion: Fusion,
     /// Hysteresis of the novelty flag and minimum duration of a known label.
     pub smoothing: SmoothingConfig,
+    /// Frames of the current predicted-class run over which the novelty score is averaged
+    /// (see the module docs); 0 or 1 = each frame's own score. The thresholds must be
+    /// calibrated at the same value (`owas calibrate` measures them through this pipeline).
+    pub novelty_pool: usize,
     /// Frame assembly.
     pub sync: SyncConfig,
 }
@@ -130,6 +142,7 @@ impl Default for PipelineConfig {
             start: StartPolicy::default(),
             fusion: Fusion::default(),
             smoothing: SmoothingConfig::default(),
+            novelty_pool: 0,
             sync: SyncConfig::default(),
         }
     }
@@ -267,6 +280,8 @@ impl PipelineConfig {
             lookahead: 0,
             start: StartPolicy::Short,
             fusion: Fusion::Last,
+            // The paper's protocol scores each frame, and so do its thresholds.
+            novelty_pool: 0,
             ..self.clone()
         }
     }
@@ -326,6 +341,9 @@ pub struct Pipeline {
     /// Fused outputs of the undecided frames, oldest (= `next_decide`) first.
     pending: VecDeque<Fused>,
     smoother: Smoother,
+    /// Raw novelty scores of the last decided frames of the current predicted-class run (at
+    /// most `novelty_pool`), and that class.
+    run: (Option<usize>, VecDeque<f32>),
     /// Index of the next frame to decide; all earlier frames are decided.
     next_decide: u64,
     since_inference: usize,
@@ -388,6 +406,7 @@ impl Pipeline {
             window: VecDeque::with_capacity(cfg.window.min(1024)),
             pending: VecDeque::with_capacity(cfg.window.min(1024)),
             smoother: Smoother::default(),
+            run: (None, VecDeque::new()),
             cfg: cfg.clone(),
             model,
             class_names,
@@ -518,6 +537,7 @@ impl Pipeline {
         self.window.clear();
         self.pending.clear();
         self.smoother = Smoother::default();
+        self.run = (None, VecDeque::new());
         self.since_inference = 0;
         Ok(out)
     }
@@ -624,14 +644,35 @@ impl Pipeline {
             fused.add(&y, t_in, col);
         }
         let until = until.min(self.stats.frames_in);
-        // Raw decisions of every undecided frame, for smoothing that looks ahead.
+        let pool = self.cfg.novelty_pool;
+        // Scores of every undecided frame: pooling reads the run ahead, smoothing the raw
+        // decisions ahead.
         let smoothing = self.cfg.smoothing != SmoothingConfig::default();
-        let raw: Vec<(bool, usize)> = if smoothing {
+        let ahead_scores: Vec<FrameScore> = if smoothing || pool > 1 {
             self.pending
                 .iter()
                 .map(|f| {
                     let (l, x) = f.peek_mean();
-                    let s = self.novelty.score(&l, &x);
+                    self.novelty.score(&l, &x)
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let pooled = if pool > 1 {
+            pooled_scores(&ahead_scores, &self.run, pool)
+        } else {
+            Vec::new()
+        };
+        let raw: Vec<(bool, usize)> = if smoothing {
+            ahead_scores
+                .iter()
+                .enumerate()
+                .map(|(i, s)| {
+                    let mut s = *s;
+                    if let Some(&p) = pooled.get(i) {
+                        s.novelty = p;
+                    }
                     (self.novelty.is_novel(&s), s.class)
                 })
                 .collect()
@@ -647,7 +688,20 @@ impl Pipeline {
             self.next_decide += 1;
             let (logits, feat) = fused.mean();
             let stamp = self.window[(idx - first) as usize].stamp;
-            let s = self.novelty.score(&logits, &feat);
+            let mut s = self.novelty.score(&logits, &feat);
+            if pool > 1 {
+                // The raw score joins the run; the decision reads the pooled one.
+                if self.run.0 != Some(s.class) {
+                    self.run = (Some(s.class), VecDeque::with_capacity(pool));
+                }
+                if self.run.1.len() == pool {
+                    self.run.1.pop_front();
+                }
+                self.run.1.push_back(s.novelty);
+                if let Some(&p) = pooled.get(decided) {
+                    s.novelty = p;
+                }
+            }
             decided += 1;
             let ahead = raw.get(decided..).unwrap_or(&[]);
             let (novel, class) = self.smoother.step(
@@ -689,6 +743,38 @@ impl Pipeline {
         }
         Ok(())
     }
+}
+
+/// The pooled novelty score of every undecided frame (see the module docs): `scores` are the
+/// undecided frames' raw scores, oldest first; `run` the class and raw scores of the decided
+/// frames of the current run, which the first undecided run continues if its class is the
+/// same. Each run's frames get the mean of its last `pool` raw scores.
+fn pooled_scores(
+    scores: &[FrameScore],
+    run: &(Option<usize>, VecDeque<f32>),
+    pool: usize,
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(scores.len());
+    let mut i = 0;
+    while i < scores.len() {
+        let c = scores[i].class;
+        let end = i + scores[i..].iter().take_while(|s| s.class == c).count();
+        // The run's raw scores in order, its decided part first; the mean of the last `pool`.
+        let continues = i == 0 && run.0 == Some(c);
+        let decided = if continues { run.1.len() } else { 0 };
+        let all = run
+            .1
+            .iter()
+            .take(decided)
+            .chain(scores[i..end].iter().map(|s| &s.novelty));
+        let n = decided + (end - i);
+        let skip = n.saturating_sub(pool);
+        let take = n - skip;
+        let mean = (all.skip(skip).map(|&v| v as f64).sum::<f64>() / take as f64) as f32;
+        out.extend(std::iter::repeat_n(mean, end - i));
+        i = end;
+    }
+    out
 }
 
 /// Sums of one frame's outputs over the inferences that covered it.

@@ -107,7 +107,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     match &meta.feature_stats {
         Some(f) => println!(
             "feature stats: {} classes ({} training frames), shared covariance over {} \
-             channels, k-NN bank {} (k = {}); decided frames of window {}, hop {}, lookahead {}",
+             channels, k-NN bank {} (k = {}); decided frames of window {}, hop {}, lookahead {}; \
+             thresholds at novelty pool {}",
             f.frames_per_class.len(),
             f.frames_per_class.iter().sum::<usize>(),
             f.dim,
@@ -115,7 +116,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             f.knn_k,
             f.window,
             f.hop,
-            f.lookahead
+            f.lookahead,
+            f.novelty_pool
         ),
         None => println!("feature stats: none (max_softmax, max_logit and energy only)"),
     }
