@@ -16,20 +16,24 @@ use crate::openworld::ScoreKind;
 use crate::replay::{replay_bags, ReplayOptions};
 use crate::runtime::Runtime;
 
-/// Labelled frames of bags as the runtime's pipeline decides them, with model classes
-/// (unlabelled and novel-class frames left out).
-pub fn labelled_frames(rt: &Runtime, bags: &[PathBuf]) -> Result<Frames> {
-    let opts = ReplayOptions {
+/// A replay that writes nothing and keeps every frame, with (`outputs`) or without their
+/// logits and features, on every core (the frames are the same for any number of threads).
+fn measuring(outputs: bool) -> ReplayOptions {
+    ReplayOptions {
         out_dir: None,
-        keep_features: true,
-        keep_logits: true,
-        // Calibration measures the statistics over every validation frame.
+        keep_features: outputs,
+        keep_logits: outputs,
         feature_frames: None,
         progress: None,
         rosbag2: false,
-        // The same frames for any number of threads.
         jobs: crate::replay::jobs_or_cores(0),
-    };
+    }
+}
+
+/// Labelled frames of bags as the runtime's pipeline decides them, with model classes
+/// (unlabelled and novel-class frames left out).
+pub fn labelled_frames(rt: &Runtime, bags: &[PathBuf]) -> Result<Frames> {
+    let opts = measuring(true);
     let k = rt.class_names.len();
     let dim = rt.meta.model.feat_dim();
     let mut out = Frames::default();
@@ -51,15 +55,7 @@ pub fn labelled_frames(rt: &Runtime, bags: &[PathBuf]) -> Result<Frames> {
 /// The published novelty scores of the known frames of `bags`, as the runtime's pipeline
 /// decides them (pooled when it pools).
 fn known_scores(rt: &Runtime, bags: &[PathBuf]) -> Result<Vec<f32>> {
-    let opts = ReplayOptions {
-        out_dir: None,
-        keep_features: false,
-        keep_logits: false,
-        feature_frames: None,
-        progress: None,
-        rosbag2: false,
-        jobs: crate::replay::jobs_or_cores(0),
-    };
+    let opts = measuring(false);
     let known = |t: i64| rt.classes.known.iter().any(|&c| c as i64 == t);
     Ok(replay_bags(rt, bags, &opts)?
         .iter()

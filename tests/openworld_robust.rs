@@ -238,6 +238,17 @@ fn model_carries_feature_statistics_and_a_default_chosen_on_validation() {
     }
 }
 
+/// The share of the known-class frames of `bags` that the runtime's pipeline keeps known.
+fn known_share(rt: &Runtime, bags: &[PathBuf]) -> f64 {
+    let res = replay_bags(rt, bags, &ReplayOptions::default()).unwrap();
+    let frames: Vec<_> = res
+        .iter()
+        .flat_map(|r| r.frames.iter())
+        .filter(|f| f.truth >= 0 && rt.classes.known.contains(&(f.truth as usize)))
+        .collect();
+    frames.iter().filter(|f| !f.novel).count() as f64 / frames.len() as f64
+}
+
 #[test]
 fn every_score_keeps_its_target_share_of_validation_frames_known_in_the_pipeline() {
     // Thresholds were calibrated on the frames the pipeline decides: replaying the validation
@@ -249,13 +260,7 @@ fn every_score_keeps_its_target_share_of_validation_frames_known_in_the_pipeline
     for kind in ScoreKind::ALL {
         let rt = runtime(&tr.model, Engine::Fast, Some(kind));
         assert_eq!(rt.detector.kind, kind);
-        let res = replay_bags(&rt, &bags, &ReplayOptions::default()).unwrap();
-        let frames: Vec<_> = res
-            .iter()
-            .flat_map(|r| r.frames.iter())
-            .filter(|f| f.truth >= 0 && rt.classes.known.contains(&(f.truth as usize)))
-            .collect();
-        let known = frames.iter().filter(|f| !f.novel).count() as f64 / frames.len() as f64;
+        let known = known_share(&rt, &bags);
         assert!(
             known >= target && known <= target + 0.01,
             "{kind:?}: {known:.4} of validation frames known, target {target}"
@@ -336,13 +341,7 @@ fn pooled_thresholds_keep_the_target_share_known_under_the_pooling_pipeline() {
         let mut c = cfg.clone();
         c.novelty.score = Some(kind);
         let rt = Runtime::load(&c, Some(&out)).unwrap();
-        let res = replay_bags(&rt, &val_bags(), &ReplayOptions::default()).unwrap();
-        let frames: Vec<_> = res
-            .iter()
-            .flat_map(|r| r.frames.iter())
-            .filter(|f| f.truth >= 0 && rt.classes.known.contains(&(f.truth as usize)))
-            .collect();
-        let known = frames.iter().filter(|f| !f.novel).count() as f64 / frames.len() as f64;
+        let known = known_share(&rt, &val_bags());
         // Frames of one run share a pooled score, so the quantile steps are coarser.
         assert!(
             known >= target && known <= target + 0.03,

@@ -166,6 +166,21 @@ fn wait_exit(c: &mut Kill, timeout: Duration) -> Option<std::process::ExitStatus
     None
 }
 
+/// Sends `bag`'s skeleton and objects messages from rclpy at 60 fps once each of `topics` has
+/// a publisher and a subscriber (30 s at most); fails the test if the publisher fails.
+fn publish_at_60fps(venv: &Path, bag: &Path, domain: u16, topics: &[&str]) {
+    let mut cmd = Command::new(venv.join("bin/python"));
+    cmd.arg(common::root().join("tests/ros/publish_bag.py"))
+        .arg(bag)
+        .args(["--fps", "60", "--wait", "30"])
+        .env("ROS_DOMAIN_ID", domain.to_string());
+    for t in topics {
+        cmd.args(["--wait-topic", t]);
+    }
+    let st = status_within(&mut cmd, "publish_bag.py", SCRIPT_LIMIT);
+    assert!(st.success(), "publisher failed");
+}
+
 /// How long a harness script (publisher, parameter client, `ros2 param`) may take.
 const SCRIPT_LIMIT: Duration = Duration::from_secs(120);
 
@@ -340,28 +355,17 @@ fn rclpy_publisher_to_node_matches_replay() {
         domain,
     );
     let mut node = start_node(&cfg, &model, &[], &dir.join("node.log"), Some("info"));
-    let st = status_within(
-        Command::new(venv.join("bin/python"))
-            .arg(common::root().join("tests/ros/publish_bag.py"))
-            .arg(&bag_path)
-            .args(["--fps", "60", "--wait", "30"])
-            .args([
-                "--wait-topic",
-                "/owas/actions",
-                "--wait-topic",
-                "/owas/markers",
-            ])
-            .args([
-                "--wait-topic",
-                "/owas/segments",
-                "--wait-topic",
-                "/diagnostics",
-            ])
-            .env("ROS_DOMAIN_ID", domain.to_string()),
-        "publish_bag.py",
-        SCRIPT_LIMIT,
+    publish_at_60fps(
+        &venv,
+        &bag_path,
+        domain,
+        &[
+            "/owas/actions",
+            "/owas/markers",
+            "/owas/segments",
+            "/diagnostics",
+        ],
     );
-    assert!(st.success(), "publisher failed");
 
     // The last frames are decided when the stream ends: no input for stream_gap_s.
     let st =
@@ -568,22 +572,7 @@ fn rclpy_parameter_client_lists_gets_and_sets() {
         &["--quiet"],
         domain,
     );
-    let st = status_within(
-        Command::new(venv.join("bin/python"))
-            .arg(common::root().join("tests/ros/publish_bag.py"))
-            .arg(&bag_path)
-            .args(["--fps", "60", "--wait", "30"])
-            .args([
-                "--wait-topic",
-                "/owas/actions",
-                "--wait-topic",
-                "/diagnostics",
-            ])
-            .env("ROS_DOMAIN_ID", domain.to_string()),
-        "publish_bag.py",
-        SCRIPT_LIMIT,
-    );
-    assert!(st.success(), "publisher failed");
+    publish_at_60fps(&venv, &bag_path, domain, &["/owas/actions", "/diagnostics"]);
     let st =
         wait_exit(&mut actions, Duration::from_secs(60)).expect("echo of /owas/actions timed out");
     assert!(
