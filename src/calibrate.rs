@@ -80,7 +80,7 @@ pub fn calibrate_model_file(
     // Collection flags nothing novel (a model already normalised may score above 1).
     cfg.novelty.score = Some(ScoreKind::MaxSoftmax);
     cfg.novelty.threshold = Some(f32::MAX);
-    let rt = Runtime::load(&cfg, Some(model))?;
+    let mut rt = Runtime::load(&cfg, Some(model))?;
     let train_frames = labelled_frames(&rt, train)?;
     let val_frames = labelled_frames(&rt, val)?;
     tracing::info!(
@@ -103,27 +103,18 @@ pub fn calibrate_model_file(
     let off_rt = Runtime::load(&off_cfg, Some(model))?;
     let off_val = labelled_frames(&off_rt, val)?;
     let mut offline = thresholds_on(&cal.stats, &off_val, k, opts.target_id_recall)?;
-    // The default score's threshold first.
-    offline.sort_by_key(|d| d.kind != cal.default.kind);
-    let loaded = checkpoint::load(model, &Device::Cpu)?;
-    let mut meta = loaded.meta;
-    meta.feature_stats = Some(cal.info.clone());
-    meta.thresholds = cal.thresholds.clone();
-    meta.score_selection = Some(cal.selection.clone());
-    meta.novelty = Some(cal.default.clone());
-    meta.calibration_recall = Some(opts.target_id_recall);
-    meta.offline_thresholds = offline;
-    let extra: Vec<(String, Tensor)> = loaded.extra.into_iter().collect();
-    checkpoint::save_with_stats(out, &loaded.model, &meta, Some(&cal.stats), &extra)?;
     if cfg.pipeline.novelty_pool > 1 {
         // Pooled scores depend on the order of the frames, so their thresholds come from the
-        // validation bags replayed through the pipeline with the statistics just written.
+        // validation bags replayed through the pipeline under the new statistics.
+        let stats = std::sync::Arc::new(cal.stats.clone());
         let mut pooled = Vec::with_capacity(cal.thresholds.len());
         for d in &cal.thresholds {
-            let mut kc = cfg.clone();
-            kc.novelty.score = Some(d.kind);
-            kc.novelty.threshold = Some(f32::MAX);
-            let scores = known_scores(&Runtime::load(&kc, Some(out))?, val)?;
+            let collect = NoveltyDetector {
+                kind: d.kind,
+                threshold: f32::MAX,
+            };
+            rt.set_novelty(collect, Some(stats.clone()))?;
+            let scores = known_scores(&rt, val)?;
             pooled.push(NoveltyDetector::calibrate(
                 d.kind,
                 &scores,
@@ -136,9 +127,18 @@ pub fn calibrate_model_file(
             .cloned()
             .unwrap_or(cal.default);
         cal.thresholds = pooled;
-        meta.thresholds = cal.thresholds.clone();
-        meta.novelty = Some(cal.default.clone());
-        checkpoint::save_with_stats(out, &loaded.model, &meta, Some(&cal.stats), &extra)?;
     }
+    // The default score's threshold first.
+    offline.sort_by_key(|d| d.kind != cal.default.kind);
+    let loaded = checkpoint::load(model, &Device::Cpu)?;
+    let mut meta = loaded.meta;
+    meta.feature_stats = Some(cal.info.clone());
+    meta.thresholds = cal.thresholds.clone();
+    meta.score_selection = Some(cal.selection.clone());
+    meta.novelty = Some(cal.default.clone());
+    meta.calibration_recall = Some(opts.target_id_recall);
+    meta.offline_thresholds = offline;
+    let extra: Vec<(String, Tensor)> = loaded.extra.into_iter().collect();
+    checkpoint::save_with_stats(out, &loaded.model, &meta, Some(&cal.stats), &extra)?;
     Ok(cal)
 }

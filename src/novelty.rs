@@ -154,6 +154,44 @@ impl ScoreNorm {
             _ => score,
         }
     }
+
+    /// The normalised novelty of a scored frame. A frame without a finite logit (confidence
+    /// 0, see `score_frame`) stays novel whatever the threshold: its sentinel score means
+    /// nothing in normalised units.
+    pub fn normalise(&self, s: &FrameScore) -> f32 {
+        if s.known_confidence == 0.0 {
+            f32::INFINITY
+        } else {
+            self.apply(s.class, s.novelty)
+        }
+    }
+
+    /// With `on`, the normalisation of `kind` fitted on the frames of `raw` that `fit` selects
+    /// (`k` classes), and every frame of `raw` normalised by it; otherwise the raw scores.
+    fn fit_and_apply(
+        on: bool,
+        kind: ScoreKind,
+        k: usize,
+        raw: &[FrameScore],
+        fit: impl Fn(usize) -> bool,
+    ) -> (Option<Self>, Vec<f32>) {
+        let norm = on
+            .then(|| {
+                let known: Vec<(usize, f32)> = raw
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| fit(*i))
+                    .map(|(_, f)| (f.class, f.novelty))
+                    .collect();
+                Self::fit(kind, k, &known)
+            })
+            .flatten();
+        let scores = raw
+            .iter()
+            .map(|f| norm.as_ref().map_or(f.novelty, |n| n.normalise(f)))
+            .collect();
+        (norm, scores)
+    }
 }
 
 impl FeatureStats {
@@ -583,15 +621,24 @@ pub fn score_with(
         _ => {}
     }
     if let Some(norm) = stats.and_then(|st| st.norm(kind)) {
-        // A frame without a finite logit (confidence 0, see `score_frame`) must stay novel
-        // whatever the threshold: its sentinel score means nothing in normalised units.
-        s.novelty = if s.known_confidence == 0.0 {
-            f32::INFINITY
-        } else {
-            norm.apply(s.class, s.novelty)
-        };
+        s.novelty = norm.normalise(&s);
     }
     s
+}
+
+/// Every frame of `val` scored under `kind` with `stats`.
+fn frame_scores(kind: ScoreKind, stats: &FeatureStats, val: &Frames, k: usize) -> Vec<FrameScore> {
+    let dim = stats.dim();
+    (0..val.len())
+        .map(|i| {
+            score_with(
+                kind,
+                &val.logits[i * k..(i + 1) * k],
+                &val.feats[i * dim..(i + 1) * dim],
+                Some(stats),
+            )
+        })
+        .collect()
 }
 
 /// Labelled frames for calibration: features `[n, D]`, logits `[n, K]`, model classes.
@@ -801,27 +848,22 @@ pub fn calibrate(
     // Measured on validation, not on the frames the means came from, as the novel frames the
     // clusterer will see were not fitted either.
     stats.spread = measure_spread(&stats, val, dim, &present);
-    if opts.class_norm {
-        for kind in ScoreKind::ALL {
-            let scored: Vec<(usize, f32)> = (0..val.len())
-                .map(|i| {
-                    let s = score_with(
-                        kind,
-                        &val.logits[i * k..(i + 1) * k],
-                        &val.feats[i * dim..(i + 1) * dim],
-                        Some(&stats),
-                    );
-                    (s.class, s.novelty)
-                })
-                .collect();
-            if let Some(norm) = ScoreNorm::fit(kind, k, &scored) {
-                stats.set_norm(norm);
-            }
-        }
-    }
 
-    // Thresholds on every validation ID frame, full statistics.
-    let thresholds = thresholds_on(&stats, val, k, opts.target_id_recall)?;
+    // Thresholds on every validation ID frame, full statistics, each score normalised (with
+    // `class_norm`) by moments of the same frames' raw scores, which are computed once.
+    let mut thresholds = Vec::with_capacity(ScoreKind::ALL.len());
+    for kind in ScoreKind::ALL {
+        let raw = frame_scores(kind, &stats, val, k);
+        let (norm, scores) = ScoreNorm::fit_and_apply(opts.class_norm, kind, k, &raw, |_| true);
+        if let Some(norm) = norm {
+            stats.set_norm(norm);
+        }
+        thresholds.push(NoveltyDetector::calibrate(
+            kind,
+            &scores,
+            opts.target_id_recall,
+        )?);
+    }
 
     let selection = select(&moments, &present, val, &bank, &bank_labels, dim, k, opts)?;
     let default = thresholds
@@ -857,21 +899,13 @@ pub fn thresholds_on(
     k: usize,
     recall: f64,
 ) -> Result<Vec<NoveltyDetector>> {
-    let dim = stats.dim();
-    val.check(dim, k, "validation frames")?;
+    val.check(stats.dim(), k, "validation frames")?;
     ScoreKind::ALL
         .into_iter()
         .map(|kind| {
-            let scores: Vec<f32> = (0..val.len())
-                .map(|i| {
-                    score_with(
-                        kind,
-                        &val.logits[i * k..(i + 1) * k],
-                        &val.feats[i * dim..(i + 1) * dim],
-                        Some(stats),
-                    )
-                    .novelty
-                })
+            let scores: Vec<f32> = frame_scores(kind, stats, val, k)
+                .iter()
+                .map(|s| s.novelty)
                 .collect();
             NoveltyDetector::calibrate(kind, &scores, recall)
         })
@@ -924,25 +958,8 @@ fn select(
                 .collect();
             // Normalised as calibration will normalise it, from the kept classes' frames
             // only: the held-out class is as unknown to the normalisation as to the score.
-            let norm = opts
-                .class_norm
-                .then(|| {
-                    let known: Vec<(usize, f32)> = raw
-                        .iter()
-                        .zip(&pos)
-                        .filter(|(_, &p)| !p)
-                        .map(|(f, _)| (f.class, f.novelty))
-                        .collect();
-                    ScoreNorm::fit(kind, k - 1, &known)
-                })
-                .flatten();
-            let scores: Vec<f32> = raw
-                .iter()
-                .map(|f| {
-                    norm.as_ref()
-                        .map_or(f.novelty, |n| n.apply(f.class, f.novelty))
-                })
-                .collect();
+            let (_, scores) =
+                ScoreNorm::fit_and_apply(opts.class_norm, kind, k - 1, &raw, |i| !pos[i]);
             sums[s] += crate::metrics::auroc(&pos, &scores)?;
         }
         held_out.push(h);

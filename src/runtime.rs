@@ -165,6 +165,21 @@ impl Runtime {
         })
     }
 
+    /// Runs the same model under another novelty rule from now on: `detector` with `stats`
+    /// (calibration measures the scores of statistics it has not written yet this way). A
+    /// feature score without statistics is refused, as at loading.
+    pub fn set_novelty(
+        &mut self,
+        detector: NoveltyDetector,
+        stats: Option<Arc<FeatureStats>>,
+    ) -> Result<()> {
+        Novelty::new(detector.clone(), stats.clone())?;
+        self.cluster = self.config.cluster_for(&self.classes, stats.is_some());
+        self.detector = detector;
+        self.stats = stats;
+        Ok(())
+    }
+
     /// The model as a [`WindowModel`] for the configured engine (weights shared, not copied).
     pub fn window_model(&self) -> Box<dyn WindowModel + Send> {
         WorkerModels {

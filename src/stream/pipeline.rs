@@ -341,9 +341,8 @@ pub struct Pipeline {
     /// Fused outputs of the undecided frames, oldest (= `next_decide`) first.
     pending: VecDeque<Fused>,
     smoother: Smoother,
-    /// Raw novelty scores of the last decided frames of the current predicted-class run (at
-    /// most `novelty_pool`), and that class.
-    run: (Option<usize>, VecDeque<f32>),
+    /// The decided part of the current predicted-class run, for `novelty_pool`.
+    run: PoolRun,
     /// Index of the next frame to decide; all earlier frames are decided.
     next_decide: u64,
     since_inference: usize,
@@ -406,7 +405,7 @@ impl Pipeline {
             window: VecDeque::with_capacity(cfg.window.min(1024)),
             pending: VecDeque::with_capacity(cfg.window.min(1024)),
             smoother: Smoother::default(),
-            run: (None, VecDeque::new()),
+            run: PoolRun::default(),
             cfg: cfg.clone(),
             model,
             class_names,
@@ -537,7 +536,7 @@ impl Pipeline {
         self.window.clear();
         self.pending.clear();
         self.smoother = Smoother::default();
-        self.run = (None, VecDeque::new());
+        self.run = PoolRun::default();
         self.since_inference = 0;
         Ok(out)
     }
@@ -688,16 +687,14 @@ impl Pipeline {
             self.next_decide += 1;
             let (logits, feat) = fused.mean();
             let stamp = self.window[(idx - first) as usize].stamp;
-            let mut s = self.novelty.score(&logits, &feat);
+            // The same sums as the lookahead's mean: scored there already when it was needed.
+            let mut s = match ahead_scores.get(decided) {
+                Some(s) => *s,
+                None => self.novelty.score(&logits, &feat),
+            };
             if pool > 1 {
                 // The raw score joins the run; the decision reads the pooled one.
-                if self.run.0 != Some(s.class) {
-                    self.run = (Some(s.class), VecDeque::with_capacity(pool));
-                }
-                if self.run.1.len() == pool {
-                    self.run.1.pop_front();
-                }
-                self.run.1.push_back(s.novelty);
+                self.run.push(s.class, s.novelty, pool);
                 if let Some(&p) = pooled.get(decided) {
                     s.novelty = p;
                 }
@@ -745,25 +742,46 @@ impl Pipeline {
     }
 }
 
+/// The decided frames of the current run of one predicted class: their raw novelty scores,
+/// the last `novelty_pool` of them.
+#[derive(Debug, Clone, Default)]
+struct PoolRun {
+    class: Option<usize>,
+    scores: VecDeque<f32>,
+}
+
+impl PoolRun {
+    /// A decided frame's raw score; a new class starts a new run.
+    fn push(&mut self, class: usize, score: f32, pool: usize) {
+        if self.class != Some(class) {
+            self.class = Some(class);
+            self.scores.clear();
+        }
+        if self.scores.len() == pool {
+            self.scores.pop_front();
+        }
+        self.scores.push_back(score);
+    }
+}
+
 /// The pooled novelty score of every undecided frame (see the module docs): `scores` are the
-/// undecided frames' raw scores, oldest first; `run` the class and raw scores of the decided
-/// frames of the current run, which the first undecided run continues if its class is the
-/// same. Each run's frames get the mean of its last `pool` raw scores.
-fn pooled_scores(
-    scores: &[FrameScore],
-    run: &(Option<usize>, VecDeque<f32>),
-    pool: usize,
-) -> Vec<f32> {
+/// undecided frames' raw scores, oldest first; `run` the decided part of the current run,
+/// which the first undecided run continues if its class is the same. Each run's frames get
+/// the mean of its last `pool` raw scores.
+fn pooled_scores(scores: &[FrameScore], run: &PoolRun, pool: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(scores.len());
     let mut i = 0;
     while i < scores.len() {
         let c = scores[i].class;
         let end = i + scores[i..].iter().take_while(|s| s.class == c).count();
         // The run's raw scores in order, its decided part first; the mean of the last `pool`.
-        let continues = i == 0 && run.0 == Some(c);
-        let decided = if continues { run.1.len() } else { 0 };
+        let decided = if i == 0 && run.class == Some(c) {
+            run.scores.len()
+        } else {
+            0
+        };
         let all = run
-            .1
+            .scores
             .iter()
             .take(decided)
             .chain(scores[i..end].iter().map(|s| &s.novelty));
