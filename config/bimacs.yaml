@@ -2,8 +2,9 @@
 # centres, mm, 15 fps), read by `owas replay`, `owas eval` and `owas node`:
 #   owas replay BAGS... --model MODEL --config config/bimacs.yaml
 # Every key is optional: a missing key takes its built-in default, which is the value shown
-# here except where a comment says "built-in default" (lookahead and smoothing: this file is
-# the deployment the shipped model was calibrated for).
+# here except where a comment says "built-in default" (lookahead, smoothing, the novelty
+# pool and the pseudo-class settings: this file is the deployment the shipped model was
+# calibrated and measured for).
 # Unknown keys are errors. Times are in nanoseconds, lengths in frames.
 # Any key can be overridden on the command line: --set pipeline.hop=8 --set node.name=owas2
 
@@ -123,20 +124,32 @@ cluster:
   n_init: 3
   # Cap on a centroid's sample count in the online update (keeps following slow drift).
   max_weight: 1000
+  # A novel frame is clustered by the mean feature of the last this many frames of its run
+  # of novel frames, itself included (1 = each frame alone). One frame's feature follows
+  # the phase of the motion; the mean over a second of one action does not. Causal: no
+  # added latency. A frame decided known ends the run. (Built-in default 1; 30 chosen with
+  # the `open` settings below, see there.)
+  pool: 30
   # m: auto. Distances are measured in the space whitened by the known classes' shared
   # covariance, in units of their spread (the 90th percentile of the validation frames'
   # distance to their class mean, stored in the model file by calibration).
+  # Here radius 0.8, min_support 60 and known_margin 0.9 (built-in defaults 1.0, 30, 1.2),
+  # with pool 30: chosen on the tuning seed 7 over known_margin 0.9-1.1, radius 0.8-1.2,
+  # pool 1/30 and min_support 30/60, by the online pseudo-class ACC_OOD of its test split,
+  # among the settings that open no pseudo-class on seed 7's takes of known actions only
+  # and whose one-step neighbours in the grid stay above 35 (README, "How many new
+  # actions?").
   open:
     # A novel frame joins the nearest pseudo-class within radius x spread of its centroid.
-    radius: 1.0
+    radius: 0.8
     # Novel frames that must gather within that radius before a pseudo-class opens (so a
     # single odd frame, or a burst shorter than this, opens nothing).
-    min_support: 30
+    min_support: 60
     # Novel frames a frame of no pseudo-class waits for its group before it is forgotten.
     horizon: 300
     # A group opens only if its mean lies farther than known_margin x radius x spread from
     # every known class mean (runs of false alarms of a known action gather near it).
-    known_margin: 1.2
+    known_margin: 0.9
     # Pseudo-classes whose centroids come closer than merge x radius x spread become one;
     # the older id survives, the younger is never published again.
     merge: 0.5

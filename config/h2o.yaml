@@ -113,6 +113,12 @@ cluster:
   n_init: 3
   # Cap on a centroid's sample count in the online update (keeps following slow drift).
   max_weight: 1000
+  # A novel frame is clustered by the mean feature of the last this many frames of its run
+  # of novel frames, itself included (1 = each frame alone). One frame's feature follows
+  # the phase of the motion; the mean over a second of one action does not. Causal: no
+  # added latency. A frame decided known ends the run. (Left at 1 here: the H2O setting
+  # that gained from pooling also opened pseudo-classes on known actions, see README.)
+  pool: 1
   # m: auto. Distances are measured in the space whitened by the known classes' shared
   # covariance, in units of their spread (the 90th percentile of the validation frames'
   # distance to their class mean, stored in the model file by calibration).

@@ -319,6 +319,11 @@ impl RuntimeConfig {
             return Err(Error::Config("frame_id must not be empty".into()));
         }
         self.cluster.open.validate().map_err(Error::Config)?;
+        if self.cluster.pool == 0 {
+            return Err(Error::Config(
+                "cluster.pool must be >= 1 (1 = each novel frame clustered alone)".into(),
+            ));
+        }
         Ok(())
     }
 
@@ -709,6 +714,10 @@ mod tests {
             novel_exit: 4,
             min_frames: 8,
         };
+        d.cluster.pool = 30;
+        d.cluster.open.radius = 0.8;
+        d.cluster.open.min_support = 60;
+        d.cluster.open.known_margin = 0.9;
         assert_eq!(b, d);
         let h = RuntimeConfig::from_yaml(include_str!("../config/h2o.yaml"), "h2o.yaml").unwrap();
         assert_eq!(h.layout.as_deref(), Some("h2o"));

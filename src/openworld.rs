@@ -18,7 +18,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
@@ -579,6 +579,11 @@ pub struct ClusterConfig {
     /// Cap on a centroid's sample count in the online update, so that the learning rate never
     /// drops below `1 / max_weight` and centroids keep following slow drift.
     pub max_weight: usize,
+    /// A novel frame is clustered by the mean feature of the last `pool` frames of its run of
+    /// novel frames, itself included (1 = each frame alone): one frame's feature wanders with
+    /// the phase of the motion, the mean over a second of one action does not. Causal, so it
+    /// adds no latency; a frame decided known ends the run.
+    pub pool: usize,
     /// The automatic-M clusterer's settings (`m: auto`).
     pub open: OpenConfig,
 }
@@ -594,6 +599,7 @@ impl Default for ClusterConfig {
             refit_every: 256,
             n_init: 3,
             max_weight: 1000,
+            pool: 1,
             open: OpenConfig::default(),
         }
     }
@@ -850,6 +856,45 @@ fn clean_feature(feat: &[f32], dim: usize) -> Vec<f32> {
 pub struct Clusterer {
     cfg: ClusterConfig,
     inner: Inner,
+    run: FeatureRun,
+}
+
+/// The last `pool` features of the current run of novel frames, with their sum.
+#[derive(Clone, Debug, Default)]
+struct FeatureRun {
+    feats: VecDeque<Vec<f32>>,
+    sum: Vec<f64>,
+}
+
+impl FeatureRun {
+    /// Adds `feat` (already cleaned to the clusterer's dimension) and returns the run's mean.
+    fn push(&mut self, feat: Vec<f32>, pool: usize) -> Vec<f32> {
+        if pool <= 1 {
+            return feat;
+        }
+        if self.sum.len() != feat.len() {
+            self.clear();
+            self.sum = vec![0.0; feat.len()];
+        }
+        if self.feats.len() == pool {
+            if let Some(old) = self.feats.pop_front() {
+                for (s, &v) in self.sum.iter_mut().zip(&old) {
+                    *s -= v as f64;
+                }
+            }
+        }
+        for (s, &v) in self.sum.iter_mut().zip(&feat) {
+            *s += v as f64;
+        }
+        self.feats.push_back(feat);
+        let n = self.feats.len() as f64;
+        self.sum.iter().map(|s| (s / n) as f32).collect()
+    }
+
+    fn clear(&mut self) {
+        self.feats.clear();
+        self.sum.iter_mut().for_each(|s| *s = 0.0);
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -892,6 +937,7 @@ impl Clusterer {
         Ok(Clusterer {
             cfg: cfg.clone(),
             inner,
+            run: FeatureRun::default(),
         })
     }
 
@@ -909,10 +955,23 @@ impl Clusterer {
     /// `m: auto`). A feature of the wrong length or with non-finite values is cleaned as
     /// [`StreamingClusterer::assign`] does.
     pub fn assign(&mut self, feat: &[f32]) -> Option<usize> {
+        let pool = self.cfg.pool;
         match &mut self.inner {
-            Inner::Fixed(c) => Some(c.assign(feat)),
-            Inner::Auto(c, st) => c.assign(&st.whiten(&clean_feature(feat, st.dim()))),
+            Inner::Fixed(c) => {
+                let z = self.run.push(clean_feature(feat, c.dim), pool);
+                Some(c.assign(&z))
+            }
+            Inner::Auto(c, st) => {
+                let z = self.run.push(clean_feature(feat, st.dim()), pool);
+                c.assign(&st.whiten(&z))
+            }
         }
+    }
+
+    /// Ends the current run of novel frames (a frame was decided known, or the stream
+    /// ended): the next novel frame's pooled feature starts afresh.
+    pub fn end_run(&mut self) {
+        self.run.clear();
     }
 
     /// Pseudo-classes open now (M for a fixed M).
@@ -975,5 +1034,60 @@ mod tests {
             threshold: 0.5
         }
         .is_novel(&s));
+    }
+
+    #[test]
+    fn the_run_feature_is_the_mean_of_its_last_pool_frames() {
+        let mut run = FeatureRun::default();
+        assert_eq!(run.push(vec![1.0, 2.0], 3), vec![1.0, 2.0]);
+        assert_eq!(run.push(vec![3.0, 4.0], 3), vec![2.0, 3.0]);
+        assert_eq!(run.push(vec![5.0, 6.0], 3), vec![3.0, 4.0]);
+        // The oldest frame leaves once the run is longer than the pool.
+        assert_eq!(run.push(vec![7.0, 8.0], 3), vec![5.0, 6.0]);
+        run.clear();
+        assert_eq!(run.push(vec![-1.0, 0.0], 3), vec![-1.0, 0.0]);
+        // Pool 1 passes each frame through.
+        assert_eq!(run.push(vec![9.0, 9.0], 1), vec![9.0, 9.0]);
+    }
+
+    /// Runs of two novel actions whose single frames overlap: pooled over each run, their
+    /// pseudo-classes come out purer, and only if a known frame between runs ends the run.
+    #[test]
+    fn pooling_over_the_run_separates_actions_whose_frames_overlap() {
+        use rand_distr::{Distribution, Normal};
+        let purity = |pool: usize, end_runs: bool| -> f64 {
+            let cfg = ClusterConfig {
+                m: ClusterM::Fixed(2),
+                pool,
+                ..ClusterConfig::default()
+            };
+            let mut c = Clusterer::new(&cfg, 4, None).unwrap();
+            let mut rng = StdRng::seed_from_u64(3);
+            let noise = Normal::new(0.0f32, 2.0).unwrap();
+            let mut table = [[0usize; 2]; 2];
+            for run in 0..40 {
+                let class = (run * 7 / 3) % 2;
+                let centre = if class == 0 { -1.0 } else { 1.0 };
+                for _ in 0..60 {
+                    let f: Vec<f32> = (0..4)
+                        .map(|d| (if d == 0 { centre } else { 0.0 }) + noise.sample(&mut rng))
+                        .collect();
+                    let j = c.assign(&f).unwrap();
+                    table[class][j] += 1;
+                }
+                if end_runs {
+                    c.end_run();
+                }
+            }
+            let best = (table[0][0] + table[1][1]).max(table[0][1] + table[1][0]);
+            best as f64 / (40 * 60) as f64
+        };
+        let alone = purity(1, true);
+        let pooled = purity(30, true);
+        let unbroken = purity(30, false);
+        assert!(alone < 0.75, "single frames: {alone}");
+        assert!(pooled > 0.9, "pooled: {pooled} (single frames {alone})");
+        // Without the run ending, the first frames of each run inherit the last one's mean.
+        assert!(unbroken < pooled, "unbroken {unbroken}, pooled {pooled}");
     }
 }

@@ -112,6 +112,7 @@ fn description(name: &str) -> Option<&'static str> {
         "cluster.refit_every" => "Re-fit the centroids after this many assignments",
         "cluster.n_init" => "K-means restarts per re-fit, besides the warm start",
         "cluster.max_weight" => "Cap on a centroid's sample count in the online update (centroids keep following drift)",
+        "cluster.pool" => "A novel frame is clustered by the mean feature of the last this many frames of its novel run (1 = each frame alone)",
         "node.name" => "Node name",
         "node.namespace" => "Node namespace",
         "node.domain_id" => "DDS domain the node runs on",

@@ -537,6 +537,7 @@ impl Pipeline {
         self.pending.clear();
         self.smoother = Smoother::default();
         self.run = PoolRun::default();
+        self.clusterer.end_run();
         self.since_inference = 0;
         Ok(out)
     }
@@ -720,6 +721,7 @@ impl Pipeline {
                     pseudo_class: j.map_or(-1, |j| j as i32),
                 }
             } else {
+                self.clusterer.end_run();
                 FrameAction {
                     stamp,
                     label_id: class as i32,
