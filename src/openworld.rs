@@ -952,8 +952,9 @@ impl Clusterer {
     }
 
     /// Pseudo-class of one novel frame's feature, `None` while it joins no group (only with
-    /// `m: auto`). A feature of the wrong length or with non-finite values is cleaned as
-    /// [`StreamingClusterer::assign`] does.
+    /// `m: auto`). The clusterer sees the mean of the run's last `cluster.pool` features, this
+    /// one included (see [`Clusterer::end_run`]). A feature of the wrong length or with
+    /// non-finite values is cleaned as [`StreamingClusterer::assign`] does.
     pub fn assign(&mut self, feat: &[f32]) -> Option<usize> {
         let pool = self.cfg.pool;
         match &mut self.inner {
