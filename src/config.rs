@@ -318,12 +318,7 @@ impl RuntimeConfig {
         if self.frame_id.is_empty() {
             return Err(Error::Config("frame_id must not be empty".into()));
         }
-        self.cluster.open.validate().map_err(Error::Config)?;
-        if self.cluster.pool == 0 {
-            return Err(Error::Config(
-                "cluster.pool must be >= 1 (1 = each novel frame clustered alone)".into(),
-            ));
-        }
+        self.cluster.validate().map_err(Error::Config)?;
         Ok(())
     }
 

@@ -588,6 +588,17 @@ pub struct ClusterConfig {
     pub open: OpenConfig,
 }
 
+impl ClusterConfig {
+    /// Checks the ranges (the automatic-M settings included).
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        self.open.validate()?;
+        if self.pool == 0 {
+            return Err("cluster.pool must be >= 1 (1 = each novel frame clustered alone)".into());
+        }
+        Ok(())
+    }
+}
+
 impl Default for ClusterConfig {
     fn default() -> Self {
         ClusterConfig {
@@ -701,24 +712,29 @@ impl StreamingClusterer {
     /// for every frame; such input is logged.
     pub fn assign(&mut self, feat: &[f32]) -> usize {
         let x = clean_feature(feat, self.dim);
+        self.assign_clean(&x)
+    }
+
+    /// [`StreamingClusterer::assign`] of a feature already cleaned to `dim` values.
+    fn assign_clean(&mut self, x: &[f32]) -> usize {
         self.seen += 1;
         self.remember(&x);
         if !self.fitted {
             if self.centroids.is_empty() {
-                self.centroids = x.clone();
+                self.centroids = x.to_vec();
                 self.counts = vec![1];
             } else {
-                self.online_step(0, &x);
+                self.online_step(0, x);
             }
             if self.seen >= self.cfg.warmup as u64 {
                 self.refit();
                 self.fitted = true;
-                return nearest(&x, &self.centroids, self.dim).0;
+                return nearest(x, &self.centroids, self.dim).0;
             }
             return 0;
         }
-        let (j, _) = nearest(&x, &self.centroids, self.dim);
-        self.online_step(j, &x);
+        let (j, _) = nearest(x, &self.centroids, self.dim);
+        self.online_step(j, x);
         self.since_fit += 1;
         if self.since_fit >= self.cfg.refit_every {
             self.refit();
@@ -891,7 +907,11 @@ impl FeatureRun {
         self.sum.iter().map(|s| (s / n) as f32).collect()
     }
 
+    /// Called for every frame decided known, so an empty run costs nothing.
     fn clear(&mut self) {
+        if self.feats.is_empty() {
+            return;
+        }
         self.feats.clear();
         self.sum.iter_mut().for_each(|s| *s = 0.0);
     }
@@ -907,7 +927,7 @@ impl Clusterer {
     /// The clusterer `cfg` asks for, on `dim`-dimensional features. `m: auto` needs the
     /// model's feature statistics (their whitening and the known classes' spread).
     pub fn new(cfg: &ClusterConfig, dim: usize, stats: Option<Arc<FeatureStats>>) -> Result<Self> {
-        cfg.open.validate().map_err(Error::Config)?;
+        cfg.validate().map_err(Error::Config)?;
         let inner = match (cfg.m, stats) {
             (ClusterM::Fixed(_), _) => Inner::Fixed(StreamingClusterer::new(cfg, dim)),
             (ClusterM::Auto, Some(st)) => {
@@ -960,7 +980,7 @@ impl Clusterer {
         match &mut self.inner {
             Inner::Fixed(c) => {
                 let z = self.run.push(clean_feature(feat, c.dim), pool);
-                Some(c.assign(&z))
+                Some(c.assign_clean(&z))
             }
             Inner::Auto(c, st) => {
                 let z = self.run.push(clean_feature(feat, st.dim()), pool);
