@@ -9,7 +9,7 @@ import time
 
 import rclpy
 
-from finish import finish
+from finish import finish, supervise
 from rosgraph_msgs.msg import Clock
 
 
@@ -35,4 +35,5 @@ def main():
 
 
 if __name__ == "__main__":
+    supervise()
     main()

@@ -17,7 +17,7 @@ import time
 
 import rclpy
 
-from finish import finish
+from finish import finish, supervise
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy
 
@@ -154,4 +154,5 @@ def main():
 
 
 if __name__ == "__main__":
+    supervise()
     sys.exit(main())

@@ -15,7 +15,7 @@ import sys
 
 import rclpy
 
-from finish import finish
+from finish import finish, supervise
 import yaml
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
@@ -82,4 +82,5 @@ def main():
 
 
 if __name__ == "__main__":
+    supervise()
     sys.exit(main())

@@ -31,7 +31,7 @@ import time
 
 import rclpy
 
-from finish import finish
+from finish import finish, supervise
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy
 from rclpy.serialization import deserialize_message
@@ -246,4 +246,5 @@ def main():
 
 
 if __name__ == "__main__":
+    supervise()
     sys.exit(main())
