@@ -59,6 +59,7 @@ fn cfg(layout: &str, dec: DecoderKind, small: bool) -> Config {
     let mut c = match dec {
         DecoderKind::Teu => Config::epgcn(layout, l.class_names.clone()),
         DecoderKind::Pgcn => Config::pgcn(layout, l.class_names.clone()),
+        DecoderKind::Tfgcn => Config::uq_tfgcn(layout, l.class_names.clone()),
     };
     if small {
         c.encoder_widths = [8, 16, 32];

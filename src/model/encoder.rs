@@ -385,6 +385,7 @@ impl GcnBlock {
             )?)),
             EncoderKind::Stgcn => GraphConv::St(StGraphConv::new(c_in, c_out, a, vg)?),
             EncoderKind::Ctrgcn => candle_core::bail!("CTR-GCN's blocks are CtrBlocks"),
+            EncoderKind::Tfgcn => candle_core::bail!("TFGCN's blocks are TfBlocks"),
         };
         let tcn = TemporalConv::new(c_out, c_out, 9, stride, vb.pp(names::TCN))?;
         let res = Residual::new(c_in, c_out, stride, residual, &vb)?;
@@ -428,7 +429,7 @@ impl ConvBnT {
 /// `PA_k` refined per channel by `α · conv4(tanh(x̄1_u − x̄2_v))`, where `x̄1`, `x̄2` are 1×1
 /// embeddings averaged over time, and applied channel by channel to `conv3(x)`.
 #[derive(Debug, Clone)]
-struct Ctrgc {
+pub(super) struct Ctrgc {
     conv1: TimeConv,
     conv2: TimeConv,
     conv3: TimeConv,
@@ -436,7 +437,7 @@ struct Ctrgc {
 }
 
 impl Ctrgc {
-    fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Self> {
+    pub(super) fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Self> {
         // CTR-GCN's widths: 8 relation channels on the raw input, Cin / 8 elsewhere.
         let rel = if c_in <= 9 { 8 } else { c_in / 8 };
         let conv = |ci, co, name: &str| {
@@ -452,7 +453,7 @@ impl Ctrgc {
 
     /// `x [N, Cin, T, V]`, `a` the subset's shared topology `[V, V]` indexed (target,
     /// source) as in CTR-GCN → `[N, Cout, T, V]`.
-    fn forward(&self, x: &Tensor, a: &Tensor, alpha: &Tensor) -> Result<Tensor> {
+    pub(super) fn forward(&self, x: &Tensor, a: &Tensor, alpha: &Tensor) -> Result<Tensor> {
         let x1 = self.conv1.forward(x)?.mean(2)?; // [N, R, V]
         let x2 = self.conv2.forward(x)?.mean(2)?;
         let x3 = self.conv3.forward(x)?; // [N, Cout, T, V]
@@ -595,7 +596,7 @@ impl MultiScaleTcn {
 /// `MaxPool2d((3, 1), (stride, 1), padding (1, 0))` over time, for inputs `≥ 0` (it follows a
 /// ReLU), where zero padding equals PyTorch's `−∞` padding. Written as elementwise maxima of
 /// shifted views because candle's max-pool has no backward for a kernel wider than its stride.
-fn max_pool3(x: &Tensor, stride: usize) -> Result<Tensor> {
+pub(super) fn max_pool3(x: &Tensor, stride: usize) -> Result<Tensor> {
     let (n, c, t, v) = x.dims4()?;
     let xp = x.pad_with_zeros(2, 1, 1)?;
     let m = xp
@@ -660,6 +661,7 @@ impl CtrBlock {
 enum EncoderBlock {
     Gcn(Box<GcnBlock>),
     Ctr(Box<CtrBlock>),
+    Tf(Box<super::tfgcn::TfBlock>),
 }
 
 impl EncoderBlock {
@@ -667,6 +669,7 @@ impl EncoderBlock {
         match self {
             EncoderBlock::Gcn(b) => b.forward_t(x, mode),
             EncoderBlock::Ctr(b) => b.forward_t(x, mode),
+            EncoderBlock::Tf(b) => b.forward_t(x, mode),
         }
     }
 }
@@ -723,6 +726,14 @@ impl Encoder {
                     EncoderKind::Ctrgcn => {
                         EncoderBlock::Ctr(Box::new(CtrBlock::new(ci, co, a, s, i != 0, vb)?))
                     }
+                    EncoderKind::Tfgcn => EncoderBlock::Tf(Box::new(super::tfgcn::TfBlock::new(
+                        ci,
+                        co,
+                        a,
+                        s,
+                        i != 0,
+                        vb,
+                    )?)),
                     _ => {
                         EncoderBlock::Gcn(Box::new(GcnBlock::new(kind, ci, co, a, s, i != 0, vb)?))
                     }

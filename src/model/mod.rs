@@ -14,6 +14,7 @@ pub mod names;
 pub mod nn;
 pub mod ops;
 pub mod runner;
+pub mod tfgcn;
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -32,6 +33,9 @@ pub enum DecoderKind {
     Pgcn,
     /// EPGCN: TEU + TPP + node mean + 1×1 conv classifier.
     Teu,
+    /// UQ-TFGCN's own head on G10 alone (linear bottlenecks, pyramid pooling, feature fusion,
+    /// separable-conv classifier; [`tfgcn`]); only with `encoder: tfgcn`.
+    Tfgcn,
 }
 
 /// Which graph convolution network the encoder is (`model.encoder`). All of them keep the
@@ -53,6 +57,10 @@ pub enum EncoderKind {
     /// CTR-GCN (Chen et al. 2021): a learned topology per subset refined channel by channel,
     /// and multi-scale temporal convs (kernel 5, dilations 1 and 2, max pool, 1×1).
     Ctrgcn,
+    /// UQ-TFGCN's encoder (Xing et al. 2024): CTR-GCN's graph conv, eight-branch temporal
+    /// convs (dilations 1–9), spectral-normalised residual paths ([`tfgcn`]); only with
+    /// `decoder: tfgcn`.
+    Tfgcn,
 }
 
 impl EncoderKind {
@@ -63,6 +71,7 @@ impl EncoderKind {
             EncoderKind::Stgcn => "stgcn",
             EncoderKind::Agcn => "agcn",
             EncoderKind::Ctrgcn => "ctrgcn",
+            EncoderKind::Tfgcn => "tfgcn",
         }
     }
 }
@@ -152,19 +161,29 @@ impl Config {
         }
     }
 
-    /// The classifier in effect.
+    /// UQ-TFGCN (the authors' TFGCN with spectral-normalised residual paths) at full size.
+    pub fn uq_tfgcn(layout: &str, classes: Vec<String>) -> Self {
+        Self {
+            encoder: EncoderKind::Tfgcn,
+            decoder: DecoderKind::Tfgcn,
+            ..Self::epgcn(layout, classes)
+        }
+    }
+
+    /// The classifier in effect on the TPP output (TFGCN's head has its own, see [`tfgcn`]).
     pub fn classifier_kind(&self) -> ClassifierKind {
         self.classifier.unwrap_or(match self.decoder {
             DecoderKind::Pgcn => ClassifierKind::Joint,
-            DecoderKind::Teu => ClassifierKind::Mean1x1,
+            DecoderKind::Teu | DecoderKind::Tfgcn => ClassifierKind::Mean1x1,
         })
     }
 
-    /// Channels of the decoder map (`feat`).
+    /// Channels of the decoder features (`feat`).
     pub fn feat_dim(&self) -> usize {
         match self.decoder {
             DecoderKind::Pgcn => Jpu::out_channels(self.jpu_width),
             DecoderKind::Teu => Teu::out_channels(self.teu_width),
+            DecoderKind::Tfgcn => tfgcn::decoder_widths(self.encoder_widths)[2],
         }
     }
 
@@ -195,6 +214,21 @@ impl Config {
         if self.teu_width == 0 || self.jpu_width == 0 || self.in_channels == 0 {
             return bad("widths must be positive".into());
         }
+        let tf_enc = self.encoder == EncoderKind::Tfgcn;
+        let tf_dec = self.decoder == DecoderKind::Tfgcn;
+        if tf_enc != tf_dec {
+            return bad(format!(
+                "encoder {} with decoder {:?}: UQ-TFGCN's encoder and decoder (`tfgcn`) only go together",
+                self.encoder.name(),
+                self.decoder
+            ));
+        }
+        if tf_enc && self.encoder_widths.iter().any(|w| w % 8 != 0) {
+            return bad(format!(
+                "TFGCN's widths must be multiples of 8 (eight temporal branches), got {:?}",
+                self.encoder_widths
+            ));
+        }
         Ok(())
     }
 }
@@ -218,6 +252,7 @@ pub struct Output {
 enum Dec {
     Jpu(Jpu),
     Teu(Teu),
+    Tf(Box<tfgcn::TfHead>),
 }
 
 #[derive(Debug, Clone)]
@@ -233,8 +268,9 @@ pub struct Epgcn {
     v: usize,
     pub encoder: Encoder,
     decoder: Dec,
-    pub tpp: Tpp,
-    cls: Classifier,
+    /// The pyramid pooling head (none under TFGCN's head, which pools its own way).
+    pub tpp: Option<Tpp>,
+    cls: Option<Classifier>,
 }
 
 impl Epgcn {
@@ -247,26 +283,37 @@ impl Epgcn {
             Tensor::from_vec(layout.partition(), (3, v, v), vb.device())?.to_dtype(vb.dtype())?;
         let w = cfg.encoder_widths;
         let encoder = Encoder::new(cfg.encoder, cfg.in_channels, w, &a, vb.pp(names::ENCODER))?;
-        let decoder = match cfg.decoder {
-            DecoderKind::Pgcn => Dec::Jpu(Jpu::new(w, cfg.jpu_width, vb.pp(names::DECODER))?),
-            DecoderKind::Teu => Dec::Teu(Teu::new(w, cfg.teu_width, vb.pp(names::DECODER))?),
-        };
-        let cd = cfg.feat_dim();
-        let tpp = Tpp::new(cd, v, vb.pp(names::TPP))?;
-        let ch = tpp.c_out();
         let k = cfg.num_classes();
-        let cls = match cfg.classifier_kind() {
-            ClassifierKind::Joint => {
-                Classifier::Joint(nn::NodeConv::new(ch, k, v, true, vb.pp(names::CLS))?)
+        let (decoder, tpp, cls) = match cfg.decoder {
+            DecoderKind::Tfgcn => {
+                let head = tfgcn::TfHead::new(w, v, k, vb.pp(names::DECODER), vb.pp(names::CLS))?;
+                (Dec::Tf(Box::new(head)), None, None)
             }
-            ClassifierKind::Mean1x1 => {
-                let b = 1.0 / (ch as f64).sqrt();
-                let init = candle_nn::Init::Uniform { lo: -b, up: b };
-                let vb = vb.pp(names::CLS);
-                Classifier::Mean1x1 {
-                    weight: vb.get_with_hints((k, ch, 1), names::WEIGHT, init)?,
-                    bias: vb.get_with_hints(k, names::BIAS, init)?,
-                }
+            kind => {
+                let decoder = match kind {
+                    DecoderKind::Pgcn => {
+                        Dec::Jpu(Jpu::new(w, cfg.jpu_width, vb.pp(names::DECODER))?)
+                    }
+                    _ => Dec::Teu(Teu::new(w, cfg.teu_width, vb.pp(names::DECODER))?),
+                };
+                let cd = cfg.feat_dim();
+                let tpp = Tpp::new(cd, v, vb.pp(names::TPP))?;
+                let ch = tpp.c_out();
+                let cls = match cfg.classifier_kind() {
+                    ClassifierKind::Joint => {
+                        Classifier::Joint(nn::NodeConv::new(ch, k, v, true, vb.pp(names::CLS))?)
+                    }
+                    ClassifierKind::Mean1x1 => {
+                        let b = 1.0 / (ch as f64).sqrt();
+                        let init = candle_nn::Init::Uniform { lo: -b, up: b };
+                        let vb = vb.pp(names::CLS);
+                        Classifier::Mean1x1 {
+                            weight: vb.get_with_hints((k, ch, 1), names::WEIGHT, init)?,
+                            bias: vb.get_with_hints(k, names::BIAS, init)?,
+                        }
+                    }
+                };
+                (decoder, Some(tpp), Some(cls))
             }
         };
         Ok(Self {
@@ -311,12 +358,27 @@ impl Epgcn {
             x.clone()
         };
         let taps = self.encoder.forward_t(&xp, mode)?;
+        let crop = |x: Tensor| if tp != t { x.narrow(2, 0, t) } else { Ok(x) };
         let dec = match &self.decoder {
             Dec::Jpu(j) => j.forward_t(&taps, mode)?,
             Dec::Teu(d) => d.forward_t(&taps, mode)?,
+            Dec::Tf(head) => {
+                let o = head.forward_t(&taps.g10, tp, mode)?;
+                let feat = crop(o.feat)?;
+                return Ok(Output {
+                    logits: crop(o.logits)?,
+                    feat_head: feat.clone(),
+                    feat,
+                    dec: crop(o.dec)?,
+                    taps,
+                });
+            }
         };
-        let h = self.tpp.forward_t(&dec, mode)?;
-        let logits = match &self.cls {
+        let (Some(tpp), Some(cls)) = (&self.tpp, &self.cls) else {
+            candle_core::bail!("model without its pyramid pooling head")
+        };
+        let h = tpp.forward_t(&dec, mode)?;
+        let logits = match cls {
             Classifier::Joint(conv) => conv.forward(&h)?,
             Classifier::Mean1x1 { weight, bias } => {
                 let k = self.cfg.num_classes();
@@ -327,7 +389,6 @@ impl Epgcn {
         };
         let feat = nn::node_mean(&dec)?;
         let feat_head = nn::node_mean(&h)?;
-        let crop = |x: Tensor| if tp != t { x.narrow(2, 0, t) } else { Ok(x) };
         Ok(Output {
             logits: crop(logits)?,
             feat: crop(feat)?,
@@ -461,7 +522,7 @@ impl Model {
             varmap,
             device: device.clone(),
         };
-        if cfg.encoder == EncoderKind::Ctrgcn {
+        if matches!(cfg.encoder, EncoderKind::Ctrgcn | EncoderKind::Tfgcn) {
             let layout = Layout::by_name(&cfg.layout)?;
             let v = layout.num_nodes();
             let a = Tensor::from_vec(layout.partition(), (3, v, v), device)?;
@@ -557,6 +618,9 @@ mod tests {
         // CTR-GCN's encoder is counted from its reference (three CTRGC per block, the
         // four-branch temporal conv); 1.2 % above the printed 3.36 M.
         assert_eq!(count(EncoderKind::Ctrgcn), 3_398_732);
+        // UQ-TFGCN, counted from the authors' spectral-normalised TFGCN: the paper's 20.13 M.
+        let tf = Model::init(&Config::uq_tfgcn("bimacs", names(&l)), &dev).unwrap();
+        assert_eq!(tf.num_params(), 20_129_698);
         // Within 2 % of the printed figures.
         for (e, paper) in [
             (EncoderKind::Stgcn, 5.05e6),
@@ -586,11 +650,17 @@ mod tests {
             (EncoderKind::Ctrgcn, DecoderKind::Pgcn),
             (EncoderKind::Pgcn, DecoderKind::Pgcn),
             (EncoderKind::Pgcn, DecoderKind::Teu),
+            (EncoderKind::Tfgcn, DecoderKind::Tfgcn),
         ];
         for (enc, dec) in systems {
             let mut cfg = Config::with_tpp(enc, "bimacs", names(&l));
             cfg.decoder = dec;
-            cfg.encoder_widths = [4, 4, 8];
+            // TFGCN's eight temporal branches need widths of 8.
+            cfg.encoder_widths = if enc == EncoderKind::Tfgcn {
+                [8, 8, 8]
+            } else {
+                [4, 4, 8]
+            };
             cfg.jpu_width = 4;
             cfg.teu_width = 4;
             let vm = VarMap::new();
@@ -627,15 +697,34 @@ mod tests {
                 let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
                 Tensor::from_vec(v, shape, &dev).unwrap()
             };
-            let x = rand_t(&[2, 3, 8, 26], &mut rng);
-            let r1 = rand_t(&[2, cfg.num_classes(), 8], &mut rng);
-            let r2 = rand_t(&[2, cfg.feat_dim(), 8], &mut rng);
+            // TFGCN's pyramid pooling normalises one value per sequence for its one-bin
+            // branch: over two sequences the BN output is ±1 whatever the input, a step the
+            // finite differences cannot cross. Six sequences keep it smooth.
+            let nb = if enc == EncoderKind::Tfgcn { 6 } else { 2 };
+            let x = rand_t(&[nb, 3, 8, 26], &mut rng);
+            let r1 = rand_t(&[nb, cfg.num_classes(), 8], &mut rng);
+            let r2 = rand_t(&[nb, cfg.feat_dim(), 8], &mut rng);
             let loss = |net: &Epgcn| -> Tensor {
                 let o = net.forward_t(&x, Mode::Train).unwrap();
                 ((&o.logits * &r1).unwrap().sum_all().unwrap()
                     + (&o.feat * &r2).unwrap().sum_all().unwrap())
                 .unwrap()
             };
+            // Spectrally normalised weights are scaled below their bound: above it, each
+            // training pass moves the power-iteration vectors, and the finite differences
+            // would see that drift. The gradient through σ is checked on its own
+            // (`tfgcn::tests::spectral_norm_gradient_matches_finite_differences`).
+            for (k, v) in &vars {
+                let Some(stem) = k.strip_suffix(".weight") else {
+                    continue;
+                };
+                if vars
+                    .iter()
+                    .any(|(n, _)| n == &format!("{stem}.{}", tfgcn::SN_U))
+                {
+                    v.set(&(v.as_tensor() * 0.5).unwrap()).unwrap();
+                }
+            }
             let grads = loss(&net).backward().unwrap();
             let mut checked = 0;
             // Every tensor of the first block (no residual) and of block 4 (stride 2, a
@@ -661,7 +750,13 @@ mod tests {
                 let base: Vec<f64> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
                 {
                     let i = rng.random_range(0..base.len());
-                    let eps = 1e-6;
+                    // TFGCN has some 10⁵ ReLUs and max pools at this width: a step of 1e-6
+                    // carries a few of them across their kink, a step of 1e-7 rarely one.
+                    let eps = if enc == EncoderKind::Tfgcn {
+                        1e-7
+                    } else {
+                        1e-6
+                    };
                     let at = |d: f64| -> f64 {
                         let mut p = base.clone();
                         p[i] += d;
@@ -673,8 +768,15 @@ mod tests {
                     v.set(&Tensor::from_vec(base.clone(), v.dims(), &dev).unwrap())
                         .unwrap();
                     let err = (fd - g[i]).abs() / g[i].abs().max(1.0);
+                    // TFGCN's loss is some 10⁴ at these random weights: rounding and the odd kink
+                    // leave ~1e-5 of noise; a wrong gradient misses by far more.
+                    let tol = if enc == EncoderKind::Tfgcn {
+                        1e-4
+                    } else {
+                        1e-5
+                    };
                     assert!(
-                        err < 1e-5,
+                        err < tol,
                         "{enc:?}/{dec:?}: d loss / d {k}[{i}]: autograd {} vs finite difference {fd}",
                         g[i]
                     );

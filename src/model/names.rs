@@ -191,8 +191,12 @@ pub fn cls() -> Path {
 
 /// True for a BatchNorm statistic (a buffer, not a trained parameter).
 pub fn is_statistic(name: &str) -> bool {
-    name.rsplit_once('.')
-        .is_some_and(|(_, leaf)| leaf == RUNNING_MEAN || leaf == RUNNING_VAR)
+    name.rsplit_once('.').is_some_and(|(_, leaf)| {
+        leaf == RUNNING_MEAN
+            || leaf == RUNNING_VAR
+            || leaf == super::tfgcn::SN_U
+            || leaf == super::tfgcn::SN_V
+    })
 }
 
 #[cfg(test)]

@@ -260,7 +260,25 @@ impl TimeConv {
         if dilation == 0 || k.is_multiple_of(2) {
             candle_core::bail!("dilated conv needs an odd kernel and dilation ≥ 1")
         }
-        let mut c = Self::new(c_in, c_out, k, stride, true, init, vb)?;
+        Self::dilated_with_bias(c_in, c_out, k, stride, dilation, true, init, vb)
+    }
+
+    /// [`TimeConv::dilated`] with or without a bias.
+    #[allow(clippy::too_many_arguments)]
+    pub fn dilated_with_bias(
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        dilation: usize,
+        bias: bool,
+        init: ConvInit,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if dilation == 0 || k.is_multiple_of(2) {
+            candle_core::bail!("dilated conv needs an odd kernel and dilation ≥ 1")
+        }
+        let mut c = Self::new(c_in, c_out, k, stride, bias, init, vb)?;
         c.dilation = dilation;
         Ok(c)
     }
@@ -283,6 +301,19 @@ impl TimeConv {
     /// Output channels.
     pub fn c_out(&self) -> usize {
         self.c_out
+    }
+
+    /// The weight, `[Cout, Cin/groups, k, 1]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The same conv with another weight of the same shape (a spectral-normalised one).
+    pub fn with_weight(&self, weight: Tensor) -> Self {
+        Self {
+            weight,
+            ..self.clone()
+        }
     }
 
     /// Kernel length in time.

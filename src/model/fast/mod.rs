@@ -179,7 +179,10 @@ impl FastEpgcn {
     /// Whether the fast path implements this architecture: PGCN's, 2s-AGCN's and ST-GCN's
     /// encoders under either decoder. CTR-GCN runs on candle.
     pub fn covers(cfg: &Config) -> bool {
-        cfg.encoder != super::EncoderKind::Ctrgcn
+        !matches!(
+            cfg.encoder,
+            super::EncoderKind::Ctrgcn | super::EncoderKind::Tfgcn
+        )
     }
 
     /// Builds the fast path from a model's current parameters.
@@ -242,6 +245,11 @@ impl FastEpgcn {
         let dec = match cfg.decoder {
             DecoderKind::Teu => FastDec::Teu(FastTeu::load(p, &dec_at, w, cfg.teu_width)?),
             DecoderKind::Pgcn => FastDec::Jpu(FastJpu::load(p, &dec_at, w, cfg.jpu_width)?),
+            DecoderKind::Tfgcn => {
+                return Err(crate::Error::Config(
+                    "the fast engine does not cover UQ-TFGCN (it runs on candle)".into(),
+                ))
+            }
         };
         let tpp = FastTpp::load(p, &names::tpp(), cfg.feat_dim(), v)?;
         let cls = FastCls::load(
