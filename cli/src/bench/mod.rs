@@ -91,6 +91,11 @@ pub fn forward_flops(cfg: &Config, n: usize, t: usize) -> owas::Result<Vec<Stage
                 + 2.0 * c * c * tf * vf
                 + 2.0 * 2.0 * vf * tf * tq * c
         }
+        DecoderKind::Tfgcn => {
+            return Err(owas::Error::Config(
+                "the FLOP count covers EPGCN and PGCN, not UQ-TFGCN".into(),
+            ))
+        }
         DecoderKind::Pgcn => {
             let jw = f(cfg.jpu_width);
             let proj: f64 = (0..3).map(|i| 2.0 * jw * w[i] * 3.0 * tt[i] * vf).sum();
@@ -207,6 +212,7 @@ pub fn bench_model(decoder: DecoderKind, nodes: usize) -> owas::Result<Model> {
     let cfg = match decoder {
         DecoderKind::Teu => Config::epgcn(&layout.name, layout.class_names.clone()),
         DecoderKind::Pgcn => Config::pgcn(&layout.name, layout.class_names.clone()),
+        DecoderKind::Tfgcn => Config::uq_tfgcn(&layout.name, layout.class_names.clone()),
     };
     let m = Model::init(&cfg, &Device::Cpu)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
@@ -298,7 +304,9 @@ impl ForwardCase {
                 net.encoder.forward_t(&self.x, Mode::Eval)?;
                 enc_t.push(t0.elapsed().as_secs_f64() * 1e3);
                 let t0 = Instant::now();
-                net.tpp.forward_t(&out.dec, Mode::Eval)?;
+                if let Some(tpp) = &net.tpp {
+                    tpp.forward_t(&out.dec, Mode::Eval)?;
+                }
                 tpp_t.push(t0.elapsed().as_secs_f64() * 1e3);
             }
             let candle = Stats::of(&candle);

@@ -467,6 +467,7 @@ fn dec_name(d: DecoderKind) -> &'static str {
     match d {
         DecoderKind::Teu => "EPGCN (teu)",
         DecoderKind::Pgcn => "PGCN (pgcn)",
+        DecoderKind::Tfgcn => "UQ-TFGCN (tfgcn)",
     }
 }
 
@@ -474,6 +475,7 @@ fn dec_key(d: DecoderKind) -> &'static str {
     match d {
         DecoderKind::Teu => "teu",
         DecoderKind::Pgcn => "pgcn",
+        DecoderKind::Tfgcn => "tfgcn",
     }
 }
 

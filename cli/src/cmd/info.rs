@@ -34,20 +34,33 @@ fn summary(cfg: &Config) -> anyhow::Result<()> {
             "candle; the fast engine does not implement this encoder"
         }
     );
-    println!(
-        "decoder:       {:?} (classifier {:?})",
-        cfg.decoder,
-        cfg.classifier_kind()
-    );
-    println!(
-        "widths:        encoder {:?}, jpu {}, teu {}",
-        cfg.encoder_widths, cfg.jpu_width, cfg.teu_width
-    );
-    println!(
-        "features:      feat {} channels, feat_head {}",
-        cfg.feat_dim(),
-        cfg.feat_dim() / 4
-    );
+    if cfg.decoder == owas::model::DecoderKind::Tfgcn {
+        let d = owas::model::tfgcn::decoder_widths(cfg.encoder_widths);
+        println!(
+            "decoder:       Tfgcn (UQ-TFGCN's head: bottlenecks {d:?}, pyramid pooling, separable-conv classifier; spectral norm coefficient {})",
+            owas::model::tfgcn::SN_COEFF
+        );
+        println!("widths:        encoder {:?}", cfg.encoder_widths);
+        println!(
+            "features:      feat {} channels (the classifier feature), feat_head the same",
+            cfg.feat_dim()
+        );
+    } else {
+        println!(
+            "decoder:       {:?} (classifier {:?})",
+            cfg.decoder,
+            cfg.classifier_kind()
+        );
+        println!(
+            "widths:        encoder {:?}, jpu {}, teu {}",
+            cfg.encoder_widths, cfg.jpu_width, cfg.teu_width
+        );
+        println!(
+            "features:      feat {} channels, feat_head {}",
+            cfg.feat_dim(),
+            cfg.feat_dim() / 4
+        );
+    }
     println!(
         "classes ({}):  {}",
         cfg.num_classes(),
