@@ -46,7 +46,8 @@ fn train_writes_the_model_log_and_curves() {
 
 /// The paper's comparison systems (config/compare/) go through the same trainer, calibration,
 /// model file, `owas info` and replay as EPGCN, on candle where the fast engine does not
-/// implement their encoder (CTR-GCN).
+/// implement their encoder (CTR-GCN, UQ-TFGCN). UQ-TFGCN's eight temporal branches need
+/// widths of 8; UQ-TFGCN+ also trains with Mixup and L_TC on its own head's feature.
 #[test]
 fn comparison_systems_train_calibrate_and_replay() {
     let dir = tempdir("cli-compare");
@@ -56,10 +57,12 @@ fn comparison_systems_train_calibrate_and_replay() {
         synth::generate(&common::cooking_and_pouring(3)).unwrap(),
     );
     let set = |key: &str, path: &std::path::Path| format!("{key}={}", path.display());
-    for (system, encoder, engine) in [
-        ("stgcn_tpp", "stgcn", "fast"),
-        ("agcn_tpp", "agcn", "fast"),
-        ("ctrgcn_tpp", "ctrgcn", "candle"),
+    for (system, encoder, engine, widths) in [
+        ("stgcn_tpp", "stgcn", "fast", "[4,4,8]"),
+        ("agcn_tpp", "agcn", "fast", "[4,4,8]"),
+        ("ctrgcn_tpp", "ctrgcn", "candle", "[4,4,8]"),
+        ("uqtfgcn", "tfgcn", "candle", "[8,8,8]"),
+        ("uqtfgcn_plus", "tfgcn", "candle", "[8,8,8]"),
     ] {
         let run = dir.join(system);
         let o = owas()
@@ -74,7 +77,7 @@ fn comparison_systems_train_calibrate_and_replay() {
             .args(["--set", "data.window=32", "--set", "data.stride=32"])
             .args([
                 "--set",
-                "model.encoder_widths=[4,4,8]",
+                &format!("model.encoder_widths={widths}"),
                 "--set",
                 "model.jpu_width=4",
             ])
