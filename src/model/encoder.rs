@@ -506,22 +506,34 @@ impl CtrGraphConv {
     }
 
     fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let mut y: Option<Tensor> = None;
-        for (i, c) in self.convs.iter().enumerate() {
-            let z = c.forward(x, &self.pa.get(i)?, &self.alpha)?;
-            y = Some(match y {
-                None => z,
-                Some(y) => (y + z)?,
-            });
-        }
-        let Some(y) = y else {
-            candle_core::bail!("CTR-GCN graph conv without subsets")
-        };
+        let y = ctrgc_sum(&self.convs, x, &self.pa, |_| Ok(self.alpha.clone()))?;
         let res = match &self.down {
             Some((conv, bn)) => bn.forward_t(&conv.forward(x)?, mode)?,
             None => x.clone(),
         };
         self.bn.forward_act(&y, Some(&res), true, mode)
+    }
+}
+
+/// The sum over subsets of one [`Ctrgc`] each, on the learned topology `pa[k]`, with the refinement weight
+/// `alpha(k)` (shared in CTR-GCN, one per subset in TFGCN).
+pub(super) fn ctrgc_sum(
+    convs: &[Ctrgc],
+    x: &Tensor,
+    pa: &Tensor,
+    alpha: impl Fn(usize) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let mut y: Option<Tensor> = None;
+    for (i, c) in convs.iter().enumerate() {
+        let z = c.forward(x, &pa.get(i)?, &alpha(i)?)?;
+        y = Some(match y {
+            None => z,
+            Some(y) => (y + z)?,
+        });
+    }
+    match y {
+        Some(y) => Ok(y),
+        None => candle_core::bail!("graph conv without subsets"),
     }
 }
 

@@ -257,9 +257,6 @@ impl TimeConv {
         init: ConvInit,
         vb: VarBuilder,
     ) -> Result<Self> {
-        if dilation == 0 || k.is_multiple_of(2) {
-            candle_core::bail!("dilated conv needs an odd kernel and dilation ≥ 1")
-        }
         Self::dilated_with_bias(c_in, c_out, k, stride, dilation, true, init, vb)
     }
 

@@ -24,7 +24,7 @@
 use candle_core::{Module, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder};
 
-use super::encoder::{max_pool3, Ctrgc};
+use super::encoder::{ctrgc_sum, max_pool3, Ctrgc};
 use super::names;
 use super::nn::{BatchNorm, ConvInit, Mode, TimeConv};
 
@@ -266,17 +266,7 @@ impl TfGraphConv {
     }
 
     fn forward_t(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let mut y: Option<Tensor> = None;
-        for (i, c) in self.convs.iter().enumerate() {
-            let z = c.forward(x, &self.pa.get(i)?, &self.alpha.narrow(0, i, 1)?)?;
-            y = Some(match y {
-                None => z,
-                Some(y) => (y + z)?,
-            });
-        }
-        let Some(y) = y else {
-            candle_core::bail!("TFGCN graph conv without subsets")
-        };
+        let y = ctrgc_sum(&self.convs, x, &self.pa, |i| self.alpha.narrow(0, i, 1))?;
         let res = match &self.down {
             Some(u) => u.forward_t(x, mode)?,
             None => x.clone(),
