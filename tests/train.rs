@@ -219,3 +219,76 @@ fn damaged_bags_are_salvaged_for_training() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_run_can_start_from_a_model_file() {
+    let dir = tempdir("train-init");
+    make_data(&dir.join("data"));
+    let base = config(&dir.join("data"), &dir.join("base"), 2);
+    let first = train::run(&base, &Device::Cpu, &RunOptions::default()).unwrap();
+
+    let mut cfg = config(&dir.join("data"), &dir.join("tuned"), 1);
+    cfg.init = Some(first.best.clone());
+    // The trainer starts from the file's weights, and the clustering loss's class means
+    // from its feature statistics.
+    let file = checkpoint::load(&first.best, &Device::Cpu).unwrap();
+    let trainer = train::Trainer::from_model_file(&cfg, &first.best, &Device::Cpu).unwrap();
+    for ((na, ta), (nb, tb)) in file
+        .model
+        .named_vars()
+        .iter()
+        .zip(&trainer.model().named_vars())
+    {
+        assert_eq!(na, nb);
+        assert_eq!(
+            common::max_abs_diff(ta.as_tensor(), tb.as_tensor()),
+            0.0,
+            "{na}"
+        );
+    }
+    let mu = trainer
+        .state()
+        .into_iter()
+        .find(|(n, _)| n == "train.tc_mu")
+        .unwrap()
+        .1;
+    // Classes without training frames keep their anchors (anchor · e_i).
+    let stats = file.stats.expect("feature statistics");
+    let info = file.meta.feature_stats.expect("feature statistics info");
+    let mu = mu.to_vec2::<f32>().unwrap();
+    let d = stats.dim();
+    let mut j = 0;
+    for (c, &n) in info.frames_per_class.iter().enumerate() {
+        if n > 0 {
+            assert_eq!(mu[c], &stats.means()[j * d..(j + 1) * d], "class {c}");
+            j += 1;
+        } else {
+            let a = cfg.loss.tc.anchor as f32;
+            let anchor: Vec<f32> = (0..d).map(|i| if i == c { a } else { 0.0 }).collect();
+            assert_eq!(mu[c], anchor, "class {c}");
+        }
+    }
+    assert_eq!(j, stats.num_classes());
+    // So its first epoch continues where the first run stopped, instead of from scratch.
+    let tuned = train::run(&cfg, &Device::Cpu, &RunOptions::default()).unwrap();
+    assert!(
+        tuned.history[0].train_ce < first.history[0].train_ce,
+        "fine-tuning started from scratch: {:?} against {:?}",
+        tuned.history[0],
+        first.history[0]
+    );
+
+    // A file of another architecture or other held-out classes is refused, by name.
+    let mut other = cfg.clone();
+    other.model.teu_width = 16;
+    let e = train::run(&other, &Device::Cpu, &RunOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("init:") && e.contains("best.safetensors"), "{e}");
+    let mut other = cfg.clone();
+    other.data.novel_classes = Some(vec!["screw".into(), "drink".into(), "stir".into()]);
+    let e = train::run(&other, &Device::Cpu, &RunOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("init:") && e.contains("holds out"), "{e}");
+}

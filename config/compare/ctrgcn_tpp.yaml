@@ -14,6 +14,10 @@ layout: bimacs
 seed: 1
 # Output folder: best.safetensors, last.safetensors (for --resume), metrics.jsonl, curves.png.
 output: runs/compare/ctrgcn_tpp
+# Start from a model file's weights instead of a fresh initialisation (to fine-tune, or to
+# train a finished model on); it must have this config's architecture and held-out
+# classes, and the optimiser starts fresh. Omitted = fresh weights (`owas train --init`).
+# init: models/some_model.safetensors
 
 data:
   # Bags or folders of bags (searched recursively for *.mcap).

@@ -197,6 +197,11 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Output folder: checkpoints and the metrics log (and `owas train` draws curves.png there).
     pub output: PathBuf,
+    /// A model file whose weights the run starts from instead of a fresh initialisation (to
+    /// fine-tune, or to train a finished model on); it must have this config's architecture,
+    /// layout and held-out classes. The optimiser starts fresh. `--resume` takes precedence.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
     pub data: DataConfig,
     pub model: ArchConfig,
     pub loss: LossConfig,

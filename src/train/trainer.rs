@@ -65,6 +65,82 @@ impl Trainer {
         Self::new(model, SgdConfig::from(&cfg.optim), cfg.loss.clone())
     }
 
+    /// The model of the file at `path`, trained as `cfg` says (`init` in the training config).
+    /// The file must describe `cfg`'s architecture and held-out classes. The clustering
+    /// loss's class means start from the file's feature class means when the loss acts on
+    /// that feature and the file has them (a calibrated model): starting at the anchors would
+    /// pull a trained feature space towards them for the first epochs.
+    pub fn from_model_file(cfg: &TrainConfig, path: &Path, device: &Device) -> Result<Self> {
+        let loaded = checkpoint::load(path, device)?;
+        let novel = cfg.novel_classes()?;
+        if loaded.meta.novel_classes != novel {
+            return Err(Error::Config(format!(
+                "init: {} holds out {:?}, this config holds out {:?}",
+                path.display(),
+                loaded.meta.novel_classes,
+                novel
+            )));
+        }
+        let want = cfg.model_config()?;
+        if loaded.meta.model != want {
+            // Name the fields that differ, so the user sees which setting to change.
+            let (have, need) = (
+                serde_json::to_value(&loaded.meta.model).unwrap_or_default(),
+                serde_json::to_value(&want).unwrap_or_default(),
+            );
+            let diff: Vec<String> = need
+                .as_object()
+                .into_iter()
+                .flatten()
+                .filter(|(k, v)| have.get(k.as_str()) != Some(v))
+                .map(|(k, v)| {
+                    let h = have.get(k.as_str()).cloned().unwrap_or_default();
+                    format!("model.{k}: file {h}, config {v}")
+                })
+                .collect();
+            return Err(Error::Config(format!(
+                "init: {} has another architecture than this config ({})",
+                path.display(),
+                diff.join("; ")
+            )));
+        }
+        let mut trainer = Self::new(loaded.model, SgdConfig::from(&cfg.optim), cfg.loss.clone())?;
+        let dim = cfg.loss.tc_on.feat_dim(&want);
+        // The file's means cover the classes that had training frames, in class order; the
+        // others keep their anchors.
+        let present: Vec<usize> = loaded
+            .meta
+            .feature_stats
+            .as_ref()
+            .map(|i| {
+                (0..i.frames_per_class.len())
+                    .filter(|&c| i.frames_per_class[c] > 0)
+                    .collect()
+            })
+            .unwrap_or_default();
+        match &loaded.stats {
+            Some(st)
+                if cfg.loss.tc_on == TcOn::Decoder
+                    && st.dim() == dim
+                    && st.num_classes() == present.len() =>
+            {
+                let mut mu = trainer.tc.means().flatten_all()?.to_vec1::<f32>()?;
+                for (j, &c) in present.iter().enumerate() {
+                    mu[c * dim..(c + 1) * dim].copy_from_slice(&st.means()[j * dim..(j + 1) * dim]);
+                }
+                let k = mu.len() / dim;
+                trainer
+                    .tc
+                    .set_means(Tensor::from_vec(mu, (k, dim), device)?)?;
+                tracing::info!(path = %path.display(), classes = present.len(), "starting from a model file; class means from its feature statistics");
+            }
+            _ => {
+                tracing::info!(path = %path.display(), "starting from a model file; class means at their anchors")
+            }
+        }
+        Ok(trainer)
+    }
+
     /// The model being trained.
     pub fn model(&self) -> &Model {
         &self.model
@@ -568,7 +644,11 @@ fn start(
 ) -> Result<(Trainer, TrainState)> {
     if !(resume && files.last.exists()) {
         let _ = std::fs::remove_file(&files.log);
-        return Ok((Trainer::fresh(cfg, device)?, TrainState::default()));
+        let trainer = match &cfg.init {
+            Some(path) => Trainer::from_model_file(cfg, path, device)?,
+            None => Trainer::fresh(cfg, device)?,
+        };
+        return Ok((trainer, TrainState::default()));
     }
     let loaded = checkpoint::load(&files.last, device)?;
     if loaded.meta.model != cfg.model_config()? {

@@ -237,6 +237,7 @@ pub fn tiny_train_config(train: Vec<PathBuf>, val: Vec<PathBuf>, out: &Path) -> 
         layout: "bimacs".into(),
         seed: 11,
         output: out.to_path_buf(),
+        init: None,
         data: DataConfig {
             train,
             val,

@@ -31,6 +31,10 @@ pub struct Args {
     /// Seed (shorthand for `--set seed=N`).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Start from this model file's weights (shorthand for `--set init=MODEL`): fine-tune a
+    /// model, or train a finished one on, with a fresh optimiser.
+    #[arg(long, value_name = "MODEL")]
+    pub init: Option<PathBuf>,
     #[command(flatten)]
     pub sets: SetArgs,
     /// Stop after this many epochs in total (resume later with --resume).
@@ -50,7 +54,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let flags = Shorthands::default()
         .flag("output", args.output.as_ref())?
         .flag("optim.epochs", args.epochs)?
-        .flag("seed", args.seed)?;
+        .flag("seed", args.seed)?
+        .flag("init", args.init.as_ref())?;
     let cfg: TrainConfig = args.sets.load(Some(&args.config), flags)?;
     let device = device_by_name(&args.device)?;
     let curves = cfg.output.join("curves.png");
