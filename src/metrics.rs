@@ -602,8 +602,15 @@ pub struct Report {
     pub auroc_rounded_to_bits: Option<u32>,
     /// Number of clusters used for ACC_OOD.
     pub clusters: usize,
+    /// The feature space the ACC_OOD variants' K-means ran in.
+    #[serde(default)]
+    pub kmeans_space: KmeansSpace,
     /// Oracle ACC_OOD: K-means on the frames whose truth is novel.
     pub acc_ood: Option<f64>,
+    /// The oracle ACC_OOD with K-means on the raw features, when `acc_ood` ran in the
+    /// whitened space (the paper clusters the features as they are).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub acc_ood_raw: Option<f64>,
     /// Oracle cluster → novel layout class mapping.
     pub acc_ood_mapping: Vec<(usize, usize)>,
     /// End-to-end ACC_OOD: K-means on the flagged frames; missed novel frames are errors.
@@ -625,6 +632,19 @@ pub struct Report {
     /// What the online pseudo-classes made of M (when the records carry pseudo-classes).
     #[serde(default)]
     pub m_online: Option<OnlineM>,
+}
+
+/// Where the ACC_OOD variants cluster the novel frames' features.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KmeansSpace {
+    /// The features as the model gives them (no feature statistics to whiten with, and
+    /// reports from before the choice).
+    #[default]
+    Raw,
+    /// Whitened by the model's feature statistics (the known classes' shared covariance):
+    /// the space the online clusterer and the estimate of M measure distances in.
+    Whitened,
 }
 
 /// The online clusterer's M over the evaluated stream (sequences in order, as replayed).
@@ -1017,7 +1037,7 @@ impl Evaluator {
         // The features the ACC_OOD variants cluster, gathered once: the frames whose truth is
         // novel (oracle) and the flagged ones (end-to-end).
         let fflagged: Vec<&FrameRecord> = flabelled().filter(|f| f.novel).collect();
-        let (oracle_feats, flagged_feats) = if fnovel_frames > 0 && !fseqs.is_empty() {
+        let (oracle_raw, flagged_raw) = if fnovel_frames > 0 && !fseqs.is_empty() {
             (
                 gather_features(flabelled().filter(|f| classes.is_novel(f.truth)))?,
                 gather_features(fflagged.iter().copied())?,
@@ -1025,14 +1045,42 @@ impl Evaluator {
         } else {
             (None, None)
         };
+        // K-means measures plain Euclidean distance, so a channel with a large spread among
+        // known frames would outweigh the others for its scale alone. With the model's
+        // statistics it therefore runs in their whitened space, where the online clusterer
+        // and the estimate of M measure distances too; the raw-space oracle figure is kept.
+        let space_stats = cfg.stats.as_deref().filter(|st| {
+            oracle_raw
+                .as_ref()
+                .or(flagged_raw.as_ref())
+                .is_some_and(|(_, d)| *d == st.dim())
+        });
+        let kmeans_space = if space_stats.is_some() {
+            KmeansSpace::Whitened
+        } else {
+            KmeansSpace::Raw
+        };
+        let to_space = |x: &Option<(Vec<f32>, usize)>| -> Option<(Vec<f32>, usize)> {
+            let (data, d) = x.as_ref()?;
+            Some(match space_stats {
+                Some(st) => (data.chunks(*d).flat_map(|r| st.whiten(r)).collect(), *d),
+                None => (data.clone(), *d),
+            })
+        };
+        let (oracle_feats, flagged_feats) = (to_space(&oracle_raw), to_space(&flagged_raw));
 
         let mut acc_ood = None;
+        let mut acc_ood_raw = None;
         let mut acc_ood_mapping = Vec::new();
         if fnovel_frames >= m {
             if let Some((data, dim)) = &oracle_feats {
                 let (a, map) = kmeans_accuracy(data, *dim, &novel_truth, m, cfg.seed, cfg.n_init)?;
                 acc_ood = Some(a);
                 acc_ood_mapping = map;
+            }
+            if let (KmeansSpace::Whitened, Some((data, dim))) = (kmeans_space, &oracle_raw) {
+                acc_ood_raw =
+                    Some(kmeans_accuracy(data, *dim, &novel_truth, m, cfg.seed, cfg.n_init)?.0);
             }
         } else if fnovel_frames > 0 {
             tracing::warn!(
@@ -1149,7 +1197,9 @@ impl Evaluator {
             auroc: auroc_v,
             auroc_rounded_to_bits: auroc_v.and(self.scores.rounded_to_bits()),
             clusters: m,
+            kmeans_space,
             acc_ood,
+            acc_ood_raw,
             acc_ood_mapping,
             acc_ood_e2e,
             acc_ood_online,

@@ -751,7 +751,7 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
             }
             let _ = writeln!(s, "## All metrics ({} protocol)\n", report.protocol.name());
             let _ = writeln!(s, "| metric | value |\n| --- | --- |");
-            let rows: Vec<(&str, String)> = vec![
+            let mut rows: Vec<(&str, String)> = vec![
                 ("ACC_close (known frames, arg-max)", fmt_opt(r.acc_close)),
                 ("ACC_open", fmt_opt(r.acc_open)),
                 ("F1@10", fmt_opt(Some(r.f1_10))),
@@ -767,6 +767,15 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
                 ("h-score (oracle)", fmt_opt(r.h_score)),
                 ("h-score (end-to-end)", fmt_opt(r.h_score_e2e)),
                 ("K-means clusters M", r.clusters.to_string()),
+                (
+                    "K-means feature space",
+                    match r.kmeans_space {
+                        metrics::KmeansSpace::Whitened => {
+                            "whitened (the model's feature statistics)".to_string()
+                        }
+                        metrics::KmeansSpace::Raw => "raw features".to_string(),
+                    },
+                ),
                 ("labelled frames", r.frames.to_string()),
                 (
                     "known / novel / other frames",
@@ -777,6 +786,15 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
                 ),
                 ("flagged frames", r.flagged_frames.to_string()),
             ];
+            if r.acc_ood_raw.is_some() {
+                rows.insert(
+                    10,
+                    (
+                        "ACC_OOD oracle, K-means on raw features",
+                        fmt_opt(r.acc_ood_raw),
+                    ),
+                );
+            }
             for (k, v) in rows {
                 let _ = writeln!(s, "| {k} | {v} |");
             }

@@ -627,3 +627,64 @@ fn evaluate_agrees_with_the_reference_composition() {
         }
     }
 }
+
+/// Known classes that differ in channel 1 and spread widely along channel 0; the two novel
+/// classes likewise. K-means on the raw features splits along the wide channel; in the space
+/// whitened by the known classes' covariance it finds the classes.
+#[test]
+fn acc_ood_clusters_in_the_whitened_space_of_the_model_statistics() {
+    use owas::novelty::{calibrate, CalibrationOptions, Frames};
+    use rand_distr::{Distribution, Normal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let wide = Normal::new(0.0f32, 100.0).unwrap();
+    let narrow = Normal::new(0.0f32, 1.0).unwrap();
+    let mut draw = |y: f32| [wide.sample(&mut rng), y + narrow.sample(&mut rng)];
+    let mut known = |n: usize| {
+        let mut f = Frames::default();
+        for i in 0..n {
+            let c = i % 2;
+            f.feats.extend(draw(10.0 * c as f32));
+            f.logits
+                .extend(if c == 0 { [3.0, -3.0] } else { [-3.0, 3.0] });
+            f.labels.push(c);
+        }
+        f
+    };
+    let (train, val) = (known(400), known(200));
+    let cal = calibrate(&train, &val, 2, 2, &CalibrationOptions::default()).unwrap();
+    let classes = two_known_two_novel();
+    let mut frames = Vec::new();
+    for i in 0..200 {
+        let (truth, y) = if i % 2 == 0 { (1, -20.0) } else { (3, 30.0) };
+        frames.push(rec(truth, 0, 0.9, true, draw(y).to_vec(), None));
+    }
+    for i in 0..20 {
+        let y = 10.0 * (i % 2) as f32;
+        frames.push(rec(
+            2 * (i % 2),
+            (i % 2) as usize,
+            0.1,
+            false,
+            draw(y).to_vec(),
+            None,
+        ));
+    }
+    let seqs = vec![SequenceRecords {
+        name: "s".into(),
+        frames,
+    }];
+    let with = EvalConfig {
+        stats: Some(std::sync::Arc::new(cal.stats)),
+        ..EvalConfig::default()
+    };
+    let r = evaluate(&seqs, &classes, &with).unwrap();
+    assert_eq!(r.kmeans_space, owas::metrics::KmeansSpace::Whitened);
+    let (w, raw) = (r.acc_ood.unwrap(), r.acc_ood_raw.unwrap());
+    assert!(w > 99.0, "whitened ACC_OOD {w}");
+    assert!(raw < 80.0, "raw ACC_OOD {raw}");
+    assert!(r.acc_ood_e2e.unwrap() > 99.0);
+    // Without statistics the features are clustered as they are.
+    let r = evaluate(&seqs, &classes, &EvalConfig::default()).unwrap();
+    assert_eq!(r.kmeans_space, owas::metrics::KmeansSpace::Raw);
+    assert_eq!((r.acc_ood, r.acc_ood_raw), (Some(raw), None));
+}
