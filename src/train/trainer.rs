@@ -106,12 +106,14 @@ impl Trainer {
         }
         let mut trainer = Self::new(loaded.model, SgdConfig::from(&cfg.optim), cfg.loss.clone())?;
         let dim = cfg.loss.tc_on.feat_dim(&want);
+        let k = want.num_classes();
         // The file's means cover the classes that had training frames, in class order; the
         // others keep their anchors.
         let present: Vec<usize> = loaded
             .meta
             .feature_stats
             .as_ref()
+            .filter(|i| i.frames_per_class.len() == k)
             .map(|i| {
                 (0..i.frames_per_class.len())
                     .filter(|&c| i.frames_per_class[c] > 0)
@@ -128,7 +130,6 @@ impl Trainer {
                 for (j, &c) in present.iter().enumerate() {
                     mu[c * dim..(c + 1) * dim].copy_from_slice(&st.means()[j * dim..(j + 1) * dim]);
                 }
-                let k = mu.len() / dim;
                 trainer
                     .tc
                     .set_means(Tensor::from_vec(mu, (k, dim), device)?)?;
