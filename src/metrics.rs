@@ -1060,14 +1060,14 @@ impl Evaluator {
         } else {
             KmeansSpace::Raw
         };
-        let to_space = |x: &Option<(Vec<f32>, usize)>| -> Option<(Vec<f32>, usize)> {
-            let (data, d) = x.as_ref()?;
-            Some(match space_stats {
-                Some(st) => (data.chunks(*d).flat_map(|r| st.whiten(r)).collect(), *d),
-                None => (data.clone(), *d),
-            })
+        let whiten = |x: &Option<(Vec<f32>, usize)>| -> Option<(Vec<f32>, usize)> {
+            let (st, (data, d)) = (space_stats?, x.as_ref()?);
+            Some((data.chunks(*d).flat_map(|r| st.whiten(r)).collect(), *d))
         };
-        let (oracle_feats, flagged_feats) = (to_space(&oracle_raw), to_space(&flagged_raw));
+        // Without statistics the raw features are clustered as they are, not copied.
+        let (oracle_w, flagged_w) = (whiten(&oracle_raw), whiten(&flagged_raw));
+        let oracle_feats = oracle_w.as_ref().or(oracle_raw.as_ref());
+        let flagged_feats = flagged_w.as_ref().or(flagged_raw.as_ref());
 
         let mut acc_ood = None;
         let mut acc_ood_raw = None;

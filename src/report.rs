@@ -762,6 +762,14 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
                 ("novel recall (novel flagged)", fmt_opt(r.novel_recall)),
                 ("AUROC", fmt_opt(r.auroc)),
                 ("ACC_OOD oracle (K-means M)", fmt_opt(r.acc_ood)),
+            ];
+            if r.acc_ood_raw.is_some() {
+                rows.push((
+                    "ACC_OOD oracle, K-means on raw features",
+                    fmt_opt(r.acc_ood_raw),
+                ));
+            }
+            rows.extend([
                 ("ACC_OOD end-to-end", fmt_opt(r.acc_ood_e2e)),
                 ("ACC_OOD online pseudo-classes", fmt_opt(r.acc_ood_online)),
                 ("h-score (oracle)", fmt_opt(r.h_score)),
@@ -785,16 +793,7 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
                     ),
                 ),
                 ("flagged frames", r.flagged_frames.to_string()),
-            ];
-            if r.acc_ood_raw.is_some() {
-                rows.insert(
-                    10,
-                    (
-                        "ACC_OOD oracle, K-means on raw features",
-                        fmt_opt(r.acc_ood_raw),
-                    ),
-                );
-            }
+            ]);
             for (k, v) in rows {
                 let _ = writeln!(s, "| {k} | {v} |");
             }

@@ -523,18 +523,13 @@ pub(super) fn ctrgc_sum(
     pa: &Tensor,
     alpha: impl Fn(usize) -> Result<Tensor>,
 ) -> Result<Tensor> {
-    let mut y: Option<Tensor> = None;
-    for (i, c) in convs.iter().enumerate() {
-        let z = c.forward(x, &pa.get(i)?, &alpha(i)?)?;
-        y = Some(match y {
-            None => z,
-            Some(y) => (y + z)?,
-        });
-    }
-    match y {
-        Some(y) => Ok(y),
-        None => candle_core::bail!("graph conv without subsets"),
-    }
+    super::nn::sum_terms(
+        convs
+            .iter()
+            .enumerate()
+            .map(|(i, c)| c.forward(x, &pa.get(i)?, &alpha(i)?)),
+        "graph conv without subsets",
+    )
 }
 
 /// CTR-GCN's multi-scale temporal conv (`MultiScale_TemporalConv`, kernel 5, dilations 1 and

@@ -409,20 +409,13 @@ impl Module for TimeConv {
         let y = if self.depthwise {
             let xp = x.pad_with_zeros(2, pad, pad)?;
             let w = self.weight.reshape((c, self.k))?;
-            let mut acc: Option<Tensor> = None;
-            for j in 0..self.k {
-                let term = xp
-                    .narrow(2, j, t)?
-                    .broadcast_mul(&w.narrow(1, j, 1)?.reshape((1, c, 1, 1))?)?;
-                acc = Some(match acc {
-                    None => term,
-                    Some(a) => (a + term)?,
-                });
-            }
-            match acc {
-                Some(a) => a,
-                None => candle_core::bail!("empty kernel"),
-            }
+            sum_terms(
+                (0..self.k).map(|j| {
+                    xp.narrow(2, j, t)?
+                        .broadcast_mul(&w.narrow(1, j, 1)?.reshape((1, c, 1, 1))?)
+                }),
+                "empty kernel",
+            )?
         } else if super::ops::available(x) && self.k % 2 == 1 && t > 0 {
             // The bias is applied inside the op.
             return super::ops::time_conv(x, &self.weight, self.bias.as_ref(), self.stride);
@@ -530,6 +523,20 @@ impl ConvBn {
     pub fn after_conv(&self, y: &Tensor, mode: Mode) -> Result<Tensor> {
         self.bn.forward_act(y, None, self.relu, mode)
     }
+}
+
+/// The sum of `terms` in order (an error names `what` when there are none): the taps of a
+/// kernel, the subsets of a graph conv.
+pub fn sum_terms(terms: impl IntoIterator<Item = Result<Tensor>>, what: &str) -> Result<Tensor> {
+    let mut acc: Option<Tensor> = None;
+    for t in terms {
+        let t = t?;
+        acc = Some(match acc {
+            None => t,
+            Some(a) => (a + t)?,
+        });
+    }
+    acc.ok_or_else(|| candle_core::Error::Msg(what.to_string()))
 }
 
 /// Nearest-neighbour resize along time (dim 2): `src = floor(dst · T_in / T_out)`.

@@ -568,19 +568,13 @@ impl PyramidPooling {
 fn depthwise_3xv(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let (_n, c, t, v) = x.dims4()?;
     let xp = x.pad_with_zeros(2, 1, 1)?;
-    let mut acc: Option<Tensor> = None;
-    for j in 0..3 {
-        let wj = w.narrow(2, j, 1)?.reshape((1, c, 1, v))?;
-        let term = xp.narrow(2, j, t)?.broadcast_mul(&wj)?.sum_keepdim(3)?;
-        acc = Some(match acc {
-            None => term,
-            Some(a) => (a + term)?,
-        });
-    }
-    match acc {
-        Some(a) => Ok(a),
-        None => candle_core::bail!("empty kernel"),
-    }
+    super::nn::sum_terms(
+        (0..3).map(|j| {
+            let wj = w.narrow(2, j, 1)?.reshape((1, c, 1, v))?;
+            xp.narrow(2, j, t)?.broadcast_mul(&wj)?.sum_keepdim(3)
+        }),
+        "empty kernel",
+    )
 }
 
 /// The decoder and classifier of TFGCN on the encoder's last map `c3 [N, w2, T/4, V]`.
