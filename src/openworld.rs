@@ -187,6 +187,21 @@ impl NoveltyDetector {
             .clamp(1.0, n as f64) as usize;
         let threshold = sorted[k - 1];
         let kept = sorted.iter().filter(|&&v| v <= threshold).count();
+        // Frames tied at the threshold are all kept, so a score that is constant over many
+        // frames (a model that has not trained, or a collapsed head) overshoots the target:
+        // the threshold then separates nothing, which the user should hear about.
+        if kept - k > (n / 100).max(1) {
+            tracing::warn!(
+                ?kind,
+                threshold,
+                tied = kept - k + 1,
+                frames = n,
+                id_recall = kept as f64 / n as f64,
+                target = target_id_recall,
+                "novelty score is the same on many calibration frames: its threshold keeps more \
+                 frames known than the target and will flag few novel ones (has the model trained?)"
+            );
+        }
         tracing::info!(
             ?kind,
             threshold,

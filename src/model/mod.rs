@@ -38,6 +38,26 @@ pub enum DecoderKind {
     Tfgcn,
 }
 
+impl DecoderKind {
+    /// The name used in configs.
+    pub fn name(self) -> &'static str {
+        match self {
+            DecoderKind::Pgcn => "pgcn",
+            DecoderKind::Teu => "teu",
+            DecoderKind::Tfgcn => "tfgcn",
+        }
+    }
+
+    /// What the decoder is, in words (for `owas info`).
+    pub fn describe(self) -> &'static str {
+        match self {
+            DecoderKind::Pgcn => "PGCN's JPU + pyramid pooling",
+            DecoderKind::Teu => "EPGCN's TEU + temporal pyramid pooling",
+            DecoderKind::Tfgcn => "UQ-TFGCN's head",
+        }
+    }
+}
+
 /// Which graph convolution network the encoder is (`model.encoder`). All of them keep the
 /// ten-block layout of ST-GCN (widths `w0 ×4, w1 ×3` from a stride-2 block, `w2 ×3` from
 /// another, 9×1 temporal convs) and tap G4, G7 and G10 for the decoder, so any of them sits
@@ -84,6 +104,16 @@ pub enum ClassifierKind {
     Joint,
     /// Mean over nodes, then a 1×1 conv (EPGCN).
     Mean1x1,
+}
+
+impl ClassifierKind {
+    /// What the classifier is, in words (for `owas info`).
+    pub fn describe(self) -> &'static str {
+        match self {
+            ClassifierKind::Joint => "a (1, V) conv over all nodes",
+            ClassifierKind::Mean1x1 => "node mean, then a 1x1 conv",
+        }
+    }
 }
 
 /// Architecture of a model. Stored in every checkpoint.

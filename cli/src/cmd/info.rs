@@ -37,7 +37,7 @@ fn summary(cfg: &Config) -> anyhow::Result<()> {
     if cfg.decoder == owas::model::DecoderKind::Tfgcn {
         let d = owas::model::tfgcn::decoder_widths(cfg.encoder_widths);
         println!(
-            "decoder:       Tfgcn (UQ-TFGCN's head: bottlenecks {d:?}, pyramid pooling, separable-conv classifier; spectral norm coefficient {})",
+            "decoder:       tfgcn (UQ-TFGCN's head: bottlenecks {d:?}, pyramid pooling, separable-conv classifier; spectral norm coefficient {})",
             owas::model::tfgcn::SN_COEFF
         );
         println!("widths:        encoder {:?}", cfg.encoder_widths);
@@ -47,9 +47,10 @@ fn summary(cfg: &Config) -> anyhow::Result<()> {
         );
     } else {
         println!(
-            "decoder:       {:?} (classifier {:?})",
-            cfg.decoder,
-            cfg.classifier_kind()
+            "decoder:       {} ({}; classifier: {})",
+            cfg.decoder.name(),
+            cfg.decoder.describe(),
+            cfg.classifier_kind().describe()
         );
         println!(
             "widths:        encoder {:?}, jpu {}, teu {}",
