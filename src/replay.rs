@@ -138,6 +138,9 @@ pub struct SequenceResult {
     pub output_bag: Option<PathBuf>,
     /// The take's split from the bag's metadata.
     pub split: Option<Split>,
+    /// The task (scene) the take records, from the bag's metadata (`task`, written by the
+    /// synthetic benchmark and the importers); the report groups the ID recall by it.
+    pub task: Option<String>,
     /// Decided frames in order.
     pub frames: Vec<FrameRow>,
     /// Feature vectors of the labelled frames when kept (`[n, feat_dim]`, in frame order;
@@ -170,6 +173,7 @@ impl SequenceResult {
             bag: bag.to_path_buf(),
             output_bag: None,
             split,
+            task: None,
             frames: Vec::new(),
             features: Vec::new(),
             logits: Vec::new(),
@@ -327,6 +331,10 @@ pub fn replay_bag(
     session.set_stream_name(&name);
     let late_before = session.stats().late_inputs;
     let mut res = SequenceResult::empty(name.clone(), bag, split);
+    res.task = meta
+        .get(&format!("{}task", crate::bag::META_PREFIX))
+        .filter(|t| !t.is_empty())
+        .cloned();
     let mut sink = Sink {
         opts,
         out: &mut out,

@@ -83,6 +83,86 @@ pub struct SequenceSummary {
     /// early or have a gap. Its frames are scored like any others.
     #[serde(default)]
     pub cut_short: bool,
+    /// The task (scene) from the bag's metadata.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
+    /// Frames whose truth is a known class, and how many of them were flagged novel.
+    #[serde(default)]
+    pub known_frames: usize,
+    /// Known-class frames flagged novel.
+    #[serde(default)]
+    pub known_flagged: usize,
+    /// Frames whose truth is a novel class.
+    #[serde(default)]
+    pub novel_frames: usize,
+}
+
+/// The ID recall of one group of tasks.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TaskGroup {
+    /// The tasks, sorted.
+    pub tasks: Vec<String>,
+    /// Known-class frames of their sequences.
+    pub known_frames: usize,
+    /// Share of those kept known (percent); `None` without such frames.
+    pub id_recall: Option<f64>,
+}
+
+/// The ID recall split by task (scene): the tasks none of whose sequences holds a novel
+/// action, where the calibration's regime (validation takes of known actions) applies, and
+/// the tasks with a novel action, where the known frames share the scene (the other hand,
+/// the neighbouring steps) with it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct IdRecallByTask {
+    /// Tasks of known actions only.
+    pub known_only: TaskGroup,
+    /// Tasks with a novel action in some sequence.
+    pub with_novel: TaskGroup,
+    /// Labelled sequences without a task in their metadata (in neither group).
+    pub without_task: usize,
+}
+
+impl IdRecallByTask {
+    /// The split over the labelled sequences that name their task; `None` when none does.
+    pub fn of(sequences: &[SequenceSummary]) -> Option<Self> {
+        use std::collections::BTreeMap;
+        let labelled = sequences.iter().filter(|s| s.labelled_frames > 0);
+        // task -> (has a novel frame, known frames, known flagged)
+        let mut tasks: BTreeMap<&str, (bool, usize, usize)> = BTreeMap::new();
+        let mut without_task = 0;
+        for seq in labelled {
+            let Some(task) = seq.task.as_deref() else {
+                without_task += 1;
+                continue;
+            };
+            let t = tasks.entry(task).or_default();
+            t.0 |= seq.novel_frames > 0;
+            t.1 += seq.known_frames;
+            t.2 += seq.known_flagged;
+        }
+        if tasks.is_empty() {
+            return None;
+        }
+        let group = |novel: bool| {
+            let mut g = TaskGroup::default();
+            let mut flagged = 0;
+            for (name, &(has_novel, known, fl)) in &tasks {
+                if has_novel == novel {
+                    g.tasks.push(name.to_string());
+                    g.known_frames += known;
+                    flagged += fl;
+                }
+            }
+            g.id_recall = (g.known_frames > 0)
+                .then(|| 100.0 * (g.known_frames - flagged) as f64 / g.known_frames as f64);
+            g
+        };
+        Some(IdRecallByTask {
+            known_only: group(false),
+            with_novel: group(true),
+            without_task,
+        })
+    }
 }
 
 /// Sums over all sequences.
@@ -189,6 +269,9 @@ pub struct EvalReport {
     /// Every protocol evaluated (`owas eval --protocol both`), this report's first.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub protocols: Vec<ProtocolMetrics>,
+    /// This protocol's ID recall by task, when the bags name their tasks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub id_recall_by_task: Option<IdRecallByTask>,
 }
 
 /// The Table I metrics of one protocol over the same test takes.
@@ -395,6 +478,16 @@ impl<'a> ReportBuilder<'a> {
         let rt = self.rt;
         let labelled = r.frames.iter().filter(|f| f.truth >= 0).count();
         let flagged = r.frames.iter().filter(|f| f.novel).count();
+        let is_known = |f: &&crate::replay::FrameRow| {
+            f.truth >= 0 && rt.classes.known.contains(&(f.truth as usize))
+        };
+        let known_frames = r.frames.iter().filter(is_known).count();
+        let known_flagged = r.frames.iter().filter(is_known).filter(|f| f.novel).count();
+        let novel_frames = r
+            .frames
+            .iter()
+            .filter(|f| f.truth >= 0 && rt.classes.novel.contains(&(f.truth as usize)))
+            .count();
         let acc_open = if labelled > 0 {
             let (t, p) = open_labels(rt, &r);
             Some(metrics::frame_accuracy(&[p], &[t])?)
@@ -422,6 +515,10 @@ impl<'a> ReportBuilder<'a> {
             out_of_order_messages: r.out_of_order_messages,
             bag_status: r.health.clone(),
             cut_short: r.cut_short(),
+            task: r.task.clone(),
+            known_frames,
+            known_flagged,
+            novel_frames,
         });
         if !r.has_truth() {
             return Ok(());
@@ -535,6 +632,7 @@ impl<'a> ReportBuilder<'a> {
             (Some(report), Some(confusion))
         };
         let totals = Totals::of(&self.sequences);
+        let id_recall_by_task = IdRecallByTask::of(&self.sequences);
         let report = EvalReport {
             tool: concat!("owas ", env!("CARGO_PKG_VERSION")).to_string(),
             model: ModelInfo {
@@ -559,6 +657,7 @@ impl<'a> ReportBuilder<'a> {
             confusion,
             protocol: rt.config.protocol,
             protocols: Vec::new(),
+            id_recall_by_task,
         };
         let figures = match (self.scores, &report.confusion) {
             (Some(scores), Some(conf)) => {
@@ -747,6 +846,25 @@ pub fn markdown(report: &EvalReport, plots: &[String]) -> String {
                      reached {}.\n",
                     100.0 * target,
                     fmt_opt(r.id_recall)
+                );
+            }
+            if let Some(by) = &report.id_recall_by_task {
+                let _ = writeln!(
+                    s,
+                    "ID recall by task (the bags' `task`): {} on the {} task(s) of known actions \
+                     only ({} known frames: the regime of the calibration), {} on the {} task(s) \
+                     with a novel action ({} known frames, sharing the scene with it){}.\n",
+                    fmt_opt(by.known_only.id_recall),
+                    by.known_only.tasks.len(),
+                    by.known_only.known_frames,
+                    fmt_opt(by.with_novel.id_recall),
+                    by.with_novel.tasks.len(),
+                    by.with_novel.known_frames,
+                    if by.without_task > 0 {
+                        format!("; {} sequence(s) name no task", by.without_task)
+                    } else {
+                        String::new()
+                    }
                 );
             }
             let _ = writeln!(s, "## All metrics ({} protocol)\n", report.protocol.name());
@@ -1501,4 +1619,58 @@ pub fn write_built(
     let md: PathBuf = dir.join("report.md");
     crate::fsutil::write_atomic(&md, markdown(&report, &plots))?;
     Ok((report, figures))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn seq(task: Option<&str>, known: usize, flagged: usize, novel: usize) -> SequenceSummary {
+        SequenceSummary {
+            name: format!("{task:?}"),
+            bag: String::new(),
+            output_bag: None,
+            split: None,
+            frames: known + novel,
+            labelled_frames: known + novel,
+            flagged_frames: flagged,
+            segments: 0,
+            action_messages: 0,
+            acc_open: None,
+            rejects: RejectCounts::default(),
+            undecodable_messages: 0,
+            other_messages: 0,
+            out_of_order_messages: 0,
+            bag_status: BagHealth::default(),
+            cut_short: false,
+            task: task.map(str::to_string),
+            known_frames: known,
+            known_flagged: flagged,
+            novel_frames: novel,
+        }
+    }
+
+    #[test]
+    fn id_recall_groups_every_sequence_of_a_task_with_a_novel_action() {
+        let seqs = [
+            seq(Some("cooking"), 100, 5, 0),
+            seq(Some("cooking"), 100, 3, 0),
+            // The hand that does the novel action, and the other hand of the same task,
+            // which holds none itself but shares the scene.
+            seq(Some("screwing"), 50, 20, 30),
+            seq(Some("screwing"), 100, 40, 0),
+            seq(None, 80, 0, 0),
+            // Unlabelled: in no group.
+            seq(Some("wiping"), 0, 0, 0),
+        ];
+        let by = IdRecallByTask::of(&seqs).expect("tasks are named");
+        assert_eq!(by.known_only.tasks, ["cooking"]);
+        assert_eq!(by.known_only.known_frames, 200);
+        assert!((by.known_only.id_recall.unwrap() - 96.0).abs() < 1e-9);
+        assert_eq!(by.with_novel.tasks, ["screwing"]);
+        assert_eq!(by.with_novel.known_frames, 150);
+        assert!((by.with_novel.id_recall.unwrap() - 60.0).abs() < 1e-9);
+        assert_eq!(by.without_task, 1);
+        assert_eq!(IdRecallByTask::of(&[seq(None, 10, 1, 0)]), None);
+    }
 }
