@@ -91,6 +91,16 @@ fn eval_runs_the_protocol_on_the_test_split() {
     // M = the model's novel classes (screw, drink, wipe), whatever occurs in the data.
     assert_eq!(m.clusters, 3);
     assert!(m.novel_frames > 0 && m.known_frames > 0, "{m:?}");
+    // The bags name their task: both test takes record `pouring`, which has a novel step.
+    let by = rep
+        .id_recall_by_task
+        .clone()
+        .expect("the synthetic bags name their task");
+    assert_eq!(by.with_novel.tasks, ["pouring"], "{by:?}");
+    assert!(by.known_only.tasks.is_empty(), "{by:?}");
+    assert_eq!(by.with_novel.known_frames, m.known_frames);
+    let (a, b) = (by.with_novel.id_recall.unwrap(), m.id_recall.unwrap());
+    assert!((a - b).abs() < 1e-9, "{a} against {b}");
     // The printed table is the report's row (the online protocol only: the model has no
     // offline threshold).
     assert!(
@@ -103,6 +113,8 @@ fn eval_runs_the_protocol_on_the_test_split() {
     );
     assert!(rep.protocols.is_empty(), "{:?}", rep.protocols);
     assert!(out.join("report.md").exists() && out.join("plots/confusion.png").exists());
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("ID recall by task"), "{md}");
 
     // One implementation: a replay of the same bags gives the same metrics.
     let replay = |out: &Path, extra: &[&std::ffi::OsStr]| {
