@@ -194,7 +194,7 @@ impl NoveltyDetector {
             tracing::warn!(
                 ?kind,
                 threshold,
-                tied = kept - k + 1,
+                kept_beyond_target = kept - k,
                 frames = n,
                 id_recall = kept as f64 / n as f64,
                 target = target_id_recall,

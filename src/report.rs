@@ -86,7 +86,7 @@ pub struct SequenceSummary {
     /// The task (scene) from the bag's metadata.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub task: Option<String>,
-    /// Frames whose truth is a known class, and how many of them were flagged novel.
+    /// Frames whose truth is a known class.
     #[serde(default)]
     pub known_frames: usize,
     /// Known-class frames flagged novel.
