@@ -248,9 +248,9 @@ impl Config {
         let tf_dec = self.decoder == DecoderKind::Tfgcn;
         if tf_enc != tf_dec {
             return bad(format!(
-                "encoder {} with decoder {:?}: UQ-TFGCN's encoder and decoder (`tfgcn`) only go together",
+                "encoder {} with decoder {}: UQ-TFGCN's encoder and decoder (`tfgcn`) only go together",
                 self.encoder.name(),
-                self.decoder
+                self.decoder.name()
             ));
         }
         if tf_enc && self.encoder_widths.iter().any(|w| w % 8 != 0) {

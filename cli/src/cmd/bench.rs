@@ -134,7 +134,7 @@ fn replay_bench(ra: &ReplayArgs, args: &Args) -> anyhow::Result<()> {
         )?;
         for &b in &ra.torch_batches {
             let reply = t.ask(json!({
-                "cmd": "replay", "decoder": dec_key(m.decoder), "V": v, "K": m.classes.len(),
+                "cmd": "replay", "decoder": m.decoder.name(), "V": v, "K": m.classes.len(),
                 "widths": m.encoder_widths, "teu_width": m.teu_width, "jpu_width": m.jpu_width,
                 "windows": windows, "batch": b, "T": r.window,
             }))?;
@@ -471,14 +471,6 @@ fn dec_name(d: DecoderKind) -> &'static str {
     }
 }
 
-fn dec_key(d: DecoderKind) -> &'static str {
-    match d {
-        DecoderKind::Teu => "teu",
-        DecoderKind::Pgcn => "pgcn",
-        DecoderKind::Tfgcn => "tfgcn",
-    }
-}
-
 /// Median over rounds of the round medians, with the spread across rounds.
 fn across(xs: &[f64]) -> String {
     let s = Stats::of(xs);
@@ -515,7 +507,7 @@ fn forward_bench(
             ours[i].push(c.round(fa.warmup, fa.runs, !fa.fast_only)?);
             if let Some(t) = torch.as_mut() {
                 let ts = t.times(
-                    json!({"cmd": "forward", "decoder": dec_key(c.decoder), "V": c.nodes,
+                    json!({"cmd": "forward", "decoder": c.decoder.name(), "V": c.nodes,
                                         "runs": fa.runs, "warmup": fa.warmup}),
                 )?;
                 theirs[i].push(Stats::of(&ts).median);
@@ -554,7 +546,7 @@ fn forward_bench(
             line("candle", &cand);
         }
         line("fast", &fast);
-        let mut row = json!({"decoder": dec_key(c.decoder), "V": c.nodes, "gflop": gf,
+        let mut row = json!({"decoder": c.decoder.name(), "V": c.nodes, "gflop": gf,
             "candle_ms_rounds": cand, "fast_ms_rounds": fast,
             "fast_max_rel_diff": rs.iter().map(|r| r.max_rel_diff).fold(0.0, f64::max)});
         if !fa.fast_only {

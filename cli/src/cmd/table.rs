@@ -251,7 +251,7 @@ pub fn run(req: &TableRequest<'_>) -> anyhow::Result<Table> {
             model,
             trained,
             encoder: mc.encoder.name().into(),
-            decoder: format!("{:?}", mc.decoder).to_lowercase(),
+            decoder: mc.decoder.name().into(),
             params: loaded.model.num_params(),
             widths: mc.encoder_widths,
             epochs: tconf["optim"]["epochs"].as_u64(),
