@@ -463,12 +463,14 @@ fn loadavg() -> String {
         .unwrap_or_else(|_| "?".into())
 }
 
-fn dec_name(d: DecoderKind) -> &'static str {
-    match d {
-        DecoderKind::Teu => "EPGCN (teu)",
-        DecoderKind::Pgcn => "PGCN (pgcn)",
-        DecoderKind::Tfgcn => "UQ-TFGCN (tfgcn)",
-    }
+/// The system a decoder makes, with its config key (`DecoderKind::name`).
+fn dec_name(d: DecoderKind) -> String {
+    let system = match d {
+        DecoderKind::Teu => "EPGCN",
+        DecoderKind::Pgcn => "PGCN",
+        DecoderKind::Tfgcn => "UQ-TFGCN",
+    };
+    format!("{system} ({})", d.name())
 }
 
 /// Median over rounds of the round medians, with the spread across rounds.
