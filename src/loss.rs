@@ -99,6 +99,24 @@ pub struct TemporalClustering {
     d: usize,
 }
 
+/// Class means closer than this many `√δ` all count as one point: each pair's share of
+/// `L_inter` is then within 1 % of its ceiling `1/δ`, so the term sits at its largest value
+/// `(K − 1)/δ` and its gradient, `∝ ‖μ_i − μ_j‖`, has all but vanished.
+pub const COLLAPSE_DISTANCE: f64 = 0.1;
+
+/// How far apart the clustering loss's class means are.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeanDistances {
+    /// The closest two classes' distance.
+    pub min: f64,
+    /// The farthest two classes' distance.
+    pub max: f64,
+    /// Every mean within [`COLLAPSE_DISTANCE`]` · √δ` of every other: the features the term
+    /// acts on have shrunk to one point, where `L_intra` is 0 and `L_inter` cannot push
+    /// them apart again.
+    pub collapsed: bool,
+}
+
 /// The two clustering terms.
 #[derive(Debug, Clone)]
 pub struct TcTerms {
@@ -148,6 +166,32 @@ impl TemporalClustering {
     /// The loss settings.
     pub fn config(&self) -> &TcConfig {
         &self.cfg
+    }
+
+    /// The smallest and the largest distance between two class means (`None` for fewer
+    /// than two classes).
+    pub fn mean_distances(&self) -> Result<Option<MeanDistances>> {
+        if self.k < 2 {
+            return Ok(None);
+        }
+        let mu = self.mu.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let (mut min, mut max) = (f64::INFINITY, 0f64);
+        for i in 0..self.k {
+            for j in i + 1..self.k {
+                let d2: f64 = mu[i]
+                    .iter()
+                    .zip(&mu[j])
+                    .map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2))
+                    .sum();
+                min = min.min(d2.sqrt());
+                max = max.max(d2.sqrt());
+            }
+        }
+        Ok(Some(MeanDistances {
+            min,
+            max,
+            collapsed: max <= COLLAPSE_DISTANCE * self.cfg.delta.sqrt(),
+        }))
     }
 
     /// `feat [N, d, T]`, `labels [N, T]` row-major. Returns `(L_intra, L_inter)` using the means
@@ -231,5 +275,42 @@ impl TemporalClustering {
         let inv = (dist2 + self.cfg.delta)?.recip()?;
         let off = (1.0 - Tensor::eye(k, DType::F32, mu.device())?)?;
         (inv * off)?.sum_all()? / k as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mean_distances_tell_anchored_means_from_collapsed_ones() {
+        let dev = Device::Cpu;
+        let mut tc = TemporalClustering::new(4, 6, TcConfig::default(), &dev).unwrap();
+        let d = tc.mean_distances().unwrap().unwrap();
+        let anchored = 20.0 * 2f64.sqrt();
+        assert!((d.min - anchored).abs() < 1e-4 && (d.max - anchored).abs() < 1e-4);
+        assert!(!d.collapsed);
+
+        // Four means a hundredth apart: L_inter is within 1 % of (K − 1)/δ.
+        let mut mu = vec![0f32; 24];
+        for (i, row) in mu.chunks_mut(6).enumerate() {
+            row[0] = 0.01 * i as f32;
+        }
+        tc.set_means(Tensor::from_vec(mu.clone(), (4, 6), &dev).unwrap())
+            .unwrap();
+        let d = tc.mean_distances().unwrap().unwrap();
+        assert!(d.collapsed, "{d:?}");
+        let inter = tc.inter(tc.means()).unwrap().to_scalar::<f32>().unwrap();
+        assert!(inter > 0.99 * 3.0, "L_inter {inter}");
+
+        // Two of them merged, two apart: not a collapse of the whole term.
+        mu[2 * 6 + 1] = 5.0;
+        tc.set_means(Tensor::from_vec(mu, (4, 6), &dev).unwrap())
+            .unwrap();
+        let d = tc.mean_distances().unwrap().unwrap();
+        assert!(!d.collapsed && d.min < 0.02 && d.max > 4.9, "{d:?}");
+
+        let one = TemporalClustering::new(1, 6, TcConfig::default(), &dev).unwrap();
+        assert!(one.mean_distances().unwrap().is_none());
     }
 }

@@ -97,6 +97,22 @@ fn tiny_run_learns_drops_novel_windows_and_calibrates() {
     assert_eq!(seen, (1..=5).map(|n| (n, n)).collect::<Vec<_>>());
     let lines = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 5);
+    // Each line says how far apart the clustering loss's class means are, and this run's
+    // stay apart.
+    for line in lines.lines() {
+        let rec: EpochRecord = serde_json::from_str(line).unwrap();
+        let [min, max] = rec.tc_mean_distance.expect("class-mean distances logged");
+        assert!(min > 0.0 && min <= max && max.is_finite(), "{line}");
+        assert!(
+            max > owas::loss::COLLAPSE_DISTANCE * cfg.loss.tc.delta.sqrt(),
+            "{line}"
+        );
+    }
+    // A line written before the distances were logged still reads.
+    let mut old: serde_json::Value = serde_json::from_str(lines.lines().next().unwrap()).unwrap();
+    old.as_object_mut().unwrap().remove("tc_mean_distance");
+    let rec: EpochRecord = serde_json::from_value(old).unwrap();
+    assert_eq!(rec.tc_mean_distance, None);
 }
 
 #[test]

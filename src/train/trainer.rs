@@ -325,6 +325,10 @@ pub struct EpochRecord {
     pub val_acc: f64,
     /// Wall time of the epoch, validation included.
     pub seconds: f64,
+    /// The smallest and largest distance between the clustering loss's class means at the
+    /// epoch's end (with the clustering loss on; absent in logs written before it was kept).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tc_mean_distance: Option<[f64; 2]>,
 }
 
 /// Validation figures.
@@ -538,6 +542,21 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         .best
         .clone()
         .ok_or_else(|| Error::Other("no epoch was run".into()))?;
+    let ceiling = crate::loss::COLLAPSE_DISTANCE * cfg.loss.tc.delta.sqrt();
+    let collapsed: Vec<usize> = state
+        .history
+        .iter()
+        .filter(|r| r.tc_mean_distance.is_some_and(|[_, max]| max <= ceiling))
+        .map(|r| r.epoch)
+        .collect();
+    if collapsed.contains(&best.epoch) {
+        tracing::warn!(
+            best_epoch = best.epoch,
+            ?collapsed,
+            "the kept model comes from an epoch whose clustering loss had collapsed (see the \
+             epoch warnings): its features will separate neither known nor novel classes well"
+        );
+    }
     let threshold = if end_epoch == cfg.optim.epochs {
         calibrate(cfg, &files.best, &data, device, v)?
     } else {
@@ -587,6 +606,11 @@ fn train_and_validate(
     progress.finish();
     let (val, _) = validate(trainer.model(), val, v)?;
     let n = sums.windows as f64;
+    let spread = if trainer.loss.temporal_clustering {
+        trainer.tc.mean_distances()?
+    } else {
+        None
+    };
     let rec = EpochRecord {
         epoch: epoch + 1,
         lr: trainer.optimiser().lr(),
@@ -597,7 +621,24 @@ fn train_and_validate(
         val_loss: val.loss,
         val_acc: val.acc,
         seconds: t0.elapsed().as_secs_f64(),
+        tc_mean_distance: spread.map(|d| [d.min, d.max]),
     };
+    if let Some(d) = spread.filter(|d| d.collapsed) {
+        // At one point L_intra is 0 and L_inter's gradient vanishes, so only the
+        // cross-entropy can spread the features again. Runs often pass through this in
+        // their first epochs and recover; one that stays there gives a model whose feature
+        // statistics (novelty scores, clustering) cannot tell classes apart.
+        tracing::warn!(
+            epoch = rec.epoch,
+            max_distance = d.max,
+            "the clustering loss has collapsed: every class mean lies within {:.2e} of every \
+             other, so L_inter sits at its ceiling (K − 1)/δ and no longer separates the \
+             classes: the features it acts on have shrunk to one point. Runs often recover \
+             within a few epochs; feature-based novelty scores and clustering of a model from \
+             a collapsed epoch will be poor, so if it persists, train again with another seed",
+            d.max
+        );
+    }
     tracing::info!(
         "epoch {}/{}: loss {:.4} (ce {:.4}, tc {:.4}) train acc {:.2}% | val loss {:.4} acc {:.2}% | {:.1}s",
         rec.epoch,
