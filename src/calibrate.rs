@@ -11,8 +11,8 @@ use crate::checkpoint;
 use crate::config::{Protocol, RuntimeConfig};
 use crate::error::Result;
 use crate::novelty::{calibrate, thresholds_on, Calibration, CalibrationOptions, Frames};
-use crate::openworld::NoveltyDetector;
 use crate::openworld::ScoreKind;
+use crate::openworld::{ClusterM, NoveltyDetector};
 use crate::replay::{replay_bags, ReplayOptions};
 use crate::runtime::Runtime;
 
@@ -80,6 +80,9 @@ pub fn calibrate_model_file(
     // Collection flags nothing novel (a model already normalised may score above 1).
     cfg.novelty.score = Some(ScoreKind::MaxSoftmax);
     cfg.novelty.threshold = Some(f32::MAX);
+    // Nothing flagged, nothing clustered: a fixed M spares the warning that `m: auto` needs
+    // the statistics this call is about to measure.
+    cfg.cluster.m = ClusterM::Fixed(0);
     let mut rt = Runtime::load(&cfg, Some(model))?;
     let train_frames = labelled_frames(&rt, train)?;
     let val_frames = labelled_frames(&rt, val)?;
