@@ -1,12 +1,13 @@
 # Hold-out study of the number of novel classes (README, "How many new actions?"): the
 # small Bimacs model of config/train_bimacs_small.yaml trained with 2 class(es) held out,
 # [screw, drink], on the synthetic benchmark made with every class in training:
-#   owas synth --layout bimacs --seed 101 --set novel_in_train=true --out data/holdout_b101
+#   owas synth --layout bimacs --seed 404 --set novel_in_train=true --out data/holdout_b404
 #   owas train --config config/holdout/bimacs_m2.yaml
-# Seed 101 is a benchmark seed that no setting of the clusterer was tuned on. 8 epochs
-# instead of 20 (lr decay 0.85 instead of 0.95: the rate ends at 0.032 instead of 0.038),
-# so that the four models train in about two hours on 2 cores (the one-class setting, trained
-# first, had 10 epochs; the rate schedule is the same).
+# Seed 404 is a benchmark seed that nothing was tuned on; the README's other seeds train with
+# --set "data.train=[data/holdout_bS/train]" --set "data.val=[data/holdout_bS/val]".
+# The shipped model's schedule: 20 epochs at lr decay 0.95, about 28 minutes per model with
+# two trained side by side on 2 cores, RAYON_NUM_THREADS=1 each. The README's earlier rows
+# had 8 epochs at decay 0.85: --set optim.epochs=8 --set optim.lr_decay=0.85.
 
 # Graph layout: bimacs (26 nodes) or h2o (50 nodes).
 layout: bimacs
@@ -22,8 +23,8 @@ output: runs/holdout_m2
 
 data:
   # Bags or folders of bags (searched recursively for *.mcap).
-  train: [data/holdout_b101/train]
-  val: [data/holdout_b101/val]
+  train: [data/holdout_b404/train]
+  val: [data/holdout_b404/val]
   # Training windows: `window` frames cut every `stride` frames (the paper: 120 / 10).
   window: 120
   stride: 40
@@ -77,9 +78,9 @@ optim:
   nesterov: true
   weight_decay: 0.001
   # Learning rate multiplier per epoch.
-  lr_decay: 0.85
+  lr_decay: 0.95
   batch_size: 16
-  epochs: 8
+  epochs: 20
 
 augment:
   # Rotation about the vertical axis (degrees), scale range and shift (mm for bimacs).
