@@ -111,10 +111,16 @@ pub struct MeanDistances {
     pub min: f64,
     /// The farthest two classes' distance.
     pub max: f64,
-    /// Every mean within [`COLLAPSE_DISTANCE`]` · √δ` of every other: the features the term
-    /// acts on have shrunk to one point, where `L_intra` is 0 and `L_inter` cannot push
-    /// them apart again.
+    /// Every mean within [`COLLAPSE_DISTANCE`]` · √δ` of every other ([`collapsed`]): the
+    /// features the term acts on have shrunk to one point, where `L_intra` is 0 and
+    /// `L_inter` has no gradient left to push them apart.
     pub collapsed: bool,
+}
+
+/// Whether class means whose largest pairwise distance is `max` have collapsed to one point,
+/// for the loss's `δ`.
+pub fn collapsed(max: f64, delta: f64) -> bool {
+    max <= COLLAPSE_DISTANCE * delta.sqrt()
 }
 
 /// The two clustering terms.
@@ -190,7 +196,7 @@ impl TemporalClustering {
         Ok(Some(MeanDistances {
             min,
             max,
-            collapsed: max <= COLLAPSE_DISTANCE * self.cfg.delta.sqrt(),
+            collapsed: collapsed(max, self.cfg.delta),
         }))
     }
 

@@ -103,10 +103,7 @@ fn tiny_run_learns_drops_novel_windows_and_calibrates() {
         let rec: EpochRecord = serde_json::from_str(line).unwrap();
         let [min, max] = rec.tc_mean_distance.expect("class-mean distances logged");
         assert!(min > 0.0 && min <= max && max.is_finite(), "{line}");
-        assert!(
-            max > owas::loss::COLLAPSE_DISTANCE * cfg.loss.tc.delta.sqrt(),
-            "{line}"
-        );
+        assert!(!owas::loss::collapsed(max, cfg.loss.tc.delta), "{line}");
     }
     // A line written before the distances were logged still reads.
     let mut old: serde_json::Value = serde_json::from_str(lines.lines().next().unwrap()).unwrap();

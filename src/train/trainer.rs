@@ -542,11 +542,13 @@ pub fn run(cfg: &TrainConfig, device: &Device, opts: &RunOptions) -> Result<Trai
         .best
         .clone()
         .ok_or_else(|| Error::Other("no epoch was run".into()))?;
-    let ceiling = crate::loss::COLLAPSE_DISTANCE * cfg.loss.tc.delta.sqrt();
     let collapsed: Vec<usize> = state
         .history
         .iter()
-        .filter(|r| r.tc_mean_distance.is_some_and(|[_, max]| max <= ceiling))
+        .filter(|r| {
+            r.tc_mean_distance
+                .is_some_and(|[_, max]| crate::loss::collapsed(max, cfg.loss.tc.delta))
+        })
         .map(|r| r.epoch)
         .collect();
     if collapsed.contains(&best.epoch) {
