@@ -111,14 +111,12 @@ pub struct MeanDistances {
     pub min: f64,
     /// The farthest two classes' distance.
     pub max: f64,
-    /// Every mean within [`COLLAPSE_DISTANCE`]` · √δ` of every other ([`collapsed`]): the
-    /// features the term acts on have shrunk to one point, where `L_intra` is 0 and
-    /// `L_inter` has no gradient left to push them apart.
-    pub collapsed: bool,
 }
 
-/// Whether class means whose largest pairwise distance is `max` have collapsed to one point,
-/// for the loss's `δ`.
+/// Whether class means whose largest pairwise distance is `max` have collapsed to one point
+/// for the loss's `δ` (every mean within [`COLLAPSE_DISTANCE`]` · √δ` of every other): the
+/// features the term acts on have shrunk to one point, where `L_intra` is 0 and `L_inter`
+/// has no gradient left to push them apart.
 pub fn collapsed(max: f64, delta: f64) -> bool {
     max <= COLLAPSE_DISTANCE * delta.sqrt()
 }
@@ -180,24 +178,16 @@ impl TemporalClustering {
         if self.k < 2 {
             return Ok(None);
         }
-        let mu = self.mu.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let mu = self.mu.to_vec2::<f32>()?;
         let (mut min, mut max) = (f64::INFINITY, 0f64);
         for i in 0..self.k {
             for j in i + 1..self.k {
-                let d2: f64 = mu[i]
-                    .iter()
-                    .zip(&mu[j])
-                    .map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2))
-                    .sum();
-                min = min.min(d2.sqrt());
-                max = max.max(d2.sqrt());
+                let d = f64::from(crate::openworld::sq_dist(&mu[i], &mu[j])).sqrt();
+                min = min.min(d);
+                max = max.max(d);
             }
         }
-        Ok(Some(MeanDistances {
-            min,
-            max,
-            collapsed: collapsed(max, self.cfg.delta),
-        }))
+        Ok(Some(MeanDistances { min, max }))
     }
 
     /// `feat [N, d, T]`, `labels [N, T]` row-major. Returns `(L_intra, L_inter)` using the means
@@ -295,7 +285,7 @@ mod tests {
         let d = tc.mean_distances().unwrap().unwrap();
         let anchored = 20.0 * 2f64.sqrt();
         assert!((d.min - anchored).abs() < 1e-4 && (d.max - anchored).abs() < 1e-4);
-        assert!(!d.collapsed);
+        assert!(!collapsed(d.max, tc.config().delta));
 
         // Four means a hundredth apart: L_inter is within 1 % of (K − 1)/δ.
         let mut mu = vec![0f32; 24];
@@ -305,7 +295,7 @@ mod tests {
         tc.set_means(Tensor::from_vec(mu.clone(), (4, 6), &dev).unwrap())
             .unwrap();
         let d = tc.mean_distances().unwrap().unwrap();
-        assert!(d.collapsed, "{d:?}");
+        assert!(collapsed(d.max, tc.config().delta), "{d:?}");
         let inter = tc.inter(tc.means()).unwrap().to_scalar::<f32>().unwrap();
         assert!(inter > 0.99 * 3.0, "L_inter {inter}");
 
@@ -314,7 +304,10 @@ mod tests {
         tc.set_means(Tensor::from_vec(mu, (4, 6), &dev).unwrap())
             .unwrap();
         let d = tc.mean_distances().unwrap().unwrap();
-        assert!(!d.collapsed && d.min < 0.02 && d.max > 4.9, "{d:?}");
+        assert!(
+            !collapsed(d.max, tc.config().delta) && d.min < 0.02 && d.max > 4.9,
+            "{d:?}"
+        );
 
         let one = TemporalClustering::new(1, 6, TcConfig::default(), &dev).unwrap();
         assert!(one.mean_distances().unwrap().is_none());

@@ -233,7 +233,8 @@ const KMEANS_MAX_ITER: usize = 300;
 /// per-dimension variance of the data).
 const KMEANS_TOL: f64 = 1e-4;
 
-fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+/// Squared Euclidean distance.
+pub(crate) fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 

@@ -625,7 +625,8 @@ fn train_and_validate(
         seconds: t0.elapsed().as_secs_f64(),
         tc_mean_distance: spread.map(|d| [d.min, d.max]),
     };
-    if let Some(d) = spread.filter(|d| d.collapsed) {
+    let delta = trainer.tc.config().delta;
+    if let Some(d) = spread.filter(|d| crate::loss::collapsed(d.max, delta)) {
         // At one point L_intra is 0 and L_inter's gradient vanishes, so only the
         // cross-entropy can spread the features again. Runs often pass through this in
         // their first epochs and recover; one that stays there gives a model whose feature
