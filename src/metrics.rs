@@ -518,7 +518,7 @@ pub struct EvalConfig {
     pub m: Option<usize>,
     /// K-means seed.
     pub seed: u64,
-    /// K-means restarts.
+    /// K-means restarts (k-means++ seeds; the lowest inertia wins).
     pub n_init: usize,
     /// Segmentation options of F1 and edit.
     pub segments: SegmentOptions,
@@ -549,7 +549,13 @@ impl Default for EvalConfig {
         EvalConfig {
             m: None,
             seed: 0,
-            n_init: 10,
+            // Ten restarts left K-means in local optima of higher inertia on the H2O
+            // benchmark's eight novel classes, 4 to 11 points of ACC_OOD away from solutions of
+            // lower inertia (the first ten of fifty starts are the same, so fifty never do
+            // worse), and an independent K-means did not reproduce them; with fifty it lands
+            // within 0.3 (README, "Scored independently"). An H2O test split's whole evaluation
+            // still takes about 7 s on 2 cores.
+            n_init: 50,
             segments: SegmentOptions::default(),
             estimate: Some(EstimateConfig::default()),
             stats: None,
