@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Recomputes the shipped model's evaluation metrics independently of owas: a replay of the
 # sample test bags exports every decided frame (--export-frames), and scripts/score_frames.py
-# scores that export with the reference metrics (shared/reference/metrics.py, on numpy, scipy
-# and scikit-learn) and compares with report.json. The checker is also run once on an export
-# with one frame's prediction changed, and must fail. Exits non-zero on any mismatch.
+# scores that export, with the feature export for the ACC_OOD variants, with the reference
+# metrics (shared/reference/metrics.py, on numpy, scipy and scikit-learn) and compares with
+# report.json. The checker is also run on an export with one frame's prediction changed, and
+# on a feature export with the flagged frames' features replaced by noise; both must fail.
+# Exits non-zero on any mismatch.
 #
 #   scripts/ci_metrics.sh            (venv: $OWAS_METRICS_VENV or /work/venvs/metrics)
 set -euo pipefail
@@ -20,8 +22,13 @@ BIN="${CARGO_TARGET_DIR:-$ROOT/target}/release/owas"
 WORK="$(mktemp -d)"
 trap 'rm -rf "$WORK"' EXIT
 "$BIN" replay bags/bimacs/test --config config/bimacs.yaml --out "$WORK/out" --no-plots \
-  --export-frames "$WORK/out/frames.csv" >/dev/null
-"$PY" scripts/score_frames.py "$WORK/out/frames.csv" "$WORK/out/report.json" --shared "$SHARED"
+  --export-frames "$WORK/out/frames.csv" --export-features "$WORK/out/features.safetensors" >/dev/null
+"$PY" scripts/score_frames.py "$WORK/out/frames.csv" "$WORK/out/report.json" --shared "$SHARED" \
+  --features "$WORK/out/features.safetensors" | tee "$WORK/scored.txt"
+# The clustering figures must have been recomputed, not skipped.
+for k in acc_ood acc_ood_e2e h_score; do
+  grep -q "^$k " "$WORK/scored.txt" || { echo "FAIL: $k was not recomputed"; exit 1; }
+done
 
 # Must fail: the first known-class frame's published label changed to another class.
 "$PY" - "$WORK/out/frames.csv" "$WORK/altered.csv" <<'PY'
@@ -38,4 +45,20 @@ PY
 if "$PY" scripts/score_frames.py "$WORK/altered.csv" "$WORK/out/report.json" --shared "$SHARED" >"$WORK/neg.log" 2>&1; then
   echo "FAIL: an altered export was accepted"; cat "$WORK/neg.log"; exit 1
 fi
-echo "metrics: recomputed independently, and an altered export is rejected"
+# Must fail too: the flagged frames' features replaced by noise (the clustering figures move).
+"$PY" - "$WORK/out/features.safetensors" "$WORK/altered.safetensors" <<'PY'
+import sys
+import numpy as np
+from safetensors import safe_open
+from safetensors.numpy import load_file, save_file
+meta = safe_open(sys.argv[1], "np").metadata()
+t = load_file(sys.argv[1])
+flagged = t["novel"].astype(bool)
+t["feat"][flagged] = np.random.default_rng(0).normal(size=(int(flagged.sum()), t["feat"].shape[1]))
+save_file(t, sys.argv[2], metadata=meta)
+PY
+if "$PY" scripts/score_frames.py "$WORK/out/frames.csv" "$WORK/out/report.json" --shared "$SHARED" \
+  --features "$WORK/altered.safetensors" >"$WORK/neg2.log" 2>&1; then
+  echo "FAIL: an altered feature export was accepted"; cat "$WORK/neg2.log"; exit 1
+fi
+echo "metrics: recomputed independently, and an altered frame or feature export is rejected"
