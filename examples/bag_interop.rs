@@ -376,7 +376,7 @@ fn check(bag_path: &Path, json_path: &Path, as_take: bool) -> Result<()> {
             continue;
         };
         let where_ = format!("message #{i}");
-        if e["topic"] != Value::from(m.topic.clone()) {
+        if e["topic"] != m.topic.as_str() {
             problems.push(format!("{where_}: topic {} != {}", e["topic"], m.topic));
         }
         if e["log_time_ns"].as_u64() != Some(m.log_time_ns) {

@@ -734,7 +734,7 @@ impl StreamingClusterer {
     /// [`StreamingClusterer::assign`] of a feature already cleaned to `dim` values.
     fn assign_clean(&mut self, x: &[f32]) -> usize {
         self.seen += 1;
-        self.remember(&x);
+        self.remember(x);
         if !self.fitted {
             if self.centroids.is_empty() {
                 self.centroids = x.to_vec();

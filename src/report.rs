@@ -1036,10 +1036,10 @@ fn m_section(s: &mut String, r: &Report, layout: &str) {
         if let Some(m) = m {
             let _ = writeln!(
                 s,
-                "| {name} | {} | {} | {} | {} | {} |",
+                "| {name} | {} | {} | {:.0} % | {} | {} |",
                 m.m_true,
                 m.m_hat,
-                format!("{:.0} %", 100.0 * m.confidence),
+                100.0 * m.confidence,
                 fmt_opt(at_true),
                 fmt_opt(m.acc_ood_at_m_hat)
             );
@@ -1343,7 +1343,7 @@ impl<'a> FeaturesExport<'a> {
         let n = self.seq.len();
         let dev = &Device::Cpu;
         let t = |v: Vec<i64>| Tensor::from_vec(v, n, dev);
-        let tensors = vec![
+        let tensors = [
             ("feat", Tensor::from_vec(self.feat, (n, dim), dev)?),
             ("sequence", t(self.seq)?),
             ("frame", t(self.frame)?),

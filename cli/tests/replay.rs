@@ -1037,7 +1037,7 @@ fn rosbag2_directories_in_and_out() {
     let bare = decisions(&f.bags, "bare");
     let dirs: Vec<PathBuf> = f.takes.iter().map(|t| out.join(&t.name)).collect();
     assert_eq!(decisions(&dirs, "dirs"), bare);
-    assert_eq!(decisions(&[out.clone()], "folder"), bare);
+    assert_eq!(decisions(std::slice::from_ref(&out), "folder"), bare);
     // A folder that is not a bag says so.
     let o = owas()
         .arg("replay")

@@ -200,7 +200,7 @@ impl OpenSetClusterer {
             dim: dim.max(1),
             max_weight: max_weight.max(1) as u64,
             classes: Vec::new(),
-            known: if known.len() % dim.max(1) == 0 {
+            known: if known.len().is_multiple_of(dim.max(1)) {
                 known.to_vec()
             } else {
                 Vec::new()
@@ -499,7 +499,11 @@ mod tests {
         // Single odd frames, each far from the others (one per direction and sign).
         for i in 0..400 {
             let axis = i % DIM;
-            let sign = if (i / DIM) % 2 == 0 { 1.0 } else { -1.0 };
+            let sign = if (i / DIM).is_multiple_of(2) {
+                1.0
+            } else {
+                -1.0
+            };
             let x = &cloud(
                 &mut rng,
                 axis,

@@ -409,7 +409,7 @@ pub fn topic_name(topic: &str) -> Result<Name> {
 pub fn type_name<M: RosMessage>() -> MessageTypeName {
     let mut parts = M::TYPE_NAME.split('/');
     let pkg = parts.next().unwrap_or("");
-    let ty = parts.last().unwrap_or("");
+    let ty = parts.next_back().unwrap_or("");
     MessageTypeName::new(pkg, ty)
 }
 

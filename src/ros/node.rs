@@ -858,7 +858,7 @@ fn drain<M: 'static + serde::de::DeserializeOwned>(
                 }
                 // A sample that cannot be decoded is consumed; go on with the next one, but
                 // return now and then so a flood of garbage cannot starve the loop.
-                if n % 1024 == 0 {
+                if n.is_multiple_of(1024) {
                     break;
                 }
             }

@@ -375,7 +375,7 @@ impl Params {
             .pipeline
             .validate()
             .and_then(|()| sections.node.validate())
-            .map_err(|e| bare(e))?;
+            .map_err(bare)?;
         if !sections.novelty.threshold.is_finite() {
             return Err(format!(
                 "novelty.threshold must be finite, got {}",

@@ -193,8 +193,7 @@ impl Scene {
     fn at(&self, obj: usize, frame: usize) -> V3 {
         self.events
             .iter()
-            .filter(|e| e.1 == obj && e.0 <= frame)
-            .last()
+            .rfind(|e| e.1 == obj && e.0 <= frame)
             .map(|e| e.2)
             .or(self.initial[obj])
             .unwrap_or_else(V3::zeros)
