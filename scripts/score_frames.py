@@ -210,10 +210,10 @@ def clustered(ref, features, model, want, auroc, restarts):
     if n_flagged == 0:
         out["acc_ood_e2e"] = 0.0
     else:
-        from sklearn.cluster import KMeans
-
-        k = min(m, n_flagged)
-        ids = KMeans(n_clusters=k, n_init=restarts, random_state=0).fit_predict(x[flagged])
+        # The reference K-means's cluster ids of the flagged frames, scored on the novel ones.
+        _, ids = ref.kmeans_ood_accuracy(
+            x[flagged], truth[flagged], n_clusters=min(m, n_flagged), n_init=restarts
+        )
         hit = is_novel[flagged]
         if hit.any():
             acc, _ = ref.hungarian_accuracy(ids[hit], truth[flagged][hit])
